@@ -1,0 +1,168 @@
+"""Image and file IO shared by the runtime: atomic writes, 8/16-bit PNG, EXR, JSON.
+
+Images in memory are float32 ``[C, H, W]`` (RGB order, values in [0, 1] unless said otherwise);
+OpenCV's BGR, HWC and integer conventions stay inside this module.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .errors import MganError
+
+
+def _cv2():
+    # EXR support in OpenCV is off unless this variable is set before the first EXR call.
+    os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
+    import cv2
+    return cv2
+
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".exr")
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_text(path: str | os.PathLike, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def write_json(path: str | os.PathLike, obj) -> None:
+    write_text(path, json.dumps(obj, indent=2, allow_nan=False) + "\n")
+
+
+def read_json(path: str | os.PathLike, error=MganError) -> dict:
+    """Read a JSON file; NaN/Infinity and syntax errors raise ``error`` naming the file."""
+    path = Path(path)
+
+    def no_constants(name):
+        raise ValueError(f"{name} is not a number")
+
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise error(f"{path}: cannot read ({e.strerror or e})") from None
+    try:
+        return json.loads(text, parse_constant=no_constants)
+    except ValueError as e:
+        raise error(f"{path}: not valid JSON ({e})") from None
+
+
+def to_uint(img: np.ndarray, bits: int) -> np.ndarray:
+    """[0, 1] floats -> rounded uint8 / uint16 (the official code truncated; we round)."""
+    scale = 255.0 if bits == 8 else 65535.0
+    dtype = np.uint8 if bits == 8 else np.uint16
+    return np.round(np.clip(img, 0.0, 1.0) * scale).astype(dtype)
+
+
+def encode_image(img: np.ndarray, ext: str = ".png", bits: int = 8) -> bytes:
+    """Encode a float image ``[C, H, W]`` (C = 1 or 3, RGB) into file bytes.
+
+    PNG/JPEG take values in [0, 1] quantized to ``bits`` (8 or 16, PNG only); EXR stores the
+    float32 values as they are.
+    """
+    cv2 = _cv2()
+    img = np.asarray(img, np.float32)
+    if img.ndim == 2:
+        img = img[None]
+    if img.ndim != 3 or img.shape[0] not in (1, 3):
+        raise MganError(f"encode_image: expected [1 or 3, H, W], found {list(img.shape)}")
+    hwc = np.transpose(img, (1, 2, 0))
+    if hwc.shape[2] == 3:
+        hwc = hwc[:, :, ::-1]
+    hwc = np.ascontiguousarray(hwc)
+    if ext == ".exr":
+        data = hwc.astype(np.float32)
+        ok, buf = cv2.imencode(ext, data, [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_FLOAT])
+    else:
+        if bits not in (8, 16) or (bits == 16 and ext != ".png"):
+            raise MganError(f"encode_image: {bits}-bit {ext} is not supported (8, or 16 for PNG)")
+        ok, buf = cv2.imencode(ext, to_uint(hwc, bits))
+    if not ok:
+        raise MganError(f"encode_image: OpenCV could not encode a {ext} image")
+    return buf.tobytes()
+
+
+def write_image(path: str | os.PathLike, img: np.ndarray, bits: int = 8) -> None:
+    """Write a float image ``[C, H, W]`` atomically; the format follows the extension."""
+    path = Path(path)
+    atomic_write_bytes(path, encode_image(img, path.suffix.lower(), bits))
+
+
+def read_image(path: str | os.PathLike, error=MganError, channels: int | None = 3) -> np.ndarray:
+    """Read an image file as float32 ``[C, H, W]`` RGB.
+
+    8-bit files are divided by 255, 16-bit by 65535, EXR is returned as stored. EXIF
+    orientation is honoured (OpenCV's default). ``channels=3`` converts grey to RGB and drops
+    alpha; ``channels=1`` returns the first channel of grey images or the mean of colour ones;
+    ``None`` keeps what the file has (alpha dropped).
+
+    Raises:
+        ``error`` (a :class:`MganError` subclass) naming the file when it is missing or
+        unreadable.
+    """
+    cv2 = _cv2()
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: file not found")
+    buf = np.fromfile(str(path), dtype=np.uint8)
+    # ANYDEPTH keeps 16-bit and float data; ANYCOLOR keeps grey as grey; without
+    # IMREAD_UNCHANGED OpenCV applies the EXIF orientation (and drops alpha).
+    flags = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR
+    img = cv2.imdecode(buf, flags) if buf.size else None
+    if img is None:
+        raise error(f"{path}: not a readable image")
+    if img.dtype == np.uint8:
+        f = img.astype(np.float32) / 255.0
+    elif img.dtype == np.uint16:
+        f = img.astype(np.float32) / 65535.0
+    elif np.issubdtype(img.dtype, np.floating):
+        f = img.astype(np.float32)
+    else:
+        raise error(f"{path}: unsupported pixel type {img.dtype}")
+    if f.ndim == 2:
+        f = f[:, :, None]
+    if f.shape[2] == 4:
+        f = f[:, :, :3]
+    if f.shape[2] == 3:
+        f = f[:, :, ::-1]
+    if f.shape[2] == 2:
+        f = f[:, :, :1]
+    chw = np.ascontiguousarray(np.transpose(f, (2, 0, 1)))
+    if channels == 3 and chw.shape[0] == 1:
+        chw = np.repeat(chw, 3, axis=0)
+    elif channels == 1 and chw.shape[0] == 3:
+        chw = chw.mean(axis=0, keepdims=True)
+    return chw
+
+
+def resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize ``[C, H, W]`` to ``size = (H, W)``: area when shrinking, Lanczos otherwise."""
+    cv2 = _cv2()
+    c, h, w = img.shape
+    if (h, w) == tuple(size):
+        return img.astype(np.float32, copy=False)
+    interp = cv2.INTER_AREA if size[0] < h and size[1] < w else cv2.INTER_LANCZOS4
+    hwc = np.ascontiguousarray(np.transpose(img, (1, 2, 0)), dtype=np.float32)
+    out = cv2.resize(hwc, (size[1], size[0]), interpolation=interp)
+    if out.ndim == 2:
+        out = out[:, :, None]
+    return np.ascontiguousarray(np.transpose(out, (2, 0, 1)))

@@ -1,0 +1,139 @@
+"""Torch GGX flash renderer: the differentiable twin of ``mgan_runtime.render``.
+
+Same model, functions and signatures as the numpy reference (see its docstring for the
+formulas); gradients come from autograd, in float32 or float64, on any device. Constants and
+the channel layout are imported from the runtime so that both sides share one definition.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from mgan_runtime import maps as M
+from mgan_runtime.errors import CaptureError, MapsError
+from mgan_runtime.render import EPS, FRESNEL_A, FRESNEL_B, OUT_MIN
+
+
+def _as_tensor(x, like: torch.Tensor) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x.to(device=like.device, dtype=like.dtype)
+    return torch.as_tensor(np.asarray(x, np.float64), dtype=like.dtype, device=like.device)
+
+
+def pixel_positions(height: int, width: int, image_size: float, dtype=torch.float32,
+                    device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """World x of each column ``[W]`` and y of each row ``[H]`` (cm) of a rectified image."""
+    j = torch.arange(width, dtype=torch.float64, device=device)
+    i = torch.arange(height, dtype=torch.float64, device=device)
+    x = ((j + 0.5) / width - 0.5) * image_size
+    y = -((i + 0.5) / height - 0.5) * image_size
+    return x.to(dtype), y.to(dtype)
+
+
+def clamp_maps(maps: torch.Tensor, clamps: M.Clamps | None = M.PAPER_CLAMPS) -> torch.Tensor:
+    """Clamp each channel group of ``[..., 9, H, W]`` to its range (gradient 0 outside)."""
+    if clamps is None:
+        return maps
+    lo, hi = clamps.bounds()
+    shape = (M.NUM_CHANNELS, 1, 1)
+    lo = torch.as_tensor(lo, dtype=maps.dtype, device=maps.device).reshape(shape)
+    hi = torch.as_tensor(hi, dtype=maps.dtype, device=maps.device).reshape(shape)
+    return torch.maximum(torch.minimum(maps, hi), lo)
+
+
+def decode(maps: torch.Tensor, clamps: M.Clamps | None = M.PAPER_CLAMPS):
+    """Torch twin of ``mgan_runtime.maps.decode``: ``(albedo, normal, rho, alpha, f0)``."""
+    t = clamp_maps(maps, clamps)
+    albedo = ((t[..., M.ALBEDO, :, :] + 1) * 0.5).clamp(min=0) ** M.GAMMA
+    f0 = ((t[..., M.SPECULAR, :, :] + 1) * 0.5).clamp(min=0) ** M.GAMMA
+    rho = ((t[..., M.ROUGHNESS, :, :] + 1) * 0.5).clamp(min=0) ** M.GAMMA
+    x = t[..., 3:4, :, :]
+    y = t[..., 4:5, :, :]
+    z = torch.sqrt(1 - (x * x + y * y).clamp(0.0, M.NORMAL_XY2_MAX))
+    n = torch.cat([x, y, z], dim=-3)
+    n = n / torch.linalg.vector_norm(n, dim=-3, keepdim=True)
+    return albedo, n, rho, rho * rho, f0
+
+
+def _unit(pos: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
+    d = torch.stack(torch.broadcast_tensors(
+        pos[:, 0, None, None] - px[None, None, :],
+        pos[:, 1, None, None] - py[None, :, None],
+        pos[:, 2, None, None].expand(-1, py.shape[0], px.shape[0])), dim=1)  # [N, 3, H, W]
+    d2 = (d * d).sum(dim=1, keepdim=True)
+    return d / torch.sqrt(d2), d2
+
+
+def render_flash(maps: torch.Tensor, camera_pos, light_pos, light_power, image_size: float, *,
+                 clamps: M.Clamps | None = M.PAPER_CLAMPS, linear: bool = False) -> torch.Tensor:
+    """Render a material under point-light views, differentiably.
+
+    Args:
+        maps: ``[1 or N, 9, H, W]`` or ``[9, H, W]`` tensor in [-1, 1].
+        camera_pos: ``[N, 3]`` cm (tensor or array; a tensor may require grad).
+        light_pos: ``[N, 3]`` cm.
+        light_power: scalar or ``[3]`` per-channel intensity.
+        image_size: width of the material, cm.
+        clamps: ranges applied to the maps first (``None``: none).
+        linear: return the linear radiance instead of clamp(L, 1e-6, 1) ** (1/2.2).
+
+    Returns:
+        ``[N, 3, H, W]`` with the dtype and device of ``maps``.
+    """
+    if not isinstance(maps, torch.Tensor):
+        maps = torch.as_tensor(np.asarray(maps))
+    if maps.ndim == 3:
+        maps = maps[None]
+    if maps.ndim != 4 or maps.shape[1] != M.NUM_CHANNELS:
+        raise MapsError(f"render: expected maps [N, 9, H, W], found {list(maps.shape)}")
+    cam = _as_tensor(camera_pos, maps).reshape(-1, 3)
+    light = _as_tensor(light_pos, maps).reshape(-1, 3)
+    if cam.shape != light.shape:
+        raise CaptureError(f"render: {len(cam)} camera positions but {len(light)} lights")
+    if maps.shape[0] not in (1, len(cam)):
+        raise MapsError(f"render: {maps.shape[0]} materials for {len(cam)} views")
+    if not (math.isfinite(float(image_size)) and float(image_size) > 0):
+        raise CaptureError(f"render: image size must be > 0 cm, found {image_size}")
+    power = _as_tensor(light_power, maps).reshape(-1)
+    power = power.expand(3) if power.numel() == 1 else power
+    _, _, H, W = maps.shape
+
+    albedo, n, rho, alpha, f0 = decode(maps, clamps)
+    px, py = pixel_positions(H, W, float(image_size), maps.dtype, maps.device)
+    v, _ = _unit(cam, px, py)
+    l, d2 = _unit(light, px, py)
+    h = v + l
+    h = h / torch.linalg.vector_norm(h, dim=1, keepdim=True)
+
+    nv = (n * v).sum(1, keepdim=True).clamp(min=0)            # [N, 1, H, W]
+    nl = (n * l).sum(1, keepdim=True).clamp(min=0)
+    ndh = (n * h).sum(1, keepdim=True)
+    vh = (v * h).sum(1, keepdim=True).clamp(min=0)
+
+    a2 = alpha * alpha
+    # (n.h)^2 (a^2 - 1) + 1 with 1 - (n.h)^2 = |n x h|^2 (stable near the highlight)
+    s2 = torch.where(ndh > 0, torch.linalg.cross(n.expand_as(h), h, dim=1).square().sum(
+        1, keepdim=True), torch.ones_like(ndh))
+    D = a2 / (math.pi * (s2 * (1 - a2) + a2) ** 2 + EPS)
+    F = f0 + (1 - f0) * torch.exp2((FRESNEL_A * vh + FRESNEL_B) * vh)
+    k = alpha * 0.5 + EPS
+    G = nv / (nv * (1 - k) + k) * (nl / (nl * (1 - k) + k))
+    spec = D * F * G / (4 * nv * nl + EPS)
+    diffuse = albedo * (1 - f0) / math.pi
+    L = power.reshape(1, 3, 1, 1) * (diffuse + spec) * nl / d2
+    if linear:
+        return L
+    return L.clamp(OUT_MIN, 1.0) ** (1 / 2.2)
+
+
+def render_flash_vjp(maps, camera_pos, light_pos, light_power, image_size: float, grad_output,
+                     *, clamps: M.Clamps | None = M.PAPER_CLAMPS, linear: bool = False):
+    """Autograd counterpart of ``mgan_runtime.render.render_flash_vjp``: ``(image, grad)``."""
+    m = torch.as_tensor(maps).detach().clone().requires_grad_(True)
+    img = render_flash(m, camera_pos, light_pos, light_power, image_size, clamps=clamps,
+                       linear=linear)
+    (grad,) = torch.autograd.grad(img, m, torch.as_tensor(grad_output, dtype=img.dtype))
+    return img.detach(), grad
