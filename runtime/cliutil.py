@@ -1,0 +1,58 @@
+"""Helpers shared by the command-line tools: one-line errors, logging, index lists."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from typing import Callable
+
+from .errors import MganError
+
+
+def run_cli(prog: str, body: Callable[[], int | None]) -> int:
+    """Run a CLI body; user errors become one line on stderr and exit status 2.
+
+    ``MganError`` (bad input), ``OSError`` (disk, permissions) and ``KeyboardInterrupt``
+    never show a traceback; anything else is a bug and keeps its traceback.
+    """
+    try:
+        return int(body() or 0)
+    except MganError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"{prog}: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+
+
+def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
+    level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
+    logging.basicConfig(level=level, format="%(message)s", stream=sys.stderr, force=True)
+
+
+def parse_index_list(text: str, what: str = "index list") -> list[int]:
+    """Parse ``"0-6"``, ``"7,8"`` or ``"0-2,5"`` into a list of ints (order kept)."""
+    out: list[int] = []
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part[1:]:
+                a, b = part.split("-", 1) if part[0] != "-" else (part, "")
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                out.extend(range(lo, hi + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise MganError(f"{what}: expected numbers and ranges like '0-6,8', found "
+                            f"{text!r}") from None
+    if not out:
+        raise MganError(f"{what}: empty")
+    return out
