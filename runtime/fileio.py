@@ -17,8 +17,6 @@ from .errors import MganError
 
 
 def _cv2():
-    # EXR support in OpenCV is off unless this variable is set before the first EXR call.
-    os.environ.setdefault("OPENCV_IO_ENABLE_OPENEXR", "1")
     import cv2
     return cv2
 
@@ -76,8 +74,8 @@ def to_uint(img: np.ndarray, bits: int) -> np.ndarray:
 def encode_image(img: np.ndarray, ext: str = ".png", bits: int = 8) -> bytes:
     """Encode a float image ``[C, H, W]`` (C = 1 or 3, RGB) into file bytes.
 
-    PNG/JPEG take values in [0, 1] quantized to ``bits`` (8 or 16, PNG only); EXR stores the
-    float32 values as they are.
+    PNG/JPEG take values in [0, 1] quantized to ``bits`` (8 or 16, PNG only). EXR files
+    (float32, stored as they are) are written by :func:`write_image`.
     """
     cv2 = _cv2()
     img = np.asarray(img, np.float32)
@@ -90,8 +88,7 @@ def encode_image(img: np.ndarray, ext: str = ".png", bits: int = 8) -> bytes:
         hwc = hwc[:, :, ::-1]
     hwc = np.ascontiguousarray(hwc)
     if ext == ".exr":
-        data = hwc.astype(np.float32)
-        ok, buf = cv2.imencode(ext, data, [cv2.IMWRITE_EXR_TYPE, cv2.IMWRITE_EXR_TYPE_FLOAT])
+        raise MganError("encode_image: EXR is written by write_image (through OpenEXR)")
     else:
         if bits not in (8, 16) or (bits == 16 and ext != ".png"):
             raise MganError(f"encode_image: {bits}-bit {ext} is not supported (8, or 16 for PNG)")
@@ -104,7 +101,50 @@ def encode_image(img: np.ndarray, ext: str = ".png", bits: int = 8) -> bytes:
 def write_image(path: str | os.PathLike, img: np.ndarray, bits: int = 8) -> None:
     """Write a float image ``[C, H, W]`` atomically; the format follows the extension."""
     path = Path(path)
-    atomic_write_bytes(path, encode_image(img, path.suffix.lower(), bits))
+    if path.suffix.lower() == ".exr":
+        _write_exr(path, img)
+    else:
+        atomic_write_bytes(path, encode_image(img, path.suffix.lower(), bits))
+
+
+def _write_exr(path: Path, img: np.ndarray) -> None:
+    # OpenCV's wheels (5.x) are built without OpenEXR: use the ASWF OpenEXR bindings.
+    import OpenEXR
+    img = np.asarray(img, np.float32)
+    img = img[None] if img.ndim == 2 else img
+    data = {"Y": np.ascontiguousarray(img[0])} if img.shape[0] == 1 else \
+        {"RGB": np.ascontiguousarray(np.transpose(img, (1, 2, 0)))}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".exr")
+    os.close(fd)
+    try:
+        with OpenEXR.File(header, data) as f:
+            f.write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _read_exr(path: Path, error) -> np.ndarray:
+    import OpenEXR
+    try:
+        with OpenEXR.File(str(path)) as f:
+            ch = {k: np.asarray(v.pixels, np.float32) for k, v in f.channels().items()}
+    except Exception as e:  # the bindings raise plain RuntimeError/OSError on bad files
+        raise error(f"{path}: not a readable EXR image ({e})") from None
+    if "RGB" in ch or "RGBA" in ch:
+        hwc = ch.get("RGB", ch.get("RGBA"))[..., :3]
+        return np.ascontiguousarray(np.transpose(hwc, (2, 0, 1)))
+    if all(k in ch for k in "RGB"):
+        return np.stack([ch["R"], ch["G"], ch["B"]])
+    if "Y" in ch:
+        return ch["Y"][None]
+    if len(ch) == 1:
+        return next(iter(ch.values()))[None]
+    raise error(f"{path}: EXR channels {sorted(ch)} are not RGB or Y")
 
 
 def read_image(path: str | os.PathLike, error=MganError, channels: int | None = 3) -> np.ndarray:
@@ -123,6 +163,13 @@ def read_image(path: str | os.PathLike, error=MganError, channels: int | None = 
     path = Path(path)
     if not path.is_file():
         raise error(f"{path}: file not found")
+    if path.suffix.lower() == ".exr":
+        chw = _read_exr(path, error)
+        if channels == 3 and chw.shape[0] == 1:
+            chw = np.repeat(chw, 3, axis=0)
+        elif channels == 1 and chw.shape[0] == 3:
+            chw = chw.mean(axis=0, keepdims=True)
+        return chw
     buf = np.fromfile(str(path), dtype=np.uint8)
     # ANYDEPTH keeps 16-bit and float data; ANYCOLOR keeps grey as grey; without
     # IMREAD_UNCHANGED OpenCV applies the EXIF orientation (and drops alpha).

@@ -180,14 +180,20 @@ def _load_image_maps(path: Path) -> np.ndarray:
         rho = _gray(r)
         return np.concatenate([d * 2 - 1, M.normal_from_rgb(n)[0:2],
                                M.from_linear(rho), s * 2 - 1]).clip(-1, 1).astype(np.float32)
-    if w == h and h % 2 == 0:                # newer official 2x2 grid
-        s = h // 2
+    if w == h and h % 2 == 0 and _looks_like_normal_map(img[:, :h // 2, :h // 2]):
+        s = h // 2                           # newer official 2x2 grid
         nom, dif = img[:, :s, :s], img[:, :s, s:]
         spe, rgh = img[:, s:, :s], img[:, s:, s:]
         return _from_encoded_tiles(dif, nom, rgh, spe)
     raise MapsError(f"{where}: cannot tell the map layout from a {w}x{h} image (expected a "
-                    f"strip of 4 (or 3) square tiles, a 2x2 grid, or a Deschaintre 5-tile "
-                    f"image)")
+                    f"strip of 4 (or 3) square tiles, a 2x2 grid with the normal map top-left, "
+                    f"or a Deschaintre 5-tile image)")
+
+
+def _looks_like_normal_map(tile: np.ndarray) -> bool:
+    """A tangent-space normal map is bluish: mean z well above 0, mean x and y near 0."""
+    n = tile.reshape(3, -1).mean(axis=1) * 2.0 - 1.0
+    return bool(n[2] > 0.5 and abs(n[0]) < 0.3 and abs(n[1]) < 0.3)
 
 
 def _load_array_maps(path: Path) -> np.ndarray:

@@ -298,7 +298,8 @@ def to_metallic_roughness(maps: np.ndarray, clamps: Clamps | None = PAPER_CLAMPS
     c = a - ps
     disc = np.maximum(b * b - 4.0 * a * c, 0.0)
     metal = np.clip((-b + np.sqrt(disc)) / (2.0 * a), 0.0, 1.0)
-    metal = np.where(ps < a, 0.0, metal).astype(np.float32)
+    # at (or below) the dielectric F0 the pixel is a dielectric, however dark its diffuse
+    metal = np.where(ps < a + 1e-3, 0.0, metal).astype(np.float32)
     from_diff = diff * one_minus_spec / (1.0 - a) / np.maximum(1.0 - metal, 1e-4)
     from_spec = (spec - a * (1.0 - metal)) / np.maximum(metal, 1e-4)
     mix = metal * metal
