@@ -208,8 +208,12 @@ def resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if (h, w) == tuple(size):
         return img.astype(np.float32, copy=False)
     interp = cv2.INTER_AREA if size[0] < h and size[1] < w else cv2.INTER_LANCZOS4
-    hwc = np.ascontiguousarray(np.transpose(img, (1, 2, 0)), dtype=np.float32)
-    out = cv2.resize(hwc, (size[1], size[0]), interpolation=interp)
-    if out.ndim == 2:
-        out = out[:, :, None]
-    return np.ascontiguousarray(np.transpose(out, (2, 0, 1)))
+    img = np.asarray(img, np.float32)
+    if c in (1, 3):
+        hwc = np.ascontiguousarray(np.transpose(img, (1, 2, 0)))
+        out = cv2.resize(hwc, (size[1], size[0]), interpolation=interp)
+        out = out[:, :, None] if out.ndim == 2 else out
+        return np.ascontiguousarray(np.transpose(out, (2, 0, 1)))
+    # OpenCV resizes at most 4 channels at once: map tensors go channel by channel
+    return np.stack([cv2.resize(np.ascontiguousarray(ch), (size[1], size[0]),
+                                interpolation=interp) for ch in img])

@@ -1,0 +1,305 @@
+"""Model bundles: a generator exported to ONNX, loaded with onnxruntime (no torch).
+
+A bundle is a folder (written by ``mgan-export``)::
+
+    manifest.json    the authority: nothing is guessed from shapes (schema below)
+    mapping.onnx     z [N, z_dim] -> w [N, w_dim]
+    synthesis.onnx   w_plus [N, num_ws, w_dim], noise_00 ... [N, 1, r, r] -> maps [N, 9, R, R]
+    w_stats.npz      w_avg [w_dim]; named initial latents: "<name>.w_plus" [1, num_ws, w_dim]
+                     and "<name>.noise_00" ... [1, 1, r, r] (e.g. mean, low_roughness)
+
+``manifest.json`` keys: ``format`` ("mgan-bundle"), ``format_version``, ``name``,
+``model_sha256`` (digest of the generator weights, shared with latent.npz), ``resolution``,
+``img_channels``, ``z_dim``, ``w_dim``, ``num_ws``, ``noise`` (list of ``{"name", "shape"}``
+with the batch axis as -1), ``channel_layout``, ``clamps``, ``graphs`` (``{"mapping": {"file",
+"inputs", "outputs"}, "synthesis": {...}}``, shapes with -1 for dynamic axes), ``w_stats``
+(``{"file", "latents"}``), ``files`` (``{file: sha256}``), ``opset``, ``producer``
+(versions), ``parity`` (``{"max_abs_error", "tolerance", "batches"}``), ``created``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import maps as M
+from .errors import ModelError
+from .latent import Latent, check_compatible, noise_name
+
+log = logging.getLogger(__name__)
+
+BUNDLE_FORMAT = "mgan-bundle"
+BUNDLE_VERSION = 1
+MANIFEST = "manifest.json"
+REQUIRED_KEYS = ("format", "format_version", "name", "model_sha256", "resolution",
+                 "img_channels", "z_dim", "w_dim", "num_ws", "noise", "clamps", "graphs",
+                 "w_stats", "files")
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_manifest(bundle: str | os.PathLike) -> dict:
+    """Read and validate ``manifest.json`` of a bundle (not the graphs)."""
+    bundle = Path(bundle)
+    path = bundle / MANIFEST
+    if not bundle.is_dir():
+        raise ModelError(f"{bundle}: model bundle folder not found")
+    if not path.is_file():
+        raise ModelError(f"{bundle}: not a model bundle (no {MANIFEST})")
+    try:
+        man = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise ModelError(f"{path}: unreadable manifest ({e})") from None
+    if not isinstance(man, dict) or man.get("format") != BUNDLE_FORMAT:
+        raise ModelError(f"{path}: not an mgan model bundle (format "
+                         f"{man.get('format') if isinstance(man, dict) else None!r})")
+    if int(man.get("format_version", -1)) > BUNDLE_VERSION:
+        raise ModelError(f"{path}: bundle format version {man['format_version']} is newer than "
+                         f"this toolkit reads ({BUNDLE_VERSION}); upgrade the toolkit")
+    missing = [k for k in REQUIRED_KEYS if k not in man]
+    if missing:
+        raise ModelError(f"{path}: manifest lacks {missing}")
+    return man
+
+
+def verify_files(bundle: Path, man: dict) -> None:
+    """Every file listed in the manifest exists and has its recorded sha256."""
+    for name, digest in man["files"].items():
+        p = bundle / name
+        if not p.is_file():
+            raise ModelError(f"{bundle}: {name} is missing")
+        got = sha256_file(p)
+        if got != digest:
+            raise ModelError(f"{bundle}: {name} was altered (sha256 {got[:12]}..., manifest "
+                             f"says {digest[:12]}...)")
+
+
+def choose_providers(providers=None) -> list[str]:
+    """Execution providers: the argument, else ``MGAN_PROVIDERS`` (comma-separated), else
+    what this onnxruntime build offers (CUDA before CPU)."""
+    import onnxruntime as ort
+    available = ort.get_available_providers()
+    if providers is None:
+        env = os.environ.get("MGAN_PROVIDERS", "").strip()
+        providers = [p.strip() for p in env.split(",") if p.strip()] if env else None
+    if providers is None:
+        order = ["CUDAExecutionProvider", "CPUExecutionProvider"]
+        providers = [p for p in order if p in available] or available
+    unknown = [p for p in providers if p not in available]
+    if unknown:
+        raise ModelError(f"execution providers {unknown} are not available in this onnxruntime "
+                         f"(available: {available})")
+    return list(providers)
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """onnxruntime settings of a loaded model."""
+
+    threads: int = 0                 # intra-op threads; 0 = onnxruntime's default (all cores)
+    graph_optimization: str = "all"  # disable | basic | extended | all
+
+
+class Model:
+    """A generator bundle with onnxruntime sessions for ``mapping`` and ``synthesis``."""
+
+    def __init__(self, bundle: Path, manifest: dict, sessions: dict, w_stats: dict,
+                 providers: list[str]):
+        self.bundle = bundle
+        self.manifest = manifest
+        self._sessions = sessions
+        self._w_stats = w_stats
+        self.providers = providers
+
+    # -- loading ------------------------------------------------------------------------------
+
+    @classmethod
+    def load(cls, bundle: str | os.PathLike, providers=None,
+             options: SessionOptions = SessionOptions()) -> "Model":
+        """Load and validate a bundle.
+
+        Args:
+            bundle: the bundle folder.
+            providers: onnxruntime execution providers (see :func:`choose_providers`).
+            options: threads and graph optimization level.
+
+        Raises:
+            ModelError: missing or altered file, newer format, graph inputs that disagree with
+                the manifest, unavailable provider.
+        """
+        import onnxruntime as ort
+        bundle = Path(bundle)
+        man = read_manifest(bundle)
+        verify_files(bundle, man)
+        providers = choose_providers(providers)
+        so = ort.SessionOptions()
+        if options.threads:
+            so.intra_op_num_threads = int(options.threads)
+        levels = {"disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+                  "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+                  "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+                  "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}
+        if options.graph_optimization not in levels:
+            raise ModelError(f"graph optimization must be one of {sorted(levels)}, found "
+                             f"{options.graph_optimization!r}")
+        so.graph_optimization_level = levels[options.graph_optimization]
+        so.log_severity_level = 3
+        sessions = {}
+        for key in ("mapping", "synthesis"):
+            g = man["graphs"][key]
+            path = bundle / g["file"]
+            try:
+                sess = ort.InferenceSession(str(path), sess_options=so, providers=providers)
+            except Exception as e:  # onnxruntime raises its own exception types
+                raise ModelError(f"{path}: onnxruntime cannot load it ({e})") from None
+            _check_graph_io(path, sess, g)
+            sessions[key] = sess
+        w_path = bundle / man["w_stats"]["file"]
+        try:
+            with np.load(w_path, allow_pickle=False) as z:
+                w_stats = {k: z[k] for k in z.files}
+        except Exception as e:
+            raise ModelError(f"{w_path}: unreadable ({e})") from None
+        if "w_avg" not in w_stats or w_stats["w_avg"].shape != (man["w_dim"],):
+            raise ModelError(f"{w_path}: expected w_avg of shape [{man['w_dim']}]")
+        got = sessions["synthesis"].get_providers()
+        log.info("model %s: providers %s", man["name"], got)
+        return cls(bundle, man, sessions, w_stats, got)
+
+    # -- properties ---------------------------------------------------------------------------
+
+    @property
+    def name(self) -> str:
+        return self.manifest["name"]
+
+    @property
+    def model_sha256(self) -> str:
+        return self.manifest["model_sha256"]
+
+    @property
+    def resolution(self) -> int:
+        return int(self.manifest["resolution"])
+
+    @property
+    def z_dim(self) -> int:
+        return int(self.manifest["z_dim"])
+
+    @property
+    def w_dim(self) -> int:
+        return int(self.manifest["w_dim"])
+
+    @property
+    def num_ws(self) -> int:
+        return int(self.manifest["num_ws"])
+
+    @property
+    def noise_names(self) -> list[str]:
+        return [n["name"] for n in self.manifest["noise"]]
+
+    @property
+    def noise_shapes(self) -> list[tuple[int, int, int]]:
+        """Per-item noise shapes ``(1, r, r)`` in layer order."""
+        return [tuple(int(s) for s in n["shape"][1:]) for n in self.manifest["noise"]]
+
+    @property
+    def clamps(self) -> M.Clamps:
+        return M.Clamps.from_dict(self.manifest["clamps"])
+
+    @property
+    def w_avg(self) -> np.ndarray:
+        return self._w_stats["w_avg"].astype(np.float32)
+
+    @property
+    def latent_names(self) -> list[str]:
+        return list(self.manifest["w_stats"].get("latents", []))
+
+    # -- inference ----------------------------------------------------------------------------
+
+    def mapping(self, z: np.ndarray) -> np.ndarray:
+        """z ``[N, z_dim]`` -> w ``[N, w_dim]`` (float32)."""
+        z = np.ascontiguousarray(z, np.float32)
+        if z.ndim != 2 or z.shape[1] != self.z_dim:
+            raise ModelError(f"mapping: z must be [N, {self.z_dim}], found {list(z.shape)}")
+        return self._sessions["mapping"].run(None, {"z": z})[0]
+
+    def synthesis(self, w_plus: np.ndarray, noise) -> np.ndarray:
+        """W+ ``[N, num_ws, w_dim]`` and noise (list in layer order, or dict by name) -> maps
+        ``[N, 9, R, R]`` (raw generator output, not clamped)."""
+        w_plus = np.ascontiguousarray(w_plus, np.float32)
+        if w_plus.ndim != 3 or w_plus.shape[1:] != (self.num_ws, self.w_dim):
+            raise ModelError(f"synthesis: w_plus must be [N, {self.num_ws}, {self.w_dim}], "
+                             f"found {list(w_plus.shape)}")
+        if isinstance(noise, dict):
+            noise = [noise[k] for k in self.noise_names]
+        if len(noise) != len(self.noise_names):
+            raise ModelError(f"synthesis: {len(self.noise_names)} noise inputs expected, "
+                             f"found {len(noise)}")
+        feeds = {"w_plus": w_plus}
+        n = w_plus.shape[0]
+        for name, shape, arr in zip(self.noise_names, self.noise_shapes, noise):
+            arr = np.asarray(arr, np.float32)
+            if arr.shape[1:] != shape:
+                raise ModelError(f"synthesis: {name} must be [N, {', '.join(map(str, shape))}]"
+                                 f", found {list(arr.shape)}")
+            feeds[name] = np.ascontiguousarray(np.broadcast_to(arr, (n,) + shape))
+        return self._sessions["synthesis"].run(None, feeds)[0]
+
+    def decode_latent(self, lat: Latent) -> np.ndarray:
+        """Maps ``[N, 9, R, R]`` of a latent, clamped with the model's clamps."""
+        self.check_latent(lat)
+        return M.clamp(self.synthesis(lat.w_plus, lat.noise), self.clamps)
+
+    def check_latent(self, lat: Latent, where: str = "latent") -> None:
+        check_compatible(lat, num_ws=self.num_ws, w_dim=self.w_dim,
+                         noise_shapes=self.noise_shapes, model_sha256=self.model_sha256,
+                         model=f"model {self.name}", where=where)
+
+    def zero_noise(self, n: int = 1) -> list[np.ndarray]:
+        return [np.zeros((n,) + s, np.float32) for s in self.noise_shapes]
+
+    def random_noise(self, rng: np.random.Generator, n: int = 1) -> list[np.ndarray]:
+        return [rng.standard_normal((n,) + s).astype(np.float32) for s in self.noise_shapes]
+
+    def initial_latent(self, name: str) -> Latent:
+        """A named initial latent of the bundle (``mean``, ``low_roughness``, ...)."""
+        key = f"{name}.w_plus"
+        if key not in self._w_stats:
+            raise ModelError(f"model {self.name}: no initial latent {name!r} "
+                             f"(has {self.latent_names})")
+        noise = [self._w_stats.get(f"{name}.{noise_name(i)}", np.zeros((1,) + s, np.float32))
+                 for i, s in enumerate(self.noise_shapes)]
+        return Latent(self._w_stats[key], noise, model=self.name,
+                      model_sha256=self.model_sha256)
+
+    def w_plus_from_z(self, z: np.ndarray, truncation: float = 1.0) -> np.ndarray:
+        """Map z ``[N, z_dim]`` to W+ ``[N, num_ws, w_dim]`` with truncation towards w_avg."""
+        w = self.mapping(z)
+        w = self.w_avg + truncation * (w - self.w_avg)
+        return np.repeat(w[:, None, :], self.num_ws, axis=1).astype(np.float32)
+
+
+def _check_graph_io(path: Path, sess, graph: dict) -> None:
+    """The graph's inputs and outputs have the names and shapes the manifest says."""
+    for kind, declared, actual in (("input", graph["inputs"], sess.get_inputs()),
+                                   ("output", graph["outputs"], sess.get_outputs())):
+        got = {a.name: a.shape for a in actual}
+        if set(got) != set(declared):
+            raise ModelError(f"{path}: {kind}s {sorted(got)} differ from the manifest's "
+                             f"{sorted(declared)}")
+        for name, shape in declared.items():
+            g = got[name]
+            if len(g) != len(shape) or any(isinstance(a, int) and b != -1 and a != b
+                                           for a, b in zip(g, shape)):
+                raise ModelError(f"{path}: {kind} {name} has shape {g}, manifest says {shape}")
