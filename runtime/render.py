@@ -82,7 +82,7 @@ class _Geometry:
         if self.collocated:
             # l = v = h exactly, v.h = 1: the Schlick weight is one constant
             self.lx, self.ly, self.lz = self.hx, self.hy, self.hz = self.vx, self.vy, self.vz
-            self.fresnel_w = np.full((len(cam), 1, 1, 1), np.exp2(FRESNEL_A + FRESNEL_B), dtype)
+            self.fresnel_w = dtype(np.exp2(FRESNEL_A + FRESNEL_B))   # one scalar for all
         else:
             self.lx, self.ly, self.lz, d2 = unit(light)
             hx, hy, hz = self.vx + self.lx, self.vy + self.ly, self.vz + self.lz
@@ -134,7 +134,12 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
     cy = nz * g.hx - nx * g.hz
     cz = nx * g.hy - ny * g.hx
     front = ndh > 0
-    s2 = np.where(front, cx * cx + cy * cy + cz * cz, f(1))    # sin^2 of the half angle
+    s2 = cx * cx                                               # sin^2 of the half angle
+    s2 += cy * cy
+    s2 += cz * cz
+    all_front = bool(front.all())
+    if not all_front:
+        s2[~front] = f(1)                                      # n.h clamped to 0: (.) = 1
     bb = s2 * (f(1) - a2) + a2                                 # (n.h)^2 (a^2 - 1) + 1
     den = f(np.pi) * bb * bb + f(EPS)
     D = a2 / den
@@ -164,8 +169,8 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
     if linear:
         out = L
     else:
-        Lc = np.clip(L, f(OUT_MIN), f(1))
-        out = np.power(Lc, f(1 / 2.2))
+        Lc = np.clip(L, f(OUT_MIN), f(1), out=L if grad_out is None else None)
+        out = np.power(Lc, f(1 / 2.2), out=Lc if grad_out is None else None)
     if grad_out is None:
         return out, None
 
@@ -191,7 +196,9 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
     gk = gG * (g1l * (-nv * (f(1) - nv) / (dv * dv)) + g1v * (-nl * (f(1) - nl) / (dl * dl)))
     dD_dbb = -a2 * f(2 * np.pi) * bb / (den * den)
     dD_da2 = f(1) / den + dD_dbb * (f(1) - s2)
-    g_s2 = np.where(front, gD * dD_dbb * (f(1) - a2), f(0))
+    g_s2 = gD * dD_dbb * (f(1) - a2)
+    if not all_front:
+        g_s2[~front] = f(0)
     g_alpha = gD * dD_da2 * f(2) * alpha + gk * f(0.5)
     g_rho = g_alpha * f(2) * rho
 
