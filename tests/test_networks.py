@@ -85,8 +85,7 @@ def test_default_config_matches_reference():
 
 
 def test_full_size_parameter_count():
-    with torch.device("meta"):
-        G = Generator()
+    G = Generator()
     assert count_parameters(G) == 30_052_044
     assert set(G.state_dict()) - {n for n, _ in G.named_parameters()} == {"w_avg"}
     sd = G.state_dict()

@@ -238,7 +238,7 @@ def write_checkpoint(path: str | os.PathLike, checkpoint: Mapping) -> Path:
         raise CheckpointError(f"not a {FORMAT} dict")
     _check_plain(checkpoint, "checkpoint")
     dest = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent or ".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(dict(checkpoint), f)
@@ -282,8 +282,7 @@ def _validate_ours(ckpt: dict, source: str) -> dict:
         raise CheckpointError(f"{source}: holds no generator weights (G and G_ema are empty)")
     if d_config is not None and ckpt.get("D") is not None:
         from .networks import Discriminator
-        with torch.device("meta"):
-            d_expected = Discriminator(d_config).state_dict()
+        d_expected = Discriminator(d_config).state_dict()
         check_state_dict(ckpt["D"], d_expected, source, "D")
     out = dict(ckpt)
     out["G_config"] = g_config
@@ -293,8 +292,8 @@ def _validate_ours(ckpt: dict, source: str) -> dict:
 
 
 def _expected_generator_state(config: GeneratorConfig) -> dict:
-    with torch.device("meta"):  # shapes only, no memory, no init cost
-        return Generator(config).state_dict()
+    # A CPU build (0.2 s at full size); the meta device would pull in sympy on first use (1.5 s).
+    return Generator(config).state_dict()
 
 
 def load_checkpoint(path: str | os.PathLike) -> dict:

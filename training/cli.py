@@ -70,10 +70,10 @@ def import_main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out)
     inputs = [Path(p) for p in (args.generator, args.latent_avg, args.latent_const, args.noise_const)
               if p is not None]
-    if out.exists() and not args.force:
-        return _fail(prog, f"{out} exists (pass --force to overwrite it)")
     if out.is_dir():
         return _fail(prog, f"{out} is a folder, expected a file name")
+    if out.exists() and not args.force:
+        return _fail(prog, f"{out} exists (pass --force to overwrite it)")
     if not out.parent.is_dir():
         return _fail(prog, f"output folder {out.parent} does not exist")
     if any(out.resolve() == p.resolve() for p in inputs):

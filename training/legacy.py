@@ -310,10 +310,6 @@ def import_official(
     config = OFFICIAL_CONFIG
     paths = {"generator": generator_path, "latent_avg": latent_avg,
              "latent_const": latent_const, "noise_const": noise_const}
-    state_dict = load_torch_file(generator_path, "generator")
-    if not is_official_state_dict(state_dict) and isinstance(state_dict, Mapping) \
-            and state_dict.get("format") == FORMAT:
-        raise CheckpointError(f"{generator_path}: is already a {FORMAT} file, not the authors' weights")
     latents = {}
     if latent_avg is not None:
         latents["mean"] = {"w_plus": load_official_w_plus(latent_avg, config),
@@ -321,6 +317,9 @@ def import_official(
     if latent_const is not None:
         latents["low_roughness"] = {"w_plus": load_official_w_plus(latent_const, config),
                                     "noise": load_official_noise(noise_const, config)}
+    state_dict = load_torch_file(generator_path, "generator")  # after the small files: fail fast
+    if isinstance(state_dict, Mapping) and state_dict.get("format") == FORMAT:
+        raise CheckpointError(f"{generator_path}: is already a {FORMAT} file, not the authors' weights")
     provenance = {"files": {k: {"name": Path(p).name, "sha256": _sha256(p)}
                             for k, p in paths.items() if p is not None}}
     if latent_avg is None:

@@ -199,34 +199,49 @@ def fir_kernel_2d(taps: Sequence[int], gain: float = 1.0) -> torch.Tensor:
     return (k / k.sum() * gain).to(torch.float32)
 
 
-def _depthwise(kernel: torch.Tensor, channels: int, like: torch.Tensor) -> torch.Tensor:
-    # [k, k] -> [C, 1, k, k] on the input's device and dtype; flipped so that conv2d (a
-    # correlation) applies a true convolution (irrelevant for the symmetric default).
-    k = kernel.to(device=like.device, dtype=like.dtype).flip(0, 1)
-    return k[None, None].expand(channels, 1, -1, -1)
+def fir_depthwise(taps: Sequence[int], gain: float, channels: int) -> torch.Tensor:
+    """Depthwise FIR weight ``[C, 1, k, k]`` for :func:`fir_filter` / :func:`fir_upsample_2x`.
+
+    Built once per layer with a static channel count, so exported graphs see a constant weight.
+    """
+    return fir_kernel_2d(taps, gain)[None, None].repeat(channels, 1, 1, 1).contiguous()
+
+
+def _as_depthwise(kernel: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    if kernel.ndim == 2:  # [k, k] -> [C, 1, k, k] (eager convenience)
+        kernel = kernel[None, None].expand(x.shape[1], 1, -1, -1)
+    return kernel.to(dtype=x.dtype)
 
 
 def fir_filter(x: torch.Tensor, kernel: torch.Tensor, pad: tuple[int, int, int, int]) -> torch.Tensor:
-    """Pad (left, right, top, bottom) then convolve every channel with ``kernel`` [k, k]."""
-    c = x.shape[1]
+    """Pad (left, right, top, bottom) then convolve every channel with the FIR.
+
+    Args:
+        x: ``[N, C, H, W]``.
+        kernel: ``[k, k]`` or depthwise ``[C, 1, k, k]`` (see :func:`fir_depthwise`).
+        pad: zero padding (left, right, top, bottom).
+
+    Returns:
+        ``[N, C, H + top + bottom - k + 1, W + left + right - k + 1]``.
+    """
+    k = _as_depthwise(kernel, x).flip(2, 3)  # conv2d correlates: flip for a true convolution
     x = F.pad(x, list(pad))
-    return F.conv2d(x, _depthwise(kernel, c, x), groups=c)
+    return F.conv2d(x, k, groups=k.shape[0])
 
 
 def fir_upsample_2x(x: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
-    """Zero-insertion x2, pad (2, 1) per axis, FIR: ``[N, C, H, W] -> [N, C, 2H, 2W]``.
+    """Zero-insertion x2, pad (k/2, k/2 - 1) per axis, FIR: ``[N, C, H, W] -> [N, C, 2H, 2W]``.
 
-    ``kernel`` [4, 4] carries the gain (4 for the authors' skip up-sampling). Done as one
-    depthwise transposed convolution, which is the same arithmetic.
+    ``kernel`` (``[k, k]`` or ``[C, 1, k, k]``) carries the gain (4 for the authors' skip
+    up-sampling, whose padding is (2, 1) for k = 4). Done as one depthwise transposed
+    convolution, which is the same arithmetic.
     """
-    c = x.shape[1]
-    k = kernel.shape[-1]
+    k = _as_depthwise(kernel, x)
     # conv_transpose2d(stride 2, padding p) = zero insertion (2H-1 samples), padding k-1-p per
     # side, true convolution with its weight. p = k/2 - 1 gives k/2 zeros on the left and
-    # k/2 - 1 + the trailing inserted zero on the right: the reference's (2, 1) for k = 4.
-    p = k // 2 - 1
-    kk = kernel.to(device=x.device, dtype=x.dtype)[None, None].expand(c, 1, -1, -1)
-    return F.conv_transpose2d(x, kk, stride=2, padding=p, groups=c)
+    # k/2 - 1 + the trailing inserted zero on the right.
+    p = k.shape[-1] // 2 - 1
+    return F.conv_transpose2d(x, k, stride=2, padding=p, groups=k.shape[0])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -311,7 +326,7 @@ class ModulatedConv(nn.Module):
         self.weight_gain = 1.0 / math.sqrt(in_channels * kernel_size * kernel_size)
         if up:
             # FIR after the transposed conv: gain 4 (= up**2), padding 1 on every side.
-            self.register_buffer("fir", fir_kernel_2d(fir_kernel, gain=4.0), persistent=False)
+            self.register_buffer("fir", fir_depthwise(fir_kernel, 4.0, out_channels), persistent=False)
             k = len(fir_kernel)
             self._fir_pad = ((k - 2) // 2, (k - 2) // 2, (k - 2) // 2, (k - 2) // 2)
 
@@ -421,7 +436,8 @@ class SynthesisNetwork(nn.Module):
                                             add_noise=False, activation="linear"))
         self.layers = nn.ModuleList(layers)
         self.torgbs = nn.ModuleList(torgbs)
-        self.register_buffer("skip_fir", fir_kernel_2d(cfg.fir_kernel, gain=4.0), persistent=False)
+        self.register_buffer("skip_fir", fir_depthwise(cfg.fir_kernel, 4.0, cfg.img_channels),
+                             persistent=False)
 
     def forward(
         self,
@@ -588,7 +604,7 @@ class Conv2dLayer(nn.Module):
         self.activation = activation
         self.down = down
         if down:
-            self.register_buffer("fir", fir_kernel_2d(fir_kernel, gain=1.0), persistent=False)
+            self.register_buffer("fir", fir_depthwise(fir_kernel, 1.0, in_channels), persistent=False)
             p = len(fir_kernel) - 2 + kernel_size - 1  # TF conv_downsample_2d padding
             self._fir_pad = ((p + 1) // 2, p // 2, (p + 1) // 2, p // 2)
 
