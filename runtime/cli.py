@@ -1,19 +1,24 @@
-"""``mgan-render``: re-render materials on machines without torch.
+"""``mgan-render``: materials on machines without torch (onnxruntime + the numpy renderer).
 
-    mgan-render SOURCE --capture DIR --out OUT
-    mgan-render SOURCE --views grid3x3 --image-size 6.848 --distance 16 --out OUT [--save-capture]
+    mgan-render SOURCE --capture DIR --out OUT                  re-render at a capture's views
+    mgan-render SOURCE --views grid3x3 [--save-capture] --out OUT    synthetic flash views
+    mgan-render LATENT.npz --model BUNDLE --out OUT [--views orbit] [--video relight.mp4] [--gltf]
+    mgan-render sample --model BUNDLE --seeds 0-7 [--truncation 0.7] --out OUT
+    mgan-render morph A.npz B.npz --model BUNDLE --steps 9 --out OUT
+    mgan-render vary LATENT.npz --model BUNDLE --seeds 0-7 --keep coarse|fine --out OUT
+    mgan-render refine LATENT.npz --capture DIR --out OUT
 
-SOURCE is any map input that :func:`mgan_runtime.mapio.load_maps` reads. With ``--capture`` the
-material is rendered at the capture's views and compared with its photos (``compare.png``,
-``metrics.json``: per-view RMSE and SSIM in gamma space). With ``--views`` a synthetic flash
-layout is rendered instead; ``--save-capture`` makes OUT a capture folder (txt format) with the
-ground-truth maps in ``OUT/maps/``.
+SOURCE is any map input that :func:`mgan_runtime.mapio.load_maps` reads, or a latent.npz
+(decoded with ``--model``, or its stored maps when no model is given). Renders at capture
+views go to ``OUT/NN.png`` with ``compare.png`` (photos above renders) and ``metrics.json``
+(per-view RMSE and SSIM in gamma space) when there are photos.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -24,9 +29,10 @@ from . import maps as M
 from .capture import DEFAULT_LIGHT_POWER, Capture, grid_views, load_capture, orbit_views, \
     save_capture
 from .cliutil import run_cli, setup_logging
-from .errors import MganError
+from .errors import MganError, ModelError
 from .fileio import resize, write_image, write_json
-from .mapio import load_maps, save_maps
+from .latent import Latent, load_latent
+from .mapio import load_maps, maps_to_images, save_maps
 from .metrics import rmse, ssim
 from .render import render_flash
 
@@ -34,6 +40,12 @@ log = logging.getLogger(__name__)
 
 PROG = "mgan-render"
 CLAMP_PRESETS = {"paper": M.PAPER_CLAMPS, "new": M.NEW_CODE_CLAMPS, "full": M.FULL_RANGE}
+SUBCOMMANDS = ("sample", "morph", "vary", "refine")
+PREVIEW_VIEW = ((0.0, 0.0, 16.0),)      # the flash of contact sheets: centred, 16 cm above
+
+
+# --------------------------------------------------------------------------------------------
+# Pictures and metrics
 
 
 def image_grid(rows: list[list[np.ndarray]], pad: int = 4, fill: float = 1.0) -> np.ndarray:
@@ -49,6 +61,15 @@ def image_grid(rows: list[list[np.ndarray]], pad: int = 4, fill: float = 1.0) ->
     return out
 
 
+def material_row(maps: np.ndarray, image_size: float, clamps: M.Clamps,
+                 views=PREVIEW_VIEW, light_power: float = DEFAULT_LIGHT_POWER) -> list:
+    """[albedo, normal, roughness, specular, flash render(s)] tiles of one material."""
+    imgs = maps_to_images(maps, clamps)
+    pos = np.asarray(views, np.float64)
+    renders = render_flash(maps, pos, pos, light_power, image_size, clamps=clamps)
+    return [imgs[k] for k in ("albedo", "normal", "roughness", "specular")] + list(renders)
+
+
 def view_metrics(photos: np.ndarray, renders: np.ndarray, names: list[str]) -> dict:
     """Per-view RMSE and SSIM in gamma space, and their means."""
     views = [{"view": n, "rmse": rmse(p, r), "ssim": ssim(p, r)}
@@ -61,34 +82,93 @@ def view_metrics(photos: np.ndarray, renders: np.ndarray, names: list[str]) -> d
     }
 
 
+def relight_positions(num: int, distance: float, radius: float) -> np.ndarray:
+    """A flash path for relighting videos: a circle that spirals in to the centre and out."""
+    t = np.linspace(0.0, 1.0, num, endpoint=False)
+    r = radius * (0.35 + 0.65 * np.abs(np.cos(np.pi * t)))
+    a = 2.0 * np.pi * 2.0 * t
+    return np.stack([r * np.cos(a), r * np.sin(a), np.full(num, distance)], 1)
+
+
+# --------------------------------------------------------------------------------------------
+# Sources: maps or latents
+
+
+def _is_latent_file(path: Path) -> bool:
+    if path.suffix.lower() != ".npz" or not path.is_file():
+        return False
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return "format" in z.files and str(z["format"]) == "mgan-latent"
+    except Exception:
+        return False
+
+
+def load_model(path: str | None, required: bool = True):
+    """The model bundle of ``--model`` (or ``MGAN_MODEL``); ``None`` when absent and allowed."""
+    path = path or os.environ.get("MGAN_MODEL")
+    if not path:
+        if required:
+            raise ModelError("this needs a model bundle: give --model BUNDLE (made by "
+                             "mgan-export) or set MGAN_MODEL")
+        return None
+    from .model import Model
+    return Model.load(path)
+
+
+def latent_maps(lat: Latent, model, where: str) -> np.ndarray:
+    """Maps ``[N, 9, R, R]`` of a latent: decoded by the model, else its stored maps."""
+    if model is not None:
+        model.check_latent(lat, where)
+        return model.decode_latent(lat)
+    if lat.maps is not None:
+        log.info("%s: no --model given, using the maps stored in the latent", where)
+        return lat.maps.astype(np.float32)
+    raise ModelError(f"{where}: has no stored maps; give --model BUNDLE to decode it")
+
+
+# --------------------------------------------------------------------------------------------
+# mgan-render SOURCE
+
+
 def _render_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog=PROG, description="Re-render a material under a capture's views or a synthetic "
-        "flash layout. Other modes come as sub-commands in later versions.")
-    p.add_argument("source", help="maps: a folder, tex.png strip, 2x2 grid, Deschaintre "
-                   "5-tile PNG, PBR folder, or .npy/.npz")
+        prog=PROG, description="Render a material (maps or latent.npz) at a capture's views or "
+        "at synthetic flash views. Sub-commands: " + ", ".join(SUBCOMMANDS) +
+        " (mgan-render SUB --help).")
+    p.add_argument("source", help="maps (folder, tex.png strip, 2x2 grid, Deschaintre 5-tile "
+                   "PNG, PBR folder, .npy/.npz) or a latent.npz")
     p.add_argument("--out", required=True, help="output folder")
-    g = p.add_argument_group("views (one of --capture or --views)")
+    p.add_argument("--model", help="model bundle to decode a latent (default: MGAN_MODEL)")
+    g = p.add_argument_group("views")
     g.add_argument("--capture", help="capture folder or its JSON file: render its views and "
                    "compare with its photos")
     g.add_argument("--views", choices=("grid3x3", "orbit"),
-                   help="synthetic collocated flash views instead of a capture")
-    g.add_argument("--image-size", type=float, default=6.848,
-                   help="material width in cm for --views (default 6.848)")
+                   help="synthetic collocated flash views (novel views when a capture or a "
+                   "latent's geometry gives the main views)")
+    g.add_argument("--image-size", type=float, default=None,
+                   help="material width in cm for --views (default: the capture's, else 6.848)")
     g.add_argument("--distance", type=float, default=16.0,
                    help="flash height above the material in cm for --views (default 16)")
     g.add_argument("--spacing", type=float, default=3.0,
                    help="grid spacing / orbit radius in cm for --views (default 3)")
     g.add_argument("--num-views", type=int, default=16, help="views of --views orbit")
-    g.add_argument("--light-power", type=float, default=DEFAULT_LIGHT_POWER,
-                   help="flash intensity per channel for --views (default 1500)")
+    g.add_argument("--light-power", type=float, default=None,
+                   help="flash intensity per channel for --views (default: the capture's, "
+                   "else 1500)")
     p.add_argument("--resolution", type=int, default=None,
                    help="render resolution (default: the maps' resolution)")
-    p.add_argument("--clamps", choices=sorted(CLAMP_PRESETS), default="paper",
-                   help="value ranges applied to the maps (paper: roughness [-0.3, 1])")
+    p.add_argument("--clamps", choices=sorted(CLAMP_PRESETS), default=None,
+                   help="value ranges applied to the maps (default: the model's, else paper: "
+                   "roughness [-0.3, 1])")
     p.add_argument("--save-capture", action="store_true",
                    help="write OUT as a capture folder (txt format) with the ground-truth "
                    "maps (16-bit) in OUT/maps")
+    p.add_argument("--video", metavar="FILE.mp4",
+                   help="relighting video: the flash moves over the sample (relative to OUT)")
+    p.add_argument("--frames", type=int, default=72, help="frames of --video (default 72)")
+    p.add_argument("--gltf", action="store_true",
+                   help="also write a glTF 2.0 quad with the maps to OUT/gltf/")
     p.add_argument("--bits", type=int, choices=(8, 16), default=8,
                    help="bits per channel of the written renders (default 8)")
     p.add_argument("-q", "--quiet", action="store_true", help="only errors")
@@ -96,40 +176,84 @@ def _render_parser() -> argparse.ArgumentParser:
 
 
 def render_command(args: argparse.Namespace) -> int:
-    clamps = CLAMP_PRESETS[args.clamps]
-    if args.capture and args.views:
-        raise MganError("give either --capture or --views, not both")
-    if not args.capture and not args.views:
-        raise MganError("give --capture DIR (render its views) or --views grid3x3|orbit")
     if args.resolution is not None and args.resolution < 8:
         raise MganError(f"--resolution must be >= 8, found {args.resolution}")
+    for name in ("distance", "spacing"):
+        if not getattr(args, name) > 0:
+            raise MganError(f"--{name} must be > 0 cm, found {getattr(args, name)}")
+    if args.image_size is not None and not args.image_size > 0:
+        raise MganError(f"--image-size must be > 0 cm, found {args.image_size}")
+    if args.light_power is not None and not args.light_power > 0:
+        raise MganError(f"--light-power must be > 0, found {args.light_power}")
+    if args.num_views < 1 or args.frames < 2:
+        raise MganError("--num-views must be >= 1 and --frames >= 2")
     t0 = time.perf_counter()
-    maps = load_maps(args.source, args.resolution)
+    source = Path(args.source)
+    latent = None
+    model = None
+    if _is_latent_file(source):
+        latent = load_latent(source)
+        model = load_model(args.model, required=latent.maps is None)
+        maps = latent_maps(latent, model, str(source))[0]
+        if args.resolution and maps.shape[-1] != args.resolution:
+            maps = np.clip(resize(maps, (args.resolution, args.resolution)), -1, 1)
+    else:
+        if args.model:
+            log.info("--model is not used: %s is a set of maps", source)
+        maps = load_maps(source, args.resolution)
+    clamps = CLAMP_PRESETS[args.clamps] if args.clamps else \
+        (model.clamps if model is not None else M.PAPER_CLAMPS)
     res = maps.shape[-1]
-    photos = None
+
+    # the main views: a capture, else the latent's geometry, else synthetic views
+    cap, photos = None, None
     if args.capture:
         cap = load_capture(args.capture, res)
         photos = cap.images
-    else:
-        if args.views == "grid3x3":
-            pos = grid_views(args.distance, args.spacing)
-        else:
-            if args.num_views < 1:
-                raise MganError(f"--num-views must be >= 1, found {args.num_views}")
-            pos = orbit_views(args.num_views, args.distance, args.spacing)
-        if not (args.image_size > 0):
-            raise MganError(f"--image-size must be > 0 cm, found {args.image_size}")
-        if not (args.light_power > 0):
-            raise MganError(f"--light-power must be > 0, found {args.light_power}")
-        cap = Capture(np.zeros((len(pos), 3, 1, 1), np.float32), pos, pos,
-                      np.full(3, args.light_power), args.image_size, source="--views")
+    elif latent is not None and latent.has_geometry():
+        pos = np.asarray(latent.camera_pos, np.float64)
+        light = np.asarray(latent.light_pos if latent.light_pos is not None else pos)
+        cap = Capture(np.zeros((len(pos), 3, 1, 1), np.float32), pos, light,
+                      latent.light_power if latent.light_power is not None
+                      else np.full(3, DEFAULT_LIGHT_POWER), latent.image_size,
+                      source=f"{source} (fitted views)")
+    size = args.image_size or (cap.image_size if cap is not None else 6.848)
+    power = args.light_power or (float(np.mean(cap.light_power)) if cap is not None
+                                 else DEFAULT_LIGHT_POWER)
+    synthetic = None
+    if args.views:
+        pos = grid_views(args.distance, args.spacing) if args.views == "grid3x3" else \
+            orbit_views(args.num_views, args.distance, args.spacing)
+        synthetic = Capture(np.zeros((len(pos), 3, 1, 1), np.float32), pos, pos,
+                            np.full(3, power), size, source="--views")
+    if cap is None and synthetic is None:
+        raise MganError("give --capture DIR (render its views) or --views grid3x3|orbit"
+                        + (" (this latent stores no capture geometry)" if latent else ""))
+    if cap is None:
+        cap, synthetic = synthetic, None
+    if args.save_capture and photos is not None:
+        raise MganError("--save-capture writes synthetic renders as a capture: use it with "
+                        "--views, not --capture")
+
     renders = render_flash(maps, cap.camera_pos, cap.light_pos, cap.light_power,
                            cap.image_size, clamps=clamps)
     metrics = view_metrics(photos, renders, cap.names) if photos is not None else None
+    novel = render_flash(maps, synthetic.camera_pos, synthetic.light_pos,
+                         synthetic.light_power, synthetic.image_size, clamps=clamps) \
+        if synthetic is not None else None
+    frames = None
+    if args.video:
+        dist = float(np.mean(cap.camera_pos[:, 2])) if photos is not None or latent else \
+            args.distance
+        vpos = relight_positions(args.frames, dist, 0.5 * cap.image_size)
+        frames = np.concatenate([render_flash(maps, vpos[i:i + 12], vpos[i:i + 12], power,
+                                              cap.image_size, clamps=clamps)
+                                 for i in range(0, len(vpos), 12)])
 
     # everything is computed: only now is anything written
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    written = []
     if args.save_capture:
         save_capture(out, Capture(renders, cap.camera_pos, cap.light_pos, cap.light_power,
                                   cap.image_size, source=str(out)), bits=args.bits)
@@ -137,6 +261,10 @@ def render_command(args: argparse.Namespace) -> int:
     else:
         for name, img in zip(cap.names, renders):
             write_image(out / f"{name}.png", img, bits=args.bits)
+        if latent is not None:
+            save_maps(out / "maps", maps, clamps=clamps)
+            save_maps(out / "maps16", maps, bits=16, clamps=clamps)
+            written.append("maps/, maps16/")
     rows = [list(photos), list(renders)] if photos is not None else \
         [list(renders[i:i + 3]) for i in range(0, len(renders), 3)] if len(renders) == 9 \
         else [list(renders)]
@@ -145,9 +273,21 @@ def render_command(args: argparse.Namespace) -> int:
         metrics.update({"source": str(args.source), "capture": str(args.capture),
                         "resolution": res, "clamps": clamps.to_dict()})
         write_json(out / "metrics.json", metrics)
+    if novel is not None:
+        for i, img in enumerate(novel):
+            write_image(out / "novel" / f"{i:02d}.png", img, bits=args.bits)
+        write_image(out / "novel.png", image_grid([list(novel[i:i + 4])
+                                                   for i in range(0, len(novel), 4)]))
+        written.append("novel/")
+    if frames is not None:
+        written.append(str(_write_video(out / args.video, frames)))
+    if args.gltf:
+        from .gltf import write_gltf
+        written.append(str(write_gltf(out / "gltf", maps, cap.image_size, clamps=clamps)))
     if not args.quiet:
+        extra = f"; also {', '.join(written)}" if written else ""
         print(f"{PROG}: {len(renders)} views at {res}x{res} -> {out} "
-              f"({time.perf_counter() - t0:.2f} s)")
+              f"({time.perf_counter() - t0:.2f} s){extra}")
         if metrics is not None:
             for v in metrics["views"]:
                 print(f"  view {v['view']}: RMSE {v['rmse']:.4f}  SSIM {v['ssim']:.4f}")
@@ -155,9 +295,23 @@ def render_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_video(path: Path, frames: np.ndarray) -> Path:
+    from .video import write_video
+    got = write_video(path, frames)
+    if got != path:
+        log.warning("wrote PNG frames to %s instead of %s", got, path.name)
+    return got
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``mgan-render``."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in SUBCOMMANDS:
+        from . import cli_latent
+        parser = cli_latent.parser(argv[0])
+        args = parser.parse_args(argv[1:])
+        setup_logging(quiet=args.quiet)
+        return run_cli(f"{PROG} {argv[0]}", lambda: cli_latent.COMMANDS[argv[0]](args))
     parser = _render_parser()
     args = parser.parse_args(argv)
     setup_logging(quiet=args.quiet)

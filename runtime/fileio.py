@@ -21,6 +21,7 @@ def _cv2():
     return cv2
 
 
+FILE_MODE = 0o644  # mkstemp creates 0600 files; outputs are meant to be shared
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".exr")
 
 
@@ -32,6 +33,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -121,6 +123,7 @@ def _write_exr(path: Path, img: np.ndarray) -> None:
     try:
         with OpenEXR.File(header, data) as f:
             f.write(tmp)
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

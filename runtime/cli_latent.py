@@ -1,0 +1,324 @@
+"""``mgan-render`` sub-commands that work in latent space: sample, morph, vary, refine.
+
+All of them run with onnxruntime and numpy only. Each writes latents (latent.npz), maps and a
+contact sheet so that results can be looked at before they are used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import maps as M
+from .capture import load_capture
+from .cli import _write_video, image_grid, latent_maps, load_model, material_row, view_metrics
+from .cliutil import parse_index_list
+from .errors import MganError
+from .fileio import write_image, write_json
+from .latent import Latent, load_latent, save_latent
+from .mapio import save_maps
+from .refine import RefineConfig, refine_maps
+from .render import render_flash
+
+log = logging.getLogger(__name__)
+
+SHEET_IMAGE_SIZE = 6.848      # cm: contact-sheet renders use the paper's synthetic layout
+
+
+def _common(p: argparse.ArgumentParser, model_required: bool = True) -> None:
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--model", required=False,
+                   help="model bundle made by mgan-export (default: MGAN_MODEL)"
+                   + ("" if model_required else "; optional when the latent stores its maps"))
+    p.add_argument("--image-size", type=float, default=SHEET_IMAGE_SIZE,
+                   help=f"material width in cm of the preview renders (default "
+                   f"{SHEET_IMAGE_SIZE})")
+    p.add_argument("-q", "--quiet", action="store_true", help="only errors")
+
+
+def parser(name: str) -> argparse.ArgumentParser:
+    prog = f"mgan-render {name}"
+    if name == "sample":
+        p = argparse.ArgumentParser(prog=prog, description="Random materials from the model: "
+                                    "latents, maps and a contact sheet of maps and renders.")
+        p.add_argument("--seeds", default="0-7", help="seeds, e.g. 0-7 or 1,5,9 (default 0-7)")
+        p.add_argument("--truncation", type=float, default=1.0,
+                       help="psi: 1 = none, smaller = closer to the average material")
+        p.add_argument("--noise", choices=("random", "zero"), default="random",
+                       help="noise maps: random from the seed (default) or zero")
+    elif name == "morph":
+        p = argparse.ArgumentParser(prog=prog, description="Interpolate two latents in W+ and "
+                                    "noise (slerp in z when both are samples), beside naive "
+                                    "per-pixel interpolation of their maps.")
+        p.add_argument("a", help="first latent.npz")
+        p.add_argument("b", help="second latent.npz")
+        p.add_argument("--steps", type=int, default=9, help="frames including both ends")
+        p.add_argument("--video", default="morph.mp4",
+                       help="video file in OUT (default morph.mp4; '' for none)")
+    elif name == "vary":
+        p = argparse.ArgumentParser(prog=prog, description="Variations of a material: mix the "
+                                    "W+ rows of random latents into its fine (or coarse) rows, "
+                                    "or resample its noise.")
+        p.add_argument("latent", help="latent.npz")
+        p.add_argument("--seeds", default="0-7", help="seeds of the random latents")
+        p.add_argument("--keep", choices=("coarse", "fine"), default="coarse",
+                       help="which W+ rows of the material to keep (default coarse: the "
+                       "structure stays, fine detail and colour vary)")
+        p.add_argument("--mode", choices=("mix", "noise"), default="mix",
+                       help="mix W+ rows (default) or resample the noise maps only")
+        p.add_argument("--split", type=int, default=None,
+                       help="first fine W+ row (default: num_ws // 2)")
+    elif name == "refine":
+        p = argparse.ArgumentParser(prog=prog, description="Numpy post-refinement of a "
+                                    "latent's maps against a capture (L-BFGS-B, no torch).")
+        p.add_argument("latent", help="latent.npz")
+        p.add_argument("--capture", required=True, help="capture folder or its JSON file")
+        p.add_argument("--views", default=None, help="views to fit, e.g. 0-6 (default all "
+                       "but --holdout)")
+        p.add_argument("--holdout", default=None, help="views to evaluate only, e.g. 7,8")
+        p.add_argument("--iters", type=int, default=100, help="L-BFGS-B iterations")
+        p.add_argument("--prior-weight", type=float, default=0.1,
+                       help="weight of the term that keeps the maps near the generator's")
+    else:
+        raise MganError(f"unknown sub-command {name!r}")
+    _common(p, model_required=name != "refine")
+    return p
+
+
+# --------------------------------------------------------------------------------------------
+
+
+def _seeds(text: str) -> list[int]:
+    seeds = parse_index_list(text, "--seeds")
+    if any(s < 0 for s in seeds):
+        raise MganError(f"--seeds must be >= 0, found {text!r}")
+    return seeds
+
+
+def _latent_for(model, w_plus, noise, **kw) -> Latent:
+    return Latent(w_plus, noise, model=model.name, model_sha256=model.model_sha256, **kw)
+
+
+def _save_material(folder: Path, lat: Latent, maps: np.ndarray, clamps) -> None:
+    save_latent(folder / "latent.npz", lat)
+    save_maps(folder / "maps", maps, clamps=clamps)
+
+
+def _sample_z(model, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).standard_normal((1, model.z_dim)).astype(np.float32)
+
+
+def sample_command(args) -> int:
+    t0 = time.perf_counter()
+    model = load_model(args.model)
+    seeds = _seeds(args.seeds)
+    if not 0.0 <= args.truncation <= 2.0:
+        raise MganError(f"--truncation must be in [0, 2], found {args.truncation}")
+    out = Path(args.out)
+    rows = []
+    results = []
+    for seed in seeds:
+        z = _sample_z(model, seed)
+        w_plus = model.w_plus_from_z(z, args.truncation)
+        rng = np.random.default_rng([seed, 1])
+        noise = model.random_noise(rng) if args.noise == "random" else model.zero_noise()
+        maps = M.clamp(model.synthesis(w_plus, noise), model.clamps)
+        lat = _latent_for(model, w_plus, noise, maps=maps, seed=seed,
+                          extra={"z": z, "truncation": np.array(args.truncation)})
+        results.append((seed, lat, maps))
+        rows.append(material_row(maps, args.image_size, model.clamps))
+    for seed, lat, maps in results:
+        _save_material(out / f"seed{seed:04d}", lat, maps, model.clamps)
+    write_image(out / "sheet.png", image_grid(rows))
+    write_json(out / "sample.json", {"model": model.name, "seeds": seeds,
+                                     "truncation": args.truncation, "noise": args.noise,
+                                     "sheet_columns": ["albedo", "normal", "roughness",
+                                                       "specular", "flash render"]})
+    if not args.quiet:
+        print(f"mgan-render sample: {len(seeds)} materials -> {out} (sheet.png) "
+              f"({time.perf_counter() - t0:.2f} s)")
+    return 0
+
+
+def slerp(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
+    """Spherical interpolation of vectors along the last axis (lerp when nearly parallel)."""
+    an = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    bn = b / np.linalg.norm(b, axis=-1, keepdims=True)
+    dot = np.clip(np.sum(an * bn, axis=-1, keepdims=True), -1.0, 1.0)
+    omega = np.arccos(dot)
+    so = np.sin(omega)
+    safe = np.where(so < 1e-6, 1.0, so)
+    out = np.where(so < 1e-6, (1 - t) * a + t * b,
+                   (np.sin((1 - t) * omega) / safe) * a + (np.sin(t * omega) / safe) * b)
+    return out.astype(np.float32)
+
+
+def morph_command(args) -> int:
+    t0 = time.perf_counter()
+    if args.steps < 2:
+        raise MganError(f"--steps must be >= 2, found {args.steps}")
+    model = load_model(args.model)
+    a, b = load_latent(args.a), load_latent(args.b)
+    model.check_latent(a, args.a)
+    model.check_latent(b, args.b)
+    use_z = "z" in a.extra and "z" in b.extra
+    ma, mb = model.decode_latent(a), model.decode_latent(b)
+    frames, rows_latent, rows_naive = [], [], []
+    for t in np.linspace(0.0, 1.0, args.steps):
+        if use_z:
+            psi = float(a.extra.get("truncation", 1.0))
+            w_plus = model.w_plus_from_z(slerp(a.extra["z"], b.extra["z"], t), psi)
+        else:
+            w_plus = (1 - t) * a.w_plus + t * b.w_plus
+        noise = [(1 - t) * x + t * y for x, y in zip(a.noise, b.noise)]
+        maps = M.clamp(model.synthesis(w_plus, noise), model.clamps)
+        naive = (1 - t) * ma + t * mb
+        row = material_row(maps, args.image_size, model.clamps)
+        rows_latent.append(row)
+        rows_naive.append(material_row(naive, args.image_size, model.clamps))
+        frames.append(image_grid([row, rows_naive[-1]], pad=2))
+    out = Path(args.out)
+    for i, f in enumerate(frames):
+        write_image(out / "frames" / f"{i:03d}.png", f)
+    # strip: renders of the latent path above renders of the naive per-pixel path
+    write_image(out / "strip.png", image_grid([[r[4] for r in rows_latent],
+                                               [r[4] for r in rows_naive]]))
+    written = ""
+    if args.video:
+        held = np.concatenate([np.repeat(np.stack(frames), 3, axis=0)])
+        written = f", {_write_video(out / args.video, held)}"
+    write_json(out / "morph.json", {"a": str(args.a), "b": str(args.b), "steps": args.steps,
+                                    "space": "z (slerp)" if use_z else "W+ and noise (lerp)",
+                                    "strip_rows": ["latent interpolation", "naive per-pixel"]})
+    if not args.quiet:
+        print(f"mgan-render morph: {args.steps} steps in {'z' if use_z else 'W+'} -> {out} "
+              f"(strip.png{written}) ({time.perf_counter() - t0:.2f} s)")
+    return 0
+
+
+def vary_command(args) -> int:
+    t0 = time.perf_counter()
+    model = load_model(args.model)
+    lat = load_latent(args.latent)
+    model.check_latent(lat, args.latent)
+    seeds = _seeds(args.seeds)
+    split = model.num_ws // 2 if args.split is None else args.split
+    if not 0 < split < model.num_ws:
+        raise MganError(f"--split must be in 1..{model.num_ws - 1}, found {split}")
+    base_maps = model.decode_latent(lat)
+    rows = [material_row(base_maps, args.image_size, model.clamps)]
+    out = Path(args.out)
+    results = []
+    for seed in seeds:
+        w_plus = lat.w_plus.copy()
+        noise = [n.copy() for n in lat.noise]
+        if args.mode == "noise":
+            noise = model.random_noise(np.random.default_rng([seed, 1]))
+        else:
+            other = model.w_plus_from_z(_sample_z(model, seed))
+            rows_new = slice(split, None) if args.keep == "coarse" else slice(0, split)
+            w_plus[:, rows_new] = other[:, rows_new]
+        maps = M.clamp(model.synthesis(w_plus, noise), model.clamps)
+        results.append((seed, _latent_for(model, w_plus, noise, maps=maps, seed=seed), maps))
+        rows.append(material_row(maps, args.image_size, model.clamps))
+    for seed, v, maps in results:
+        _save_material(out / f"seed{seed:04d}", v, maps, model.clamps)
+    write_image(out / "sheet.png", image_grid(rows))
+    write_json(out / "vary.json", {"latent": str(args.latent), "seeds": seeds,
+                                   "mode": args.mode, "keep": args.keep, "split": split,
+                                   "sheet_rows": ["original"] + [f"seed {s}" for s in seeds]})
+    if not args.quiet:
+        print(f"mgan-render vary: {len(seeds)} variations ({args.mode}, keep {args.keep}) -> "
+              f"{out} (sheet.png) ({time.perf_counter() - t0:.2f} s)")
+    return 0
+
+
+def refine_command(args) -> int:
+    t0 = time.perf_counter()
+    lat = load_latent(args.latent)
+    model = load_model(args.model, required=lat.maps is None)
+    clamps = model.clamps if model is not None else M.PAPER_CLAMPS
+    maps = latent_maps(lat, model, args.latent)[0]
+    cap = load_capture(args.capture, maps.shape[-1])
+    hold_idx = parse_index_list(args.holdout, "--holdout") if args.holdout else []
+    fit_idx = parse_index_list(args.views, "--views") if args.views else \
+        [i for i in range(cap.num_views) if i not in hold_idx]
+    if set(fit_idx) & set(hold_idx):
+        raise MganError(f"views {sorted(set(fit_idx) & set(hold_idx))} are both fitted and "
+                        f"held out")
+    if not fit_idx:
+        raise MganError("no view left to fit")
+    fit = cap.select(fit_idx)
+    hold = cap.select(hold_idx) if hold_idx else None
+    if args.iters < 1:
+        raise MganError(f"--iters must be >= 1, found {args.iters}")
+    progress = _progress(args.iters, args.quiet)
+    result = refine_maps(maps, fit, holdout=hold, callback=progress,
+                         config=RefineConfig(iterations=args.iters,
+                                             prior_weight=args.prior_weight, clamps=clamps))
+    progress.close()
+    out = Path(args.out)
+    save_maps(out / "maps", result.maps, clamps=clamps)
+    save_maps(out / "maps16", result.maps, bits=16, clamps=clamps)
+    refined = Latent(lat.w_plus, lat.noise, model=lat.model, model_sha256=lat.model_sha256,
+                     maps=result.maps[None], loss=result.loss_history[-1]
+                     if result.loss_history else None, camera_pos=cap.camera_pos,
+                     light_pos=cap.light_pos, light_power=cap.light_power,
+                     image_size=cap.image_size, extra={"refined": np.array(True)})
+    save_latent(out / "latent.npz", refined)
+    renders = render_flash(result.maps, cap.camera_pos, cap.light_pos, cap.light_power,
+                           cap.image_size, clamps=clamps)
+    for name, img in zip(cap.names, renders):
+        write_image(out / f"{name}.png", img)
+    write_image(out / "compare.png", image_grid([list(cap.images), list(renders)]))
+    report = {
+        "latent": str(args.latent), "capture": str(args.capture), "fit_views": fit_idx,
+        "holdout_views": hold_idx, "iterations": result.iterations,
+        "prior_weight": args.prior_weight, "message": result.message,
+        "seconds": result.seconds,
+        "fit_rmse": {"before": result.fit_rmse_before, "after": result.fit_rmse_after},
+        "holdout_rmse": {"before": result.holdout_rmse_before,
+                         "after": result.holdout_rmse_after} if hold else None,
+        "loss_history": result.loss_history,
+        "after": view_metrics(cap.images, renders, cap.names),
+    }
+    write_json(out / "report.json", report)
+    if not args.quiet:
+        line = (f"mgan-render refine: {result.iterations} iterations, fitted-view RMSE "
+                f"{result.fit_rmse_before:.4f} -> {result.fit_rmse_after:.4f}")
+        if hold:
+            line += (f", held-out RMSE {result.holdout_rmse_before:.4f} -> "
+                     f"{result.holdout_rmse_after:.4f}")
+        print(f"{line} -> {out} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+class _progress:
+    """A tqdm bar on a terminal, nothing otherwise; called as callback(iteration, loss)."""
+
+    def __init__(self, total: int, quiet: bool):
+        import sys
+        self.bar = None
+        if not quiet and sys.stderr.isatty():
+            try:
+                from tqdm import tqdm
+                self.bar = tqdm(total=total, desc="refine", unit="it", leave=False)
+            except ImportError:
+                self.bar = None
+
+    def __call__(self, it: int, loss: float) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(loss=f"{loss:.5f}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+COMMANDS = {"sample": sample_command, "morph": morph_command, "vary": vary_command,
+            "refine": refine_command}
