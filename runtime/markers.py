@@ -194,6 +194,10 @@ def _page_layout(config: FrameConfig):
     return ppc, W, H, int(round(_TOP_CM * ppc)), (W - n) // 2
 
 
+def _ruler_origin(ppc: float, page_width: int, frame_bottom: int) -> tuple[int, int]:
+    return (page_width - int(round(RULER_CM * ppc))) // 2, frame_bottom + int(round(0.8 * ppc))
+
+
 def frame_page(config: FrameConfig) -> np.ndarray:
     """Render the printable page.
 
@@ -216,9 +220,8 @@ def frame_page(config: FrameConfig) -> np.ndarray:
     font = cv2.FONT_HERSHEY_SIMPLEX
     scale = 0.28 * ppc / 22.0                      # ~2.8 mm capital height
     thick = max(1, int(round(0.025 * ppc)))
-    y = i0 + n + int(round(0.8 * ppc))
     # ruler: RULER_CM cm long, mm ticks
-    x_start = (W - int(round(RULER_CM * ppc))) // 2
+    x_start, y = _ruler_origin(ppc, W, i0 + n)
     line_w = max(1, int(round(0.02 * ppc)))
     cv2.line(page, (x_start, y), (x_start + int(round(RULER_CM * ppc)), y), 0, line_w)
     for mm in range(RULER_CM * 10 + 1):
@@ -255,12 +258,14 @@ def frame_page_geometry(config: FrameConfig) -> dict:
     """Where :func:`frame_page` puts the frame, in page pixels (for tests and checks).
 
     Returns:
-        dict with ``px_per_cm`` and ``origin`` (page pixel coordinates ``(u, v)`` of the frame
-        centre; a frame point (x, y) cm lies at ``(u + x * px_per_cm, v - y * px_per_cm)``).
+        dict with ``px_per_cm``, ``origin`` (page pixel coordinates ``(u, v)`` of the frame
+        centre; a frame point (x, y) cm lies at ``(u + x * px_per_cm, v - y * px_per_cm)``)
+        and ``ruler`` (column and row of the ruler's 0 mark, on its base line).
     """
-    ppc, _, _, i0, j0 = _page_layout(config)
+    ppc, W, _, i0, j0 = _page_layout(config)
     n = int(round((config.size + 2 * _FRAME_MARGIN_CM) * ppc))
-    return {"px_per_cm": ppc, "origin": (j0 + n / 2.0, i0 + n / 2.0)}
+    return {"px_per_cm": ppc, "origin": (j0 + n / 2.0, i0 + n / 2.0),
+            "ruler": _ruler_origin(ppc, W, i0 + n)}
 
 
 def _png_with_dpi(png: bytes, dpi: int) -> bytes:
@@ -330,5 +335,5 @@ def write_frame(path: str | os.PathLike, config: FrameConfig) -> Path:
     else:
         data = _pdf_with_image(page, *PAPER_MM[config.paper])
     atomic_write_bytes(path, data)
-    log.info("wrote %s (%s, %d dpi, frame %g cm)", path, config.paper, config.dpi, config.size)
+    log.debug("wrote %s (%s, %d dpi, frame %g cm)", path, config.paper, config.dpi, config.size)
     return path
