@@ -56,14 +56,22 @@ def main():
         res[name] = {"numpy_ms_per_view": 1e3 * np_ms / n, "torch_ms_per_view": 1e3 * t_ms / n,
                      "torch_over_numpy": t_ms / np_ms}
 
+    geo = TR.flash_geometry(cam, cam, 10.88, r, r)
+    with torch.no_grad():
+        t_geo = timeit(lambda: TR.render_flash(maps_t, None, None, 1500, 10.88, geometry=geo),
+                       args.repeats)
+    res["collocated"]["torch_precomputed_geometry_ms_per_view"] = 1e3 * t_geo / n
+
     def torch_fb():
         m = maps_t.clone().requires_grad_(True)
-        TR.render_flash(m, cam, cam, 1500, 10.88).backward(torch.from_numpy(grad))
+        TR.render_flash(m, None, None, 1500, 10.88, geometry=geo).backward(
+            torch.from_numpy(grad))
 
     vjp = timeit(lambda: render_flash_vjp(maps, cam, cam, 1500, 10.88, grad), args.repeats)
     tfb = timeit(torch_fb, args.repeats)
     res["gradient"] = {"numpy_vjp_ms_per_view": 1e3 * vjp / n,
-                       "torch_fwd_bwd_ms_per_view": 1e3 * tfb / n, "torch_over_numpy": tfb / vjp}
+                       "torch_fwd_bwd_precomputed_geometry_ms_per_view": 1e3 * tfb / n,
+                       "torch_over_numpy": tfb / vjp}
     res["setup"] = {"views": n, "resolution": r, "repeats": args.repeats,
                     "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
                     "numpy": np.__version__, "cpu": platform.processor() or platform.machine()}

@@ -22,7 +22,7 @@ import scipy.optimize
 from . import maps as M
 from .capture import Capture
 from .errors import MganError
-from .render import render_flash, render_flash_vjp
+from .render import flash_geometry, render_flash, render_flash_vjp
 
 log = logging.getLogger(__name__)
 
@@ -89,16 +89,17 @@ def refine_maps(maps: np.ndarray, capture: Capture, *, prior: np.ndarray | None 
     x0 = np.clip(maps, lo[:, None, None], hi[:, None, None]).ravel().astype(np.float64)
     w_prior = float(config.prior_weight)
     history: list[float] = []
+    geo = flash_geometry(capture.camera_pos, capture.light_pos, capture.image_size, *shape[1:])
 
     def fun(x):
         t = x.astype(np.float32).reshape(1, *shape)
         # the image term's gradient needs the render first: render, then VJP with it
         img = render_flash(t, capture.camera_pos, capture.light_pos, capture.light_power,
-                           capture.image_size, clamps=clamps)
+                           capture.image_size, clamps=clamps, geometry=geo)
         diff = img - photos
         g_img = (2.0 / npix) * diff
         _, g = render_flash_vjp(t, capture.camera_pos, capture.light_pos, capture.light_power,
-                                capture.image_size, g_img, clamps=clamps)
+                                capture.image_size, g_img, clamps=clamps, geometry=geo)
         d = t[0] - prior
         loss = float(np.mean(diff.astype(np.float64) ** 2) + w_prior * np.mean(d * d))
         grad = g[0] + (2.0 * w_prior / d.size) * d

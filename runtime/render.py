@@ -59,8 +59,9 @@ def _check_inputs(maps, camera_pos, light_pos, light_power, image_size):
     return maps, squeeze, dtype, cam, light, power
 
 
-class _Geometry:
-    """Per-view direction fields ``[N, 1, H, W]`` (components as separate arrays)."""
+class FlashGeometry:
+    """Per-view direction fields ``[N, 1, H, W]`` (components as separate arrays),
+    independent of the material: make it once with :func:`flash_geometry` for fixed views."""
 
     def __init__(self, cam, light, height, width, image_size, dtype):
         px, py = pixel_positions(height, width, image_size, dtype)
@@ -95,11 +96,26 @@ class _Geometry:
         self.inv_d2 = d2
 
 
-def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_out):
+def flash_geometry(camera_pos, light_pos, image_size: float, height: int, width: int,
+                   dtype=np.float32) -> FlashGeometry:
+    """Direction fields of fixed views for ``render_flash(..., geometry=...)``."""
+    cam = np.asarray(camera_pos, np.float64).reshape(-1, 3)
+    light = np.asarray(light_pos, np.float64).reshape(-1, 3)
+    if cam.shape != light.shape:
+        raise CaptureError(f"render: {len(cam)} camera positions but {len(light)} light "
+                           f"positions")
+    g = FlashGeometry(cam, light, height, width, float(image_size), np.dtype(dtype).type)
+    g.num_views, g.shape = len(cam), (height, width)
+    return g
+
+
+def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_out,
+                      geometry=None):
     """Shared forward pass; with ``grad_out`` also the VJP with respect to ``maps``."""
     dtype = maps.dtype
     B, _, H, W = maps.shape
-    g = _Geometry(cam, light, H, W, image_size, dtype.type)
+    g = geometry if geometry is not None else \
+        FlashGeometry(cam, light, H, W, image_size, dtype.type)
     f = dtype.type
     t = M.clamp(maps, clamps) if clamps is not None else maps
 
@@ -251,8 +267,16 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
     return out, grad
 
 
+def _check_geometry(geometry, maps, n):
+    if geometry is not None and (geometry.num_views != n or
+                                 geometry.shape != tuple(maps.shape[2:])):
+        raise MapsError(f"render: the geometry is for {geometry.num_views} views of "
+                        f"{geometry.shape}, not {n} views of {tuple(maps.shape[2:])}")
+
+
 def render_flash(maps: np.ndarray, camera_pos, light_pos, light_power, image_size: float, *,
-                 clamps: M.Clamps | None = M.PAPER_CLAMPS, linear: bool = False) -> np.ndarray:
+                 clamps: M.Clamps | None = M.PAPER_CLAMPS, linear: bool = False,
+                 geometry: FlashGeometry | None = None) -> np.ndarray:
     """Render a material under point-light (flash) views.
 
     Args:
@@ -264,23 +288,28 @@ def render_flash(maps: np.ndarray, camera_pos, light_pos, light_power, image_siz
         image_size: width of the material, cm.
         clamps: ranges applied to the maps first (``None``: no clamping).
         linear: return the linear radiance (not clamped) instead of the gamma image.
+        geometry: :func:`flash_geometry` of these views, to skip recomputing it (it must
+            match ``camera_pos``, ``light_pos``, ``image_size`` and the maps' size).
 
     Returns:
         float32 ``[N, 3, H, W]``: clamp(L, 1e-6, 1) ** (1/2.2) in [0.0019, 1], or linear L.
     """
     maps, _, _, cam, light, power = _check_inputs(maps, camera_pos, light_pos, light_power,
                                                   image_size)
-    out, _ = _forward_backward(maps, cam, light, power, float(image_size), clamps, linear, None)
+    _check_geometry(geometry, maps, len(cam))
+    out, _ = _forward_backward(maps, cam, light, power, float(image_size), clamps, linear, None,
+                               geometry)
     return out
 
 
 def render_flash_vjp(maps: np.ndarray, camera_pos, light_pos, light_power, image_size: float,
                      grad_output: np.ndarray, *, clamps: M.Clamps | None = M.PAPER_CLAMPS,
-                     linear: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                     linear: bool = False, geometry: FlashGeometry | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """Render and back-propagate: the vector-Jacobian product with respect to the maps.
 
     Args:
-        maps, camera_pos, light_pos, light_power, image_size, clamps, linear: as
+        maps, camera_pos, light_pos, light_power, image_size, clamps, linear, geometry: as
             :func:`render_flash`.
         grad_output: ``[N, 3, H, W]``, d(loss)/d(image).
 
@@ -297,6 +326,7 @@ def render_flash_vjp(maps: np.ndarray, camera_pos, light_pos, light_power, image
     if np.shape(grad_output) != expected:
         raise MapsError(f"render_flash_vjp: grad_output must have shape {list(expected)}, "
                         f"found {list(np.shape(grad_output))}")
+    _check_geometry(geometry, maps, n)
     out, grad = _forward_backward(maps, cam, light, power, float(image_size), clamps, linear,
-                                  grad_output)
+                                  grad_output, geometry)
     return out, (grad[0] if squeeze else grad).reshape(maps_in.shape)

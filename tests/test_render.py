@@ -172,3 +172,22 @@ def test_bad_inputs(rng):
     bad[0, 0, 0, 0] = np.nan
     with pytest.raises(MapsError, match="NaN"):
         render_flash(bad, cam, cam, 1500, 6.8)
+
+
+def test_precomputed_geometry_gives_the_same_image(rng):
+    from mgan_runtime.render import flash_geometry
+    cam, light, power, size = yellow_box_geometry()
+    maps = random_maps(rng, 1, 16)
+    geo = flash_geometry(cam, light, size, 16, 16)
+    np.testing.assert_array_equal(render_flash(maps, cam, light, power, size, geometry=geo),
+                                  render_flash(maps, cam, light, power, size))
+    g = rng.normal(size=(9, 3, 16, 16)).astype(np.float32)
+    np.testing.assert_array_equal(
+        render_flash_vjp(maps, cam, light, power, size, g, geometry=geo)[1],
+        render_flash_vjp(maps, cam, light, power, size, g)[1])
+    with pytest.raises(MapsError, match="geometry is for 9 views"):
+        render_flash(maps[..., :8, :8], cam, light, power, size, geometry=geo)
+    tgeo = TR.flash_geometry(cam, light, size, 16, 16)
+    a = TR.render_flash(torch.from_numpy(maps), None, None, power, size, geometry=tgeo)
+    b = TR.render_flash(torch.from_numpy(maps), cam, light, power, size)
+    torch.testing.assert_close(a, b)

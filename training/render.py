@@ -8,6 +8,7 @@ the channel layout are imported from the runtime so that both sides share one de
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -67,18 +68,65 @@ def _unit(pos: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
     return d / torch.sqrt(d2), d2
 
 
+@dataclass(frozen=True)
+class FlashGeometry:
+    """Direction fields of a set of views (independent of the material): precompute them once
+    with :func:`flash_geometry` when the views are fixed, as in fitting."""
+
+    v: torch.Tensor          # [N, 3, H, W] unit vectors to the camera
+    l: torch.Tensor          # [N, 3, H, W] unit vectors to the light
+    h: torch.Tensor          # [N, 3, H, W] half vectors
+    inv_d2: torch.Tensor     # [N, 1, H, W] 1 / |light - p|^2
+    fresnel_w: torch.Tensor  # [N, 1, H, W] Schlick weight 2^((A v.h + B) v.h)
+
+    @property
+    def num_views(self) -> int:
+        return int(self.v.shape[0])
+
+
+def flash_geometry(camera_pos, light_pos, image_size: float, height: int, width: int, *,
+                   dtype=torch.float32, device=None) -> FlashGeometry:
+    """Direction fields for ``render_flash(..., geometry=...)``; differentiable in the
+    positions when they are tensors that require grad.
+
+    Args:
+        camera_pos: ``[N, 3]`` cm.
+        light_pos: ``[N, 3]`` cm.
+        image_size: width of the material, cm.
+        height, width: image size in pixels.
+    """
+    like = torch.empty(0, dtype=dtype, device=device)
+    cam = _as_tensor(camera_pos, like).reshape(-1, 3)
+    light = _as_tensor(light_pos, like).reshape(-1, 3)
+    if cam.shape != light.shape:
+        raise CaptureError(f"render: {len(cam)} camera positions but {len(light)} lights")
+    if not (math.isfinite(float(image_size)) and float(image_size) > 0):
+        raise CaptureError(f"render: image size must be > 0 cm, found {image_size}")
+    px, py = pixel_positions(height, width, float(image_size), dtype, device)
+    v, _ = _unit(cam, px, py)
+    l, d2 = _unit(light, px, py)
+    h = v + l
+    h = h / torch.linalg.vector_norm(h, dim=1, keepdim=True)
+    vh = (v * h).sum(1, keepdim=True).clamp(min=0)
+    w = torch.exp2((FRESNEL_A * vh + FRESNEL_B) * vh)
+    return FlashGeometry(v, l, h, 1.0 / d2, w)
+
+
 def render_flash(maps: torch.Tensor, camera_pos, light_pos, light_power, image_size: float, *,
-                 clamps: M.Clamps | None = M.PAPER_CLAMPS, linear: bool = False) -> torch.Tensor:
+                 clamps: M.Clamps | None = M.PAPER_CLAMPS, linear: bool = False,
+                 geometry: FlashGeometry | None = None) -> torch.Tensor:
     """Render a material under point-light views, differentiably.
 
     Args:
         maps: ``[1 or N, 9, H, W]`` or ``[9, H, W]`` tensor in [-1, 1].
         camera_pos: ``[N, 3]`` cm (tensor or array; a tensor may require grad).
         light_pos: ``[N, 3]`` cm.
-        light_power: scalar or ``[3]`` per-channel intensity.
+        light_power: scalar or ``[3]`` per-channel intensity (a tensor may require grad).
         image_size: width of the material, cm.
         clamps: ranges applied to the maps first (``None``: none).
         linear: return the linear radiance instead of clamp(L, 1e-6, 1) ** (1/2.2).
+        geometry: precomputed :func:`flash_geometry` of these views (then ``camera_pos``,
+            ``light_pos`` and ``image_size`` are not used).
 
     Returns:
         ``[N, 3, H, W]`` with the dtype and device of ``maps``.
@@ -89,41 +137,33 @@ def render_flash(maps: torch.Tensor, camera_pos, light_pos, light_power, image_s
         maps = maps[None]
     if maps.ndim != 4 or maps.shape[1] != M.NUM_CHANNELS:
         raise MapsError(f"render: expected maps [N, 9, H, W], found {list(maps.shape)}")
-    cam = _as_tensor(camera_pos, maps).reshape(-1, 3)
-    light = _as_tensor(light_pos, maps).reshape(-1, 3)
-    if cam.shape != light.shape:
-        raise CaptureError(f"render: {len(cam)} camera positions but {len(light)} lights")
-    if maps.shape[0] not in (1, len(cam)):
-        raise MapsError(f"render: {maps.shape[0]} materials for {len(cam)} views")
-    if not (math.isfinite(float(image_size)) and float(image_size) > 0):
-        raise CaptureError(f"render: image size must be > 0 cm, found {image_size}")
+    _, _, H, W = maps.shape
+    g = geometry if geometry is not None else flash_geometry(
+        camera_pos, light_pos, image_size, H, W, dtype=maps.dtype, device=maps.device)
+    if g.v.shape[2:] != (H, W):
+        raise MapsError(f"render: geometry is for {g.v.shape[3]}x{g.v.shape[2]} images, maps "
+                        f"are {W}x{H}")
+    if maps.shape[0] not in (1, g.num_views):
+        raise MapsError(f"render: {maps.shape[0]} materials for {g.num_views} views")
     power = _as_tensor(light_power, maps).reshape(-1)
     power = power.expand(3) if power.numel() == 1 else power
-    _, _, H, W = maps.shape
 
     albedo, n, rho, alpha, f0 = decode(maps, clamps)
-    px, py = pixel_positions(H, W, float(image_size), maps.dtype, maps.device)
-    v, _ = _unit(cam, px, py)
-    l, d2 = _unit(light, px, py)
-    h = v + l
-    h = h / torch.linalg.vector_norm(h, dim=1, keepdim=True)
-
-    nv = (n * v).sum(1, keepdim=True).clamp(min=0)            # [N, 1, H, W]
-    nl = (n * l).sum(1, keepdim=True).clamp(min=0)
-    ndh = (n * h).sum(1, keepdim=True)
-    vh = (v * h).sum(1, keepdim=True).clamp(min=0)
+    nv = (n * g.v).sum(1, keepdim=True).clamp(min=0)          # [N, 1, H, W]
+    nl = (n * g.l).sum(1, keepdim=True).clamp(min=0)
+    ndh = (n * g.h).sum(1, keepdim=True)
 
     a2 = alpha * alpha
     # (n.h)^2 (a^2 - 1) + 1 with 1 - (n.h)^2 = |n x h|^2 (stable near the highlight)
-    s2 = torch.where(ndh > 0, torch.linalg.cross(n.expand_as(h), h, dim=1).square().sum(
+    s2 = torch.where(ndh > 0, torch.linalg.cross(n.expand_as(g.h), g.h, dim=1).square().sum(
         1, keepdim=True), torch.ones_like(ndh))
     D = a2 / (math.pi * (s2 * (1 - a2) + a2) ** 2 + EPS)
-    F = f0 + (1 - f0) * torch.exp2((FRESNEL_A * vh + FRESNEL_B) * vh)
     k = alpha * 0.5 + EPS
     G = nv / (nv * (1 - k) + k) * (nl / (nl * (1 - k) + k))
-    spec = D * F * G / (4 * nv * nl + EPS)
-    diffuse = albedo * (1 - f0) / math.pi
-    L = power.reshape(1, 3, 1, 1) * (diffuse + spec) * nl / d2
+    S = D * G / (4 * nv * nl + EPS)                           # [N, 1, H, W]
+    F = f0 + (1 - f0) * g.fresnel_w                           # [N, 3, H, W]
+    diffuse = albedo * (1 - f0) * (1 / math.pi)
+    L = (diffuse + S * F) * (nl * g.inv_d2) * power.reshape(1, 3, 1, 1)
     if linear:
         return L
     return L.clamp(OUT_MIN, 1.0) ** (1 / 2.2)
