@@ -172,6 +172,8 @@ def _render_parser() -> argparse.ArgumentParser:
     p.add_argument("--bits", type=int, choices=(8, 16), default=8,
                    help="bits per channel of the written renders (default 8)")
     p.add_argument("-q", "--quiet", action="store_true", help="only errors")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="log details (providers, choices); -vv for debug")
     return p
 
 
@@ -310,11 +312,11 @@ def main(argv: list[str] | None = None) -> int:
         from . import cli_latent
         parser = cli_latent.parser(argv[0])
         args = parser.parse_args(argv[1:])
-        setup_logging(quiet=args.quiet)
+        setup_logging(args.verbose, quiet=args.quiet or not args.verbose)
         return run_cli(f"{PROG} {argv[0]}", lambda: cli_latent.COMMANDS[argv[0]](args))
     parser = _render_parser()
     args = parser.parse_args(argv)
-    setup_logging(quiet=args.quiet)
+    setup_logging(args.verbose, quiet=args.quiet or not args.verbose)
     return run_cli(PROG, lambda: render_command(args))
 
 

@@ -38,6 +38,8 @@ def _common(p: argparse.ArgumentParser, model_required: bool = True) -> None:
                    help=f"material width in cm of the preview renders (default "
                    f"{SHEET_IMAGE_SIZE})")
     p.add_argument("-q", "--quiet", action="store_true", help="only errors")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="log details (providers, choices); -vv for debug")
 
 
 def parser(name: str) -> argparse.ArgumentParser:

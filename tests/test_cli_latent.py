@@ -1,0 +1,146 @@
+"""mgan-render with a model bundle: LATENT.npz, sample, morph, vary, refine (no torch used
+by the commands; the bundle is exported once by the fixture)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from helpers import REPO
+from mgan_runtime.capture import grid_views, load_capture
+from mgan_runtime.cli import main
+from mgan_runtime.fileio import read_image
+from mgan_runtime.latent import Latent, load_latent, save_latent
+from mgan_runtime.model import Model
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    from helpers_export import make_small_bundle
+    d = tmp_path_factory.mktemp("bundle")
+    path, _ = make_small_bundle(d)
+    other, _ = make_small_bundle(d, seed=5, name="other")
+    return path, other
+
+
+@pytest.fixture(scope="module")
+def samples(bundle, tmp_path_factory):
+    out = tmp_path_factory.mktemp("samples")
+    assert main(["sample", "--model", str(bundle[0]), "--seeds", "0-2", "--truncation", "0.7",
+                 "--out", str(out), "-q"]) == 0
+    return out
+
+
+def test_sample_writes_latents_maps_and_a_sheet(bundle, samples):
+    model = Model.load(bundle[0])
+    for s in range(3):
+        lat = load_latent(samples / f"seed{s:04d}" / "latent.npz")
+        assert lat.seed == s and lat.model_sha256 == model.model_sha256
+        assert lat.w_plus.shape == (1, model.num_ws, model.w_dim)
+        np.testing.assert_allclose(model.decode_latent(lat), lat.maps, atol=1e-6)
+        assert (samples / f"seed{s:04d}" / "maps" / "albedo.png").is_file()
+    a = load_latent(samples / "seed0000" / "latent.npz")
+    b = load_latent(samples / "seed0001" / "latent.npz")
+    assert not np.allclose(a.maps, b.maps)
+    sheet = read_image(samples / "sheet.png")
+    assert sheet.shape[1:] == (3 * 32 + 2 * 4, 5 * 32 + 4 * 4)    # 3 seeds x 5 tiles
+    # same seed, same material
+    again = samples.parent / "again"
+    assert main(["sample", "--model", str(bundle[0]), "--seeds", "1", "--truncation", "0.7",
+                 "--out", str(again), "-q"]) == 0
+    np.testing.assert_array_equal(load_latent(again / "seed0001" / "latent.npz").maps, b.maps)
+
+
+def test_render_latent_at_novel_views_with_video_and_gltf(bundle, samples, tmp_path):
+    lat = load_latent(samples / "seed0000" / "latent.npz")
+    pos = grid_views(16, 3)
+    geo = Latent(lat.w_plus, lat.noise, model=lat.model, model_sha256=lat.model_sha256,
+                 camera_pos=pos, light_pos=pos, light_power=np.full(3, 1500.0),
+                 image_size=6.848)
+    save_latent(tmp_path / "fitted.npz", geo)
+    out = tmp_path / "r"
+    assert main([str(tmp_path / "fitted.npz"), "--model", str(bundle[0]), "--views", "orbit",
+                 "--num-views", "5", "--video", "relight.mp4", "--frames", "8", "--gltf",
+                 "--out", str(out), "-q"]) == 0
+    assert sorted(p.name for p in out.glob("0*.png")) == [f"{i:02d}.png" for i in range(9)]
+    assert len(list((out / "novel").glob("*.png"))) == 5
+    assert (out / "maps" / "tex.png").is_file() and (out / "maps16" / "albedo.png").is_file()
+    assert (out / "gltf" / "material.gltf").is_file()
+    video = out / "relight.mp4"
+    assert video.is_file() or (out / "relight_frames").is_dir()
+    # a latent with its geometry re-renders without --capture; with photos it reports metrics
+    cap_out = tmp_path / "c"
+    assert main([str(tmp_path / "fitted.npz"), "--model", str(bundle[0]), "--capture",
+                 str(out.parent / "r"), "--out", str(cap_out), "-q"]) != 0  # not a capture
+    assert not cap_out.exists()
+
+
+def test_morph_and_vary(bundle, samples, tmp_path):
+    a, b = samples / "seed0000" / "latent.npz", samples / "seed0001" / "latent.npz"
+    out = tmp_path / "m"
+    assert main(["morph", str(a), str(b), "--model", str(bundle[0]), "--steps", "5", "--out",
+                 str(out), "-q"]) == 0
+    assert len(list((out / "frames").glob("*.png"))) == 5
+    info = json.loads((out / "morph.json").read_text())
+    assert info["space"] == "z (slerp)"
+    strip = read_image(out / "strip.png")
+    assert strip.shape[1:] == (2 * 32 + 4, 5 * 32 + 4 * 4)
+    # the ends of the morph are the two materials
+    m0 = read_image(out / "frames" / "000.png")
+    m4 = read_image(out / "frames" / "004.png")
+    assert not np.allclose(m0, m4)
+    v = tmp_path / "v"
+    assert main(["vary", str(a), "--model", str(bundle[0]), "--seeds", "3,4", "--keep", "coarse",
+                 "--out", str(v), "-q"]) == 0
+    base = load_latent(a)
+    var = load_latent(v / "seed0003" / "latent.npz")
+    split = base.w_plus.shape[1] // 2
+    np.testing.assert_array_equal(var.w_plus[:, :split], base.w_plus[:, :split])
+    assert not np.allclose(var.w_plus[:, split:], base.w_plus[:, split:])
+    n = tmp_path / "n"
+    assert main(["vary", str(a), "--model", str(bundle[0]), "--seeds", "3", "--mode", "noise",
+                 "--out", str(n), "-q"]) == 0
+    var = load_latent(n / "seed0003" / "latent.npz")
+    np.testing.assert_array_equal(var.w_plus, base.w_plus)
+    assert not np.allclose(var.noise[-1], base.noise[-1])
+
+
+def test_refine_against_a_synthetic_capture(bundle, samples, tmp_path):
+    """A capture rendered from sample 1; refine starts from sample 0's maps."""
+    target = samples / "seed0001"
+    cap_dir = tmp_path / "cap"
+    assert main([str(target / "maps"), "--views", "grid3x3", "--out", str(cap_dir),
+                 "--save-capture", "-q"]) == 0
+    out = tmp_path / "ref"
+    assert main(["refine", str(samples / "seed0000" / "latent.npz"), "--model",
+                 str(bundle[0]), "--capture", str(cap_dir), "--holdout", "7,8", "--iters", "30",
+                 "--out", str(out), "-q"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["fit_views"] == list(range(7)) and rep["holdout_views"] == [7, 8]
+    assert rep["fit_rmse"]["after"] < 0.7 * rep["fit_rmse"]["before"]
+    assert rep["holdout_rmse"]["after"] < rep["holdout_rmse"]["before"]
+    lat = load_latent(out / "latent.npz")
+    assert lat.maps is not None and lat.has_geometry()
+    # refine without a model uses the stored maps
+    out2 = tmp_path / "ref2"
+    assert main(["refine", str(out / "latent.npz"), "--capture", str(cap_dir), "--iters", "3",
+                 "--out", str(out2), "-q"]) == 0
+
+
+@pytest.mark.parametrize("cmd,message", [
+    (lambda s, b: ["sample", "--seeds", "0", "--model", str(b[0] / "nope")],
+     "model bundle folder not found"),
+    (lambda s, b: ["vary", str(s / "seed0000" / "latent.npz"), "--model", str(b[1]),
+                   "--seeds", "0"], "fitted with model small-32"),
+    (lambda s, b: ["morph", str(s / "seed0000" / "latent.npz"), str(s / "sample.json"),
+                   "--model", str(b[0])], "not a readable .npz"),
+    (lambda s, b: ["sample", "--model", str(b[0]), "--seeds", "x"], "--seeds"),
+    (lambda s, b: ["refine", str(s / "seed0000" / "latent.npz"), "--capture", "nowhere",
+                   "--model", str(b[0])], "capture folder not found"),
+])
+def test_bad_input(bundle, samples, tmp_path, capsys, cmd, message):
+    out = tmp_path / "out"
+    assert main(cmd(samples, bundle) + ["--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert not out.exists()
