@@ -1,3 +1,13 @@
 """mgan_export: ONNX export of MaterialGAN generators into a model bundle."""
 
 __version__ = "0.1.0"
+
+__all__ = ["__version__", "export_bundle", "ExportOptions"]
+
+
+def __getattr__(name):
+    # lazy: `import mgan_export` (and `mgan-export --help`) stays light; torch comes on use
+    if name in ("export_bundle", "ExportOptions"):
+        from . import onnx_export
+        return getattr(onnx_export, name)
+    raise AttributeError(f"module 'mgan_export' has no attribute {name!r}")
