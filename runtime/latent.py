@@ -8,7 +8,7 @@ key                 content
 ``format``          ``"mgan-latent"``
 ``format_version``  1
 ``model``           name of the model (bundle or checkpoint) it belongs to
-``model_sha256``    digest of the generator weights (``mgan_training.checkpoint`` computes it,
+``model_sha256``    digest of the generator weights (``mgan_training.digest`` computes it,
                     the bundle manifest repeats it): a latent only means something for them
 ``w_plus``          float32 ``[N, num_ws, w_dim]``
 ``noise_00`` ...    float32 ``[N, 1, r, r]``, named exactly like the ONNX synthesis inputs

@@ -1,0 +1,329 @@
+"""``mgan-train``: StyleGAN2 training of the SVBRDF generator (see :mod:`mgan_training.train`).
+
+Examples::
+
+    mgan-train --data procedural --config small --kimg 200 --outdir runs
+    mgan-train --data mix:procedural,/data/materials --config paper --batch 32 --outdir runs
+    mgan-train --outdir runs --resume auto            # continue the newest run under runs/
+    torchrun --nproc_per_node 8 -m mgan_training.train_cli --data procedural --config paper ...
+
+A fresh run writes to ``OUTDIR/NNNNN-CONFIG-DATA/``. ``--resume PATH`` continues in the run
+folder that holds PATH (or, for a checkpoint outside a run folder, starts a new run from its
+weights and counters); ``--resume auto`` takes ``OUTDIR/latest.pt`` or the newest run under
+OUTDIR with a ``latest.pt``, and starts afresh when there is none (for requeued cluster jobs).
+SIGINT / SIGTERM stop after the current step and write ``latest.pt``.
+
+Bad input (an unreadable dataset, a checkpoint of another architecture, a truncated file, an
+impossible option) prints one line ``mgan-train: error: ...`` and exits with status 2 before
+anything is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import re
+import signal
+import sys
+from pathlib import Path
+from typing import Sequence
+
+from mgan_runtime.cliutil import run_cli
+from mgan_runtime.errors import CheckpointError, MganError
+
+PROG = "mgan-train"
+log = logging.getLogger(__name__)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors become :class:`MganError` (one line, exit status 2)."""
+
+    def error(self, message):  # noqa: D401 - argparse API
+        raise MganError(message)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, found {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, found {v}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, found {text!r}") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, found {text}")
+    return v
+
+
+def _nonneg_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, found {text!r}") from None
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, found {text}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .train import CONFIGS, PRECISIONS
+    p = _Parser(prog=PROG, description="Train the MaterialGAN generator (StyleGAN2, 9-channel SVBRDF maps).",
+                epilog="Multi-GPU / multi-node: launch with torchrun; --batch is the total over all "
+                       "processes.")
+    p.add_argument("--data", metavar="SPEC",
+                   help="procedural | DIR (folders of maps) | deschaintre:DIR (5-tile PNGs) | "
+                        "mix:SPEC,SPEC (required unless resuming)")
+    p.add_argument("--config", choices=sorted(CONFIGS), help="network and training preset "
+                   "(default small; on resume: the checkpoint's, which must match when given)")
+    p.add_argument("--outdir", metavar="DIR", default="training-runs",
+                   help="parent folder of the run folders (default %(default)s)")
+    p.add_argument("--resume", metavar="PATH|auto", help="continue from a checkpoint, or 'auto'")
+    p.add_argument("--batch", type=_positive_int, help="total batch over all processes")
+    p.add_argument("--kimg", type=_positive_float, help="train until this many thousand images")
+    p.add_argument("--lr", type=_positive_float, help="Adam learning rate of G and D")
+    p.add_argument("--gamma", type=_nonneg_float, help="R1 weight gamma")
+    p.add_argument("--precision", choices=PRECISIONS, help="fp32 or bf16 autocast of the main phases")
+    p.add_argument("--channels-last", action=argparse.BooleanOptionalAction, default=None,
+                   help="channels_last memory format")
+    p.add_argument("--seed", type=int, help="seed of weights, latents, noise and data")
+    p.add_argument("--tick-kimg", type=_positive_float, help="status line every N kimg")
+    p.add_argument("--snapshot-kimg", type=_positive_float, help="checkpoint every N kimg")
+    p.add_argument("--sample-kimg", type=_positive_float, help="sample grid every N kimg")
+    p.add_argument("--workers", type=int, help="data-loading processes per rank (0: in the "
+                   "training process; default 1 on the CPU, up to 8 per GPU on CUDA)")
+    p.add_argument("--device", choices=("cpu", "cuda"), help="default: cuda when available")
+    p.add_argument("--dry-run", action="store_true", help="check the inputs, print the options, exit")
+    p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more logging")
+    return p
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+_RUN_RE = re.compile(r"^(\d{5})-")
+
+
+def find_auto_resume(outdir: Path) -> Path | None:
+    """``OUTDIR/latest.pt``, else ``latest.pt`` of the highest-numbered run under OUTDIR."""
+    if (outdir / "latest.pt").is_file():
+        return outdir / "latest.pt"
+    if not outdir.is_dir():
+        return None
+    runs = []
+    for d in outdir.iterdir():
+        m = _RUN_RE.match(d.name)
+        if m and d.is_dir() and (d / "latest.pt").is_file():
+            runs.append((int(m.group(1)), d.name, d))
+    return max(runs)[2] / "latest.pt" if runs else None
+
+
+def next_run_dir(outdir: Path, desc: str) -> Path:
+    """``OUTDIR/NNNNN-desc`` with NNNNN one above the highest existing run number."""
+    ids = [int(m.group(1)) for d in (outdir.iterdir() if outdir.is_dir() else [])
+           if (m := _RUN_RE.match(d.name))]
+    return outdir / f"{max(ids, default=-1) + 1:05d}-{desc}"
+
+
+def _is_run_dir(d: Path) -> bool:
+    return (d / "training_options.json").is_file()
+
+
+class _TqdmHandler(logging.Handler):
+    def __init__(self, bar):
+        super().__init__()
+        self.bar = bar
+
+    def emit(self, record):
+        try:
+            self.bar.write(self.format(record), file=sys.stderr)
+        except Exception:  # pragma: no cover - never let logging kill training
+            self.handleError(record)
+
+
+def _train(argv: Sequence[str] | None) -> int:
+    from mgan_runtime.cliutil import setup_logging
+    from mgan_runtime.fileio import write_json
+
+    from . import checkpoint as ckpt_io
+    from .train import CONFIGS, Trainer, TrainConfig, dataset_name, init_distributed, open_dataset
+
+    args = build_parser().parse_args(argv)
+    if args.workers is not None and args.workers < 0:
+        raise MganError(f"--workers: expected an integer >= 0, found {args.workers}")
+    setup_logging(args.verbose, args.quiet)
+    outdir = Path(args.outdir)
+
+    # -- checkpoint to resume (validated before anything is written) --------------------
+    ckpt_path: Path | None = None
+    if args.resume == "auto":
+        ckpt_path = find_auto_resume(outdir)
+        if ckpt_path is None:
+            log.info("--resume auto: no latest.pt under %s; starting a new run", outdir)
+    elif args.resume:
+        ckpt_path = Path(args.resume)
+    ck = ckpt_io.load_checkpoint(ckpt_path) if ckpt_path is not None else None
+
+    if ck is not None:
+        G_cfg, D_cfg = ck["G_config"], ck["D_config"]
+        if D_cfg is None or ck.get("D") is None:
+            raise CheckpointError(f"{ckpt_path}: holds no discriminator (an inference-only or imported "
+                                  f"checkpoint cannot be resumed)")
+        opts_old = ck.get("training_options") or {}
+        if args.config is not None:
+            want_G, want_D, _ = CONFIGS[args.config]
+            if (want_G, want_D) != (G_cfg, D_cfg):
+                raise CheckpointError(f"{ckpt_path}: a checkpoint of another architecture than "
+                                      f"--config {args.config} (generator {_arch(G_cfg)}, expected "
+                                      f"{_arch(want_G)})")
+        config_name = args.config or opts_old.get("config") or "custom"
+        try:
+            T = TrainConfig.from_dict(opts_old["train_config"]) if "train_config" in opts_old \
+                else CONFIGS.get(config_name, CONFIGS["small"])[2]
+        except (TypeError, ValueError, MganError) as e:
+            raise CheckpointError(f"{ckpt_path}: bad training options: {e}") from None
+        data_spec = args.data or opts_old.get("data")
+        if not data_spec:
+            raise MganError("--data is required (the checkpoint does not name its dataset)")
+    else:
+        config_name = args.config or "small"
+        G_cfg, D_cfg, T = CONFIGS[config_name]
+        data_spec = args.data
+        if not data_spec:
+            raise MganError("--data is required: procedural, DIR, deschaintre:DIR or mix:A,B")
+
+    overrides = {k: v for k, v in {
+        "batch": args.batch, "kimg": args.kimg, "lr_g": args.lr, "lr_d": args.lr,
+        "r1_gamma": args.gamma, "precision": args.precision, "channels_last": args.channels_last,
+        "seed": args.seed, "tick_kimg": args.tick_kimg, "snapshot_kimg": args.snapshot_kimg,
+        "sample_kimg": args.sample_kimg}.items() if v is not None}
+    if ck is not None and "batch" in overrides and overrides["batch"] != T.batch:
+        log.warning("--batch %d differs from the checkpoint's %d: the resumed run is not the "
+                    "continuation of the uninterrupted one", overrides["batch"], T.batch)
+    T = dataclasses.replace(T, **overrides)
+
+    # -- devices, data ---------------------------------------------------------------------
+    info, device = init_distributed(args.device)
+    workers = args.workers if args.workers is not None else _default_workers(device)
+    dataset = open_dataset(data_spec, G_cfg.resolution, T.seed)
+    trainer = Trainer(G_cfg, D_cfg, T, device=device, dist_info=info)
+    if ck is not None:
+        trainer.load_checkpoint(ck, str(ckpt_path))
+
+    if ck is not None and _is_run_dir(ckpt_path.resolve().parent):
+        run_dir = ckpt_path.resolve().parent
+    else:
+        run_dir = next_run_dir(outdir, f"{config_name}-{dataset_name(data_spec)}")
+    options = {
+        "config": config_name,
+        "G_config": G_cfg.to_dict(),
+        "D_config": D_cfg.to_dict(),
+        "train_config": T.to_dict(),
+        "data": data_spec,
+        "data_name": dataset_name(data_spec),
+        "run_dir": str(run_dir),
+        "resume": None if ckpt_path is None else str(ckpt_path),
+        "resume_kimg": trainer.cur_nimg / 1000,
+        "world_size": info.world_size,
+        "batch_per_process": trainer.batch_per_rank,
+        "device": str(device),
+        "workers": workers,
+        "torch_version": _torch_version(),
+    }
+    if args.dry_run:
+        if info.is_main:
+            print(json.dumps(options, indent=2))
+        return 0
+    if info.is_main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json(run_dir / "training_options.json", options)
+        log.info("run folder %s", run_dir)
+
+    # -- signals, progress -------------------------------------------------------------------
+    stop = {"signal": 0}
+
+    def on_signal(signum, _frame):
+        if stop["signal"]:
+            raise KeyboardInterrupt
+        stop["signal"] = signum
+        log.warning("signal %d: stopping after this step (again to abort now)", signum)
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    bar = None
+    handler = None
+    if info.is_main and sys.stderr.isatty() and not args.quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=round(T.kimg, 3), initial=round(trainer.cur_nimg / 1000, 3), unit="kimg",
+                   dynamic_ncols=True, bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} kimg "
+                   "[{elapsed}<{remaining}]{postfix}")
+        handler = _TqdmHandler(bar)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        root = logging.getLogger()
+        root.handlers, saved_handlers = [handler], root.handlers
+
+    def progress(cur_nimg, total_nimg, stats):
+        if bar is not None:
+            if stats is not None:
+                bar.set_postfix_str(f"G {_f(stats.get('loss/G'))} D {_f(stats.get('loss/D'))} "
+                                    f"{stats['imgs_per_s']:.2f} img/s", refresh=False)
+            bar.update(round(cur_nimg / 1000 - bar.n, 6))  # redraws at most every 0.1 s
+
+    try:
+        result = trainer.train(dataset, run_dir, training_options=options, workers=workers,
+                               progress_fn=progress, abort_fn=lambda: bool(stop["signal"]))
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        if bar is not None:
+            bar.close()
+            logging.getLogger().handlers = saved_handlers
+        if info.distributed:
+            import torch.distributed as dist
+            if dist.is_initialized():
+                dist.destroy_process_group()
+    if info.is_main and not args.quiet:
+        what = "stopped" if result.aborted else "done"
+        print(f"{PROG}: {what} at kimg {result.kimg:.3f} in {run_dir}"
+              + (f"; checkpoint {result.checkpoint}" if result.checkpoint else ""), file=sys.stderr)
+    return 128 + stop["signal"] if result.aborted else 0
+
+
+def _default_workers(device) -> int:
+    if device.type != "cuda":
+        return 1
+    per_node = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    return max(1, min(8, (os.cpu_count() or 2) // per_node - 1))
+
+
+def _f(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def _arch(cfg) -> str:
+    return (f"{cfg.resolution}px, w_dim {cfg.w_dim}, fmaps {cfg.fmaps_base}/{cfg.fmaps_max}, "
+            f"{cfg.mapping_layers} mapping layers")
+
+
+def _torch_version() -> str:
+    import torch
+    return str(torch.__version__)  # TorchVersion (a str subclass) would not load weights_only
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``mgan-train``; returns the exit status (0; 2 on bad input; 128+signal
+    when stopped by SIGINT/SIGTERM after writing ``latest.pt``)."""
+    return run_cli(PROG, lambda: _train(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
