@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Trains (or resumes) the default model: the "small" config on procedural materials plus the
+# shared CC0 library minus the held-out materials of models/default/HELDOUT.csv.
+#   KIMG (default 1000: train until stopped), THREADS (torch threads, default 1)
+# The run folder is training-runs/default/; --resume auto continues after a kill.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+LIB=../shared/data/materials
+OUT=training-data/library-train
+mkdir -p "$OUT"
+python3 - "$LIB" "$OUT" <<'PY'
+import csv, os, sys
+lib, out = sys.argv[1], sys.argv[2]
+held = {(r["source"], r["material"]) for r in csv.DictReader(open("models/default/HELDOUT.csv"))}
+rows = list(csv.DictReader(open(os.path.join(lib, "index.csv"))))
+keep = [r for r in rows if (r["source"], r["material"]) not in held]
+with open(os.path.join(out, "index.csv"), "w", newline="") as f:
+    w = csv.DictWriter(f, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(keep)
+for src in sorted({r["source"] for r in keep}):
+    link = os.path.join(out, src)
+    if not os.path.islink(link):
+        os.symlink(os.path.relpath(os.path.join(lib, src), out), link)
+print(f"training library: {len(keep)} of {len(rows)} materials ({len(rows) - len(keep)} held out)")
+PY
+export OMP_NUM_THREADS="${THREADS:-1}"
+# the training state travels between sessions in models/default/training-state.pt
+if [ ! -e training-runs/default/latest.pt ] && [ -e models/default/training-state.pt ]; then
+  RESUME=models/default/training-state.pt
+else
+  RESUME=auto
+fi
+exec .venv/bin/mgan-train --data "mix:procedural,$OUT" --config small --batch 8 \
+    --kimg "${KIMG:-1000}" --outdir training-runs/default --resume "$RESUME" \
+    --snapshot-kimg 2 --sample-kimg 2 --seed 0 --workers 1
