@@ -147,8 +147,13 @@ def _read_rows(path: Path, cols: int) -> np.ndarray:
 
 
 def _image_files(folder: Path) -> list[Path]:
-    files = [p for p in sorted(folder.iterdir())
-             if p.suffix.lower() in IMAGE_EXTENSIONS and p.stem.isdigit()]
+    """Digit-named images in numeric order (10.png after 9.png); duplicate numbers refused."""
+    files = sorted((p for p in folder.iterdir()
+                    if p.suffix.lower() in IMAGE_EXTENSIONS and p.stem.isdigit()),
+                   key=lambda p: (int(p.stem), p.name))
+    for a, b in zip(files, files[1:]):
+        if int(a.stem) == int(b.stem):
+            raise CaptureError(f"{folder}: {a.name} and {b.name} are the same view number")
     return files
 
 
@@ -208,6 +213,9 @@ def _load_json_capture(json_path: Path, resolution: int | None) -> Capture:
     size = float(_as_array(_json_num(d, ("im_size", "image_size"), where), where, "im_size"))
     base = json_path.parent
     if "target_dir" in d:
+        if not isinstance(d["target_dir"], str):
+            raise CaptureError(f"{where}: target_dir must be a folder name, found "
+                               f"{d['target_dir']!r}")
         folder = base / d["target_dir"]
         if not folder.is_dir():
             raise CaptureError(f"{where}: target_dir {folder} is not a folder")
@@ -215,6 +223,14 @@ def _load_json_capture(json_path: Path, resolution: int | None) -> Capture:
         if idx is None:
             files = _image_files(folder)
         else:
+            if not (isinstance(idx, list) and idx and
+                    all(isinstance(i, int) and not isinstance(i, bool) and i >= 0
+                        for i in idx)):
+                raise CaptureError(f"{where}: idx must be a list of image numbers, found "
+                                   f"{idx!r}")
+            if cam.ndim == 2 and len(cam) > len(idx) and max(idx) >= len(cam):
+                raise CaptureError(f"{where}: idx {max(idx)} has no camera_pos row "
+                                   f"({len(cam)} rows)")
             files = [_find_indexed(folder, int(i), where) for i in idx]
             if cam.ndim == 2 and len(cam) > len(idx):
                 # idx selects rows as well as files (the newer code's convention)
@@ -312,6 +328,20 @@ def _rows_text(a: np.ndarray) -> str:
     return "".join(",".join(repr(float(v)) for v in row) + "\n" for row in np.atleast_2d(a))
 
 
+def check_capture_target(out_dir: str | os.PathLike, num_views: int) -> None:
+    """Refuse a folder whose existing view images would not be replaced by ``num_views``
+    new ones (a stale ``12.png`` would make the written capture unreadable)."""
+    out = Path(out_dir)
+    if not out.is_dir():
+        return
+    stale = [p.name for p in out.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS
+             and p.stem.isdigit() and (int(p.stem) >= num_views or p.suffix.lower() != ".png"
+                                       or p.stem != f"{int(p.stem):02d}")]
+    if stale:
+        raise CaptureError(f"{out}: already holds view images {sorted(stale)[:5]} that a "
+                           f"{num_views}-view capture would not replace; use an empty folder")
+
+
 def save_capture(out_dir: str | os.PathLike, capture: Capture, bits: int = 8) -> Path:
     """Write a capture in the txt format (``NN.png`` and the four .txt files).
 
@@ -321,6 +351,7 @@ def save_capture(out_dir: str | os.PathLike, capture: Capture, bits: int = 8) ->
         the folder written.
     """
     out = Path(out_dir)
+    check_capture_target(out, capture.num_views)
     out.mkdir(parents=True, exist_ok=True)
     for i, img in enumerate(capture.images):
         write_image(out / f"{i:02d}.png", img, bits=bits)

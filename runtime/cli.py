@@ -117,14 +117,42 @@ def load_model(path: str | None, required: bool = True):
 
 
 def latent_maps(lat: Latent, model, where: str) -> np.ndarray:
-    """Maps ``[N, 9, R, R]`` of a latent: decoded by the model, else its stored maps."""
+    """Maps ``[N, 9, R, R]`` of a latent: its stored maps when they are authoritative (a
+    refined latent: the maps are no longer what W+ decodes to), else decoded by the model,
+    else the stored maps."""
     if model is not None:
         model.check_latent(lat, where)
+    if lat.maps is not None and bool(lat.extra.get("refined", False)):
+        log.info("%s: refined latent, using its stored maps", where)
+        return lat.maps.astype(np.float32)
+    if model is not None:
         return model.decode_latent(lat)
     if lat.maps is not None:
         log.info("%s: no --model given, using the maps stored in the latent", where)
         return lat.maps.astype(np.float32)
     raise ModelError(f"{where}: has no stored maps; give --model BUNDLE to decode it")
+
+
+def latent_clamps(lat: Latent, model) -> M.Clamps:
+    """The clamps of a latent's maps: the model's, else those recorded in the latent, else
+    the paper's."""
+    if model is not None:
+        return model.clamps
+    if "clamps" in lat.extra:
+        import json
+        return M.Clamps.from_dict(json.loads(str(lat.extra["clamps"])))
+    return M.PAPER_CLAMPS
+
+
+def clamps_extra(clamps: M.Clamps) -> dict:
+    """The ``extra`` entry that records clamps in a latent.npz."""
+    import json
+    return {"clamps": np.array(json.dumps(clamps.to_dict()))}
+
+
+def single_material(lat: Latent, where: str) -> None:
+    if lat.batch != 1:
+        raise MganError(f"{where}: holds {lat.batch} materials; this command takes one")
 
 
 # --------------------------------------------------------------------------------------------
@@ -162,8 +190,9 @@ def _render_parser() -> argparse.ArgumentParser:
                    help="value ranges applied to the maps (default: the model's, else paper: "
                    "roughness [-0.3, 1])")
     p.add_argument("--save-capture", action="store_true",
-                   help="write OUT as a capture folder (txt format) with the ground-truth "
-                   "maps (16-bit) in OUT/maps")
+                   help="write the rendered main views (--views, or a latent's fitted views) "
+                   "as a capture folder (txt format) with the ground-truth maps (16-bit, "
+                   "clamped) in OUT/maps; OUT must not hold another capture")
     p.add_argument("--video", metavar="FILE.mp4",
                    help="relighting video: the flash moves over the sample (relative to OUT)")
     p.add_argument("--frames", type=int, default=72, help="frames of --video (default 72)")
@@ -193,8 +222,12 @@ def render_command(args: argparse.Namespace) -> int:
     source = Path(args.source)
     latent = None
     model = None
+    if args.capture and Path(args.capture).resolve() == Path(args.out).resolve():
+        raise MganError("--out must not be the --capture folder (its photos would be "
+                        "overwritten)")
     if _is_latent_file(source):
         latent = load_latent(source)
+        single_material(latent, str(source))
         model = load_model(args.model, required=latent.maps is None)
         maps = latent_maps(latent, model, str(source))[0]
         if args.resolution and maps.shape[-1] != args.resolution:
@@ -204,7 +237,7 @@ def render_command(args: argparse.Namespace) -> int:
             log.info("--model is not used: %s is a set of maps", source)
         maps = load_maps(source, args.resolution)
     clamps = CLAMP_PRESETS[args.clamps] if args.clamps else \
-        (model.clamps if model is not None else M.PAPER_CLAMPS)
+        (latent_clamps(latent, model) if latent is not None else M.PAPER_CLAMPS)
     res = maps.shape[-1]
 
     # the main views: a capture, else the latent's geometry, else synthetic views
@@ -220,14 +253,14 @@ def render_command(args: argparse.Namespace) -> int:
                       else np.full(3, DEFAULT_LIGHT_POWER), latent.image_size,
                       source=f"{source} (fitted views)")
     size = args.image_size or (cap.image_size if cap is not None else 6.848)
-    power = args.light_power or (float(np.mean(cap.light_power)) if cap is not None
-                                 else DEFAULT_LIGHT_POWER)
+    power = np.full(3, args.light_power) if args.light_power else \
+        (cap.light_power if cap is not None else np.full(3, DEFAULT_LIGHT_POWER))
     synthetic = None
     if args.views:
         pos = grid_views(args.distance, args.spacing) if args.views == "grid3x3" else \
             orbit_views(args.num_views, args.distance, args.spacing)
-        synthetic = Capture(np.zeros((len(pos), 3, 1, 1), np.float32), pos, pos,
-                            np.full(3, power), size, source="--views")
+        synthetic = Capture(np.zeros((len(pos), 3, 1, 1), np.float32), pos, pos, power, size,
+                            source="--views")
     if cap is None and synthetic is None:
         raise MganError("give --capture DIR (render its views) or --views grid3x3|orbit"
                         + (" (this latent stores no capture geometry)" if latent else ""))
@@ -236,6 +269,9 @@ def render_command(args: argparse.Namespace) -> int:
     if args.save_capture and photos is not None:
         raise MganError("--save-capture writes synthetic renders as a capture: use it with "
                         "--views, not --capture")
+    if args.save_capture:
+        from .capture import check_capture_target
+        check_capture_target(args.out, cap.num_views)   # refuse before any work is written
 
     renders = render_flash(maps, cap.camera_pos, cap.light_pos, cap.light_power,
                            cap.image_size, clamps=clamps)
@@ -259,7 +295,8 @@ def render_command(args: argparse.Namespace) -> int:
     if args.save_capture:
         save_capture(out, Capture(renders, cap.camera_pos, cap.light_pos, cap.light_power,
                                   cap.image_size, source=str(out)), bits=args.bits)
-        save_maps(out / "maps", maps, bits=16)   # ground truth: 16-bit, not re-quantized
+        # ground truth: what was rendered (clamped), 16-bit, not re-quantized to 8 bits
+        save_maps(out / "maps", M.clamp(maps, clamps), bits=16, clamps=clamps)
     else:
         for name, img in zip(cap.names, renders):
             write_image(out / f"{name}.png", img, bits=args.bits)

@@ -1,7 +1,8 @@
 """``mgan-render`` sub-commands that work in latent space: sample, morph, vary, refine.
 
-All of them run with onnxruntime and numpy only. Each writes latents (latent.npz), maps and a
-contact sheet so that results can be looked at before they are used.
+All of them run with onnxruntime and numpy only. sample, vary and refine write latents
+(latent.npz) and maps; every command writes a picture (contact sheet, strip or comparison)
+so that results can be looked at before they are used.
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ import numpy as np
 
 from . import maps as M
 from .capture import load_capture
-from .cli import _write_video, image_grid, latent_maps, load_model, material_row, view_metrics
+from .cli import (_write_video, clamps_extra, image_grid, latent_clamps, latent_maps, load_model,
+                  material_row, single_material, view_metrics)
 from .cliutil import parse_index_list
 from .errors import MganError
 from .fileio import write_image, write_json
@@ -101,8 +103,9 @@ def _seeds(text: str) -> list[int]:
     return seeds
 
 
-def _latent_for(model, w_plus, noise, **kw) -> Latent:
-    return Latent(w_plus, noise, model=model.name, model_sha256=model.model_sha256, **kw)
+def _latent_for(model, w_plus, noise, extra=None, **kw) -> Latent:
+    return Latent(w_plus, noise, model=model.name, model_sha256=model.model_sha256,
+                  extra={**clamps_extra(model.clamps), **(extra or {})}, **kw)
 
 
 def _save_material(folder: Path, lat: Latent, maps: np.ndarray, clamps) -> None:
@@ -172,7 +175,8 @@ def morph_command(args) -> int:
     frames, rows_latent, rows_naive = [], [], []
     for t in np.linspace(0.0, 1.0, args.steps):
         if use_z:
-            psi = float(a.extra.get("truncation", 1.0))
+            psi = (1 - t) * float(a.extra.get("truncation", 1.0)) + \
+                t * float(b.extra.get("truncation", 1.0))
             w_plus = model.w_plus_from_z(slerp(a.extra["z"], b.extra["z"], t), psi)
         else:
             w_plus = (1 - t) * a.w_plus + t * b.w_plus
@@ -191,7 +195,7 @@ def morph_command(args) -> int:
                                                [r[4] for r in rows_naive]]))
     written = ""
     if args.video:
-        held = np.concatenate([np.repeat(np.stack(frames), 3, axis=0)])
+        held = np.repeat(np.stack(frames), 3, axis=0)   # 3 video frames per step
         written = f", {_write_video(out / args.video, held)}"
     write_json(out / "morph.json", {"a": str(args.a), "b": str(args.b), "steps": args.steps,
                                     "space": "z (slerp)" if use_z else "W+ and noise (lerp)",
@@ -206,6 +210,7 @@ def vary_command(args) -> int:
     t0 = time.perf_counter()
     model = load_model(args.model)
     lat = load_latent(args.latent)
+    single_material(lat, args.latent)
     model.check_latent(lat, args.latent)
     seeds = _seeds(args.seeds)
     split = model.num_ws // 2 if args.split is None else args.split
@@ -242,8 +247,9 @@ def vary_command(args) -> int:
 def refine_command(args) -> int:
     t0 = time.perf_counter()
     lat = load_latent(args.latent)
+    single_material(lat, args.latent)
     model = load_model(args.model, required=lat.maps is None)
-    clamps = model.clamps if model is not None else M.PAPER_CLAMPS
+    clamps = latent_clamps(lat, model)
     maps = latent_maps(lat, model, args.latent)[0]
     cap = load_capture(args.capture, maps.shape[-1])
     hold_idx = parse_index_list(args.holdout, "--holdout") if args.holdout else []
@@ -259,10 +265,13 @@ def refine_command(args) -> int:
     if args.iters < 1:
         raise MganError(f"--iters must be >= 1, found {args.iters}")
     progress = _progress(args.iters, args.quiet)
-    result = refine_maps(maps, fit, holdout=hold, callback=progress,
-                         config=RefineConfig(iterations=args.iters,
-                                             prior_weight=args.prior_weight, clamps=clamps))
-    progress.close()
+    try:
+        result = refine_maps(maps, fit, holdout=hold, callback=progress,
+                             config=RefineConfig(iterations=args.iters,
+                                                 prior_weight=args.prior_weight,
+                                                 clamps=clamps))
+    finally:
+        progress.close()
     out = Path(args.out)
     save_maps(out / "maps", result.maps, clamps=clamps)
     save_maps(out / "maps16", result.maps, bits=16, clamps=clamps)
@@ -270,7 +279,8 @@ def refine_command(args) -> int:
                      maps=result.maps[None], loss=result.loss_history[-1]
                      if result.loss_history else None, camera_pos=cap.camera_pos,
                      light_pos=cap.light_pos, light_power=cap.light_power,
-                     image_size=cap.image_size, extra={"refined": np.array(True)})
+                     image_size=cap.image_size,
+                     extra={**lat.extra, **clamps_extra(clamps), "refined": np.array(True)})
     save_latent(out / "latent.npz", refined)
     renders = render_flash(result.maps, cap.camera_pos, cap.light_pos, cap.light_power,
                            cap.image_size, clamps=clamps)

@@ -91,6 +91,16 @@ def validate(lat: Latent, where: str = "latent") -> None:
                               f"found {list(n.shape)}")
         if not np.all(np.isfinite(n)):
             raise LatentError(f"{where}: {noise_name(i)} contains NaN or infinite values")
+    for key, shape in (("camera_pos", (-1, 3)), ("light_pos", (-1, 3)), ("light_power", (3,))):
+        v = getattr(lat, key)
+        if v is not None:
+            v = np.asarray(v)
+            if v.ndim != len(shape) or v.shape[-1] != shape[-1] or not np.all(np.isfinite(v)):
+                raise LatentError(f"{where}: {key} must be finite {list(shape)}, found "
+                                  f"{list(v.shape)}")
+    if (lat.camera_pos is not None and lat.light_pos is not None
+            and np.shape(lat.camera_pos) != np.shape(lat.light_pos)):
+        raise LatentError(f"{where}: camera_pos and light_pos have different shapes")
     if lat.maps is not None:
         m = np.asarray(lat.maps)
         if m.ndim != 4 or m.shape[1] != 9 or m.shape[0] != w.shape[0]:
@@ -174,7 +184,11 @@ def load_latent(path: str | os.PathLike) -> Latent:
     if str(data.get("format", "")) != FORMAT:
         raise LatentError(f"{path}: not a latent file (format {str(data.get('format'))!r}, "
                           f"expected {FORMAT!r})")
-    version = int(data.get("format_version", -1))
+    v = data.get("format_version")
+    if v is None or v.shape != () or not np.issubdtype(v.dtype, np.integer):
+        raise LatentError(f"{path}: format_version must be an integer, found "
+                          f"{None if v is None else v.tolist()!r}")
+    version = int(v)
     if version > FORMAT_VERSION:
         raise LatentError(f"{path}: latent format version {version} is newer than this "
                           f"toolkit reads ({FORMAT_VERSION}); upgrade the toolkit")
@@ -188,8 +202,18 @@ def load_latent(path: str | os.PathLike) -> Latent:
     extra = {k: v for k, v in data.items() if k not in STANDARD_KEYS and not NOISE_KEY.match(k)}
 
     def opt(key, conv):
-        return conv(data[key]) if key in data else None
+        if key not in data:
+            return None
+        try:
+            return conv(data[key])
+        except (TypeError, ValueError):
+            raise LatentError(f"{path}: {key} has the wrong type or shape "
+                              f"({data[key].dtype}, {list(data[key].shape)})") from None
 
+    for key in ("w_plus",) + tuple(noise_name(i) for i in idx) + (("maps",) if "maps" in data
+                                                                  else ()):
+        if not np.issubdtype(data[key].dtype, np.floating):
+            raise LatentError(f"{path}: {key} must be float, found {data[key].dtype}")
     try:
         return Latent(
             w_plus=data["w_plus"], noise=noise, model=str(data.get("model", "")),

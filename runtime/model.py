@@ -20,7 +20,6 @@ with the batch axis as -1), ``channel_layout``, ``clamps``, ``graphs`` (``{"mapp
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 from dataclasses import dataclass
@@ -30,6 +29,7 @@ import numpy as np
 
 from . import maps as M
 from .errors import ModelError
+from .fileio import read_json
 from .latent import Latent, check_compatible, noise_name
 
 log = logging.getLogger(__name__)
@@ -58,20 +58,63 @@ def read_manifest(bundle: str | os.PathLike) -> dict:
         raise ModelError(f"{bundle}: model bundle folder not found")
     if not path.is_file():
         raise ModelError(f"{bundle}: not a model bundle (no {MANIFEST})")
-    try:
-        man = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as e:
-        raise ModelError(f"{path}: unreadable manifest ({e})") from None
+    man = read_json(path, ModelError)
     if not isinstance(man, dict) or man.get("format") != BUNDLE_FORMAT:
         raise ModelError(f"{path}: not an mgan model bundle (format "
                          f"{man.get('format') if isinstance(man, dict) else None!r})")
-    if int(man.get("format_version", -1)) > BUNDLE_VERSION:
-        raise ModelError(f"{path}: bundle format version {man['format_version']} is newer than "
-                         f"this toolkit reads ({BUNDLE_VERSION}); upgrade the toolkit")
+    version = man.get("format_version")
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise ModelError(f"{path}: format_version must be an integer, found {version!r}")
+    if version > BUNDLE_VERSION:
+        raise ModelError(f"{path}: bundle format version {version} is newer than this toolkit "
+                         f"reads ({BUNDLE_VERSION}); upgrade the toolkit")
     missing = [k for k in REQUIRED_KEYS if k not in man]
     if missing:
         raise ModelError(f"{path}: manifest lacks {missing}")
+    _check_manifest_values(path, man)
     return man
+
+
+def _check_manifest_values(path: Path, man: dict) -> None:
+    """Types and cross-references of the manifest (everything later code relies on)."""
+    def fail(what):
+        raise ModelError(f"{path}: {what}")
+
+    for key in ("resolution", "img_channels", "z_dim", "w_dim", "num_ws"):
+        if not isinstance(man[key], int) or man[key] < 1:
+            fail(f"{key} must be a positive integer, found {man[key]!r}")
+    if man["img_channels"] != M.NUM_CHANNELS:
+        fail(f"img_channels is {man['img_channels']}, this toolkit's maps have "
+             f"{M.NUM_CHANNELS}")
+    layout = man.get("channel_layout")
+    if layout is not None and layout != M.CHANNEL_LAYOUT:
+        fail(f"channel_layout {layout} differs from this toolkit's {M.CHANNEL_LAYOUT}")
+    noise = man["noise"]
+    if not isinstance(noise, list) or not all(
+            isinstance(n, dict) and isinstance(n.get("name"), str)
+            and isinstance(n.get("shape"), list) and len(n["shape"]) == 4 for n in noise):
+        fail("noise must be a list of {name, shape [N, 1, r, r]}")
+    if [n["name"] for n in noise] != [noise_name(i) for i in range(len(noise))]:
+        fail(f"noise inputs must be named noise_00 ... in order, found "
+             f"{[n['name'] for n in noise]}")
+    try:
+        M.Clamps.from_dict(man["clamps"])
+    except (TypeError, ValueError, AttributeError):
+        fail(f"clamps must map albedo/normal/roughness/specular to [lo, hi], found "
+             f"{man['clamps']!r}")
+    graphs = man["graphs"]
+    for key in ("mapping", "synthesis"):
+        g = graphs.get(key) if isinstance(graphs, dict) else None
+        if not (isinstance(g, dict) and isinstance(g.get("file"), str)
+                and isinstance(g.get("inputs"), dict) and isinstance(g.get("outputs"), dict)):
+            fail(f"graphs.{key} must give file, inputs and outputs")
+    ws = man["w_stats"]
+    if not (isinstance(ws, dict) and isinstance(ws.get("file"), str)):
+        fail("w_stats must give its file")
+    files = man["files"]
+    needed = [graphs["mapping"]["file"], graphs["synthesis"]["file"], ws["file"]]
+    if not isinstance(files, dict) or any(f not in files for f in needed):
+        fail(f"files must list the sha256 of {needed}")
 
 
 def verify_files(bundle: Path, man: dict) -> None:

@@ -72,6 +72,8 @@ def refine_maps(maps: np.ndarray, capture: Capture, *, prior: np.ndarray | None 
     Returns:
         :class:`RefineResult`.
     """
+    if not (np.isfinite(config.prior_weight) and config.prior_weight >= 0):
+        raise MganError(f"refine: prior weight must be >= 0, found {config.prior_weight}")
     maps = M.check_maps(maps).astype(np.float32)
     if maps.ndim == 4:
         maps = maps[0]
@@ -93,13 +95,12 @@ def refine_maps(maps: np.ndarray, capture: Capture, *, prior: np.ndarray | None 
 
     def fun(x):
         t = x.astype(np.float32).reshape(1, *shape)
-        # the image term's gradient needs the render first: render, then VJP with it
-        img = render_flash(t, capture.camera_pos, capture.light_pos, capture.light_power,
-                           capture.image_size, clamps=clamps, geometry=geo)
+        # one render: the VJP asks for d(loss)/d(image) once it has the image
+        img, g = render_flash_vjp(t, capture.camera_pos, capture.light_pos,
+                                  capture.light_power, capture.image_size,
+                                  lambda im: (2.0 / npix) * (im - photos), clamps=clamps,
+                                  geometry=geo)
         diff = img - photos
-        g_img = (2.0 / npix) * diff
-        _, g = render_flash_vjp(t, capture.camera_pos, capture.light_pos, capture.light_power,
-                                capture.image_size, g_img, clamps=clamps, geometry=geo)
         d = t[0] - prior
         loss = float(np.mean(diff.astype(np.float64) ** 2) + w_prior * np.mean(d * d))
         grad = g[0] + (2.0 * w_prior / d.size) * d
@@ -108,24 +109,31 @@ def refine_maps(maps: np.ndarray, capture: Capture, *, prior: np.ndarray | None 
 
     it = [0]
     last = [None, None]      # the latest evaluated point and its loss (no re-evaluation)
+    best = [x0, np.inf]      # the best accepted iterate, kept when the run is interrupted
 
     def cb(xk):
         it[0] += 1
         loss = last[1] if last[0] is not None and np.array_equal(last[0], xk) \
             else fun(xk)[0]
         history.append(loss)
+        if loss < best[1]:
+            best[0], best[1] = xk.copy(), loss
         if callback is not None:
             callback(it[0], loss)
 
     before = _image_rmse(maps, capture, clamps)
     hold_before = _image_rmse(maps, holdout, clamps) if holdout is not None else None
     t0 = time.perf_counter()
-    # a callback raising StopIteration ends the run with the current point (scipy >= 1.11)
-    res = scipy.optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds,
-                                  callback=cb, options={"maxiter": int(config.iterations),
-                                                        "maxcor": int(config.history)})
-    message = str(res.message)
-    out = res.x.astype(np.float32).reshape(shape)
+    # a callback raising StopIteration ends the run with the current point (scipy >= 1.11);
+    # Ctrl-C keeps the best iterate so far
+    try:
+        res = scipy.optimize.minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=bounds,
+                                      callback=cb, options={"maxiter": int(config.iterations),
+                                                            "maxcor": int(config.history)})
+        message, x = str(res.message), res.x
+    except KeyboardInterrupt:
+        message, x = "interrupted: the best iterate so far is kept", best[0]
+    out = x.astype(np.float32).reshape(shape)
     result = RefineResult(
         maps=out, loss_history=history, fit_rmse_before=before,
         fit_rmse_after=_image_rmse(out, capture, clamps),

@@ -78,6 +78,7 @@ class FlashGeometry:
             np.divide(1, inv, out=inv)
             return dx * inv, dy * inv, dz * inv, d2
 
+        self.num_views, self.shape = len(cam), (height, width)
         self.vx, self.vy, self.vz, d2 = unit(cam)
         self.collocated = np.array_equal(cam, light)
         if self.collocated:
@@ -104,9 +105,7 @@ def flash_geometry(camera_pos, light_pos, image_size: float, height: int, width:
     if cam.shape != light.shape:
         raise CaptureError(f"render: {len(cam)} camera positions but {len(light)} light "
                            f"positions")
-    g = FlashGeometry(cam, light, height, width, float(image_size), np.dtype(dtype).type)
-    g.num_views, g.shape = len(cam), (height, width)
-    return g
+    return FlashGeometry(cam, light, height, width, float(image_size), np.dtype(dtype).type)
 
 
 def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_out,
@@ -191,7 +190,7 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
         return out, None
 
     # ---- backward -------------------------------------------------------------------------
-    go = np.asarray(grad_out, dtype)
+    go = np.asarray(grad_out(out) if callable(grad_out) else grad_out, dtype)
     if linear:
         gL = go
     else:
@@ -311,7 +310,8 @@ def render_flash_vjp(maps: np.ndarray, camera_pos, light_pos, light_power, image
     Args:
         maps, camera_pos, light_pos, light_power, image_size, clamps, linear, geometry: as
             :func:`render_flash`.
-        grad_output: ``[N, 3, H, W]``, d(loss)/d(image).
+        grad_output: ``[N, 3, H, W]``, d(loss)/d(image); or a function of the image that
+            returns it (one render for loss and gradient, as an optimizer needs).
 
     Returns:
         ``(image, grad_maps)``: the image of :func:`render_flash` and d(loss)/d(maps) with the
@@ -323,7 +323,7 @@ def render_flash_vjp(maps: np.ndarray, camera_pos, light_pos, light_power, image
                                                         light_power, image_size)
     n = len(cam)
     expected = (n, 3) + maps.shape[2:]
-    if np.shape(grad_output) != expected:
+    if not callable(grad_output) and np.shape(grad_output) != expected:
         raise MapsError(f"render_flash_vjp: grad_output must have shape {list(expected)}, "
                         f"found {list(np.shape(grad_output))}")
     _check_geometry(geometry, maps, n)

@@ -108,3 +108,32 @@ def test_grid_views():
     np.testing.assert_array_equal(g[0], [-3, 3, 16])     # top-left first (raster order)
     np.testing.assert_array_equal(g[4], [0, 0, 16])
     np.testing.assert_array_equal(g[8], [3, -3, 16])
+
+
+def test_views_are_in_numeric_order(tmp_path, rng):
+    imgs = rng.uniform(0, 1, (11, 3, 8, 8)).astype(np.float32)
+    cam = np.stack([np.arange(11.0), np.zeros(11), np.full(11, 16.0)], 1)
+    save_capture(tmp_path / "c", Capture(imgs, cam, cam, 1500, 5.0))
+    got = load_capture(tmp_path / "c", None)
+    assert got.names == [f"{i:02d}" for i in range(11)]
+    np.testing.assert_allclose(got.images[10], imgs[10], atol=1 / 255)
+    write_image(tmp_path / "c" / "3.png", imgs[0])       # 3.png beside 03.png
+    with pytest.raises(CaptureError, match="same view number"):
+        load_capture(tmp_path / "c", None)
+
+
+@pytest.mark.parametrize("patch,message", [
+    ({"idx": 5}, "idx must be a list"),
+    ({"idx": [0, 12]}, "idx 12 has no camera_pos row"),
+    ({"target_dir": 3}, "target_dir must be a folder name"),
+])
+def test_bad_json_fields(tmp_path, patch, message):
+    d = json.loads((YELLOW_BOX / "optim.json").read_text())
+    d.update(patch)
+    d["target_dir"] = d["target_dir"] if "target_dir" not in patch else patch["target_dir"]
+    if isinstance(d["target_dir"], str):
+        d["target_dir"] = str(YELLOW_BOX / d["target_dir"])
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(d))
+    with pytest.raises(CaptureError, match=message):
+        load_capture(p, 16)

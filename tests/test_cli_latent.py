@@ -144,3 +144,27 @@ def test_bad_input(bundle, samples, tmp_path, capsys, cmd, message):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0], err
     assert not out.exists()
+
+
+def test_a_refined_latent_renders_its_refined_maps(bundle, samples, tmp_path):
+    lat = load_latent(samples / "seed0000" / "latent.npz")
+    refined = Latent(lat.w_plus, lat.noise, model=lat.model, model_sha256=lat.model_sha256,
+                     maps=np.zeros_like(lat.maps), extra={"refined": np.array(True)})
+    save_latent(tmp_path / "refined.npz", refined)
+    out = tmp_path / "o"
+    assert main([str(tmp_path / "refined.npz"), "--model", str(bundle[0]), "--views", "grid3x3",
+                 "--out", str(out), "-q"]) == 0
+    from mgan_runtime.mapio import load_maps
+    np.testing.assert_allclose(load_maps(out / "maps16"), 0, atol=1e-4)
+
+
+def test_manifest_with_bad_graphs_is_one_error(bundle, tmp_path):
+    import shutil
+    from mgan_runtime.errors import ModelError
+    b = tmp_path / "b"
+    shutil.copytree(bundle[0], b)
+    man = json.loads((b / "manifest.json").read_text())
+    man["graphs"] = {}
+    (b / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ModelError, match="graphs.mapping must give"):
+        Model.load(b)

@@ -10,7 +10,8 @@ import pytest
 from helpers import REPO, YELLOW_BOX
 from mgan_runtime.capture import load_capture
 from mgan_runtime.cli import main
-from mgan_runtime.fileio import read_image
+from mgan_runtime import maps as M
+from mgan_runtime.fileio import read_image, write_image
 from mgan_runtime.mapio import load_maps
 
 EXAMPLE = REPO / "examples" / "metalplates006"
@@ -38,7 +39,17 @@ def test_synthetic_grid_capture_round_trip(tmp_path):
     assert cap.num_views == 9 and cap.image_size == 6.848
     np.testing.assert_allclose(cap.camera_pos[0], [-3, 3, 16])
     gt = load_maps(out / "maps")
-    np.testing.assert_allclose(gt, load_maps(src, 64), atol=1 / 65535 * 4)
+    # the ground truth is what was rendered: the maps after the (paper) clamps
+    np.testing.assert_allclose(gt, M.clamp(load_maps(src, 64)), atol=1 / 65535 * 4)
+    assert json.loads((out / "maps" / "maps.json").read_text())["clamps"]["roughness"] == \
+        [-0.3, 1.0]
+    # a second capture into the same folder with other views is refused, nothing written
+    before = sorted(p.name for p in out.iterdir())
+    write_image(out / "12.png", np.zeros((3, 8, 8)))
+    assert main([str(src), "--resolution", "64", "--views", "grid3x3", "--out", str(out),
+                 "--save-capture", "-q"]) == 2
+    (out / "12.png").unlink()
+    assert sorted(p.name for p in out.iterdir()) == before
     again = tmp_path / "again"
     assert main([str(out / "maps"), "--capture", str(out), "--out", str(again), "-q"]) == 0
     assert json.loads((again / "metrics.json").read_text())["mean_rmse"] < 0.003
@@ -77,6 +88,14 @@ def test_bad_input_is_one_line_exit_2_nothing_written(tmp_path, args, message):
     assert len(lines) == 1 and lines[0].startswith("mgan-render: error:"), r.stderr
     assert message in lines[0]
     assert not out.exists()
+
+
+def test_out_must_not_be_the_capture(tmp_path):
+    import shutil
+    cap = tmp_path / "cap"
+    shutil.copytree(EXAMPLE, cap)
+    r = run_cli(EXAMPLE / "maps", "--capture", cap, "--out", cap)
+    assert r.returncode == 2 and "must not be the --capture folder" in r.stderr
 
 
 def test_mismatched_capture_is_rejected(tmp_path):

@@ -70,3 +70,19 @@ def test_bad_latents(tmp_path, rng):
     (tmp_path / "trunc.npz").write_bytes((tmp_path / "l.npz").read_bytes()[:100])
     with pytest.raises(LatentError, match="not a readable .npz"):
         load_latent(tmp_path / "trunc.npz")
+
+
+def test_wrongly_typed_values(tmp_path, rng):
+    lat = make(rng)
+    save_latent(tmp_path / "l.npz", lat)
+    with np.load(tmp_path / "l.npz") as z:
+        d = dict(z)
+    for key, value, message in (("w_plus", np.array(["a"]), "w_plus must be float"),
+                                ("loss", np.zeros(3), "loss has the wrong type"),
+                                ("format_version", np.array("one"), "format_version must be")):
+        bad = {**d, key: value}
+        np.savez(tmp_path / "bad.npz", **bad)
+        with pytest.raises(LatentError, match=message):
+            load_latent(tmp_path / "bad.npz")
+    with pytest.raises(LatentError, match="camera_pos must be"):
+        make(rng, camera_pos=np.zeros(2))
