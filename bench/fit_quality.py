@@ -1,0 +1,292 @@
+"""Fitting quality against ground truth: GAN prior vs per-pixel baseline; prints JSON.
+
+    python bench/fit_quality.py [--model CKPT] [--iters 2000] [--resolution 256] [--vgg FILE]
+    python bench/fit_quality.py --study fallback      # effect of the weight-free feature term
+
+Benchmark: materials not used to train the model, procedural (one per family of
+``mgan_training.procedural``, from benchmark seeds ``[0x4D47, 0xB3, i]``, which the training
+data never draws: it seeds items with ``[seed, index]``) and the shared CC0 library's materials
+that the default model's training leaves out (``models/default/HELDOUT.csv``, rows whose use says
+"fit quality": ambientCG, Poly Haven and 3dtextures maps converted by ``load_maps``; or
+``--library source/name,...``), rendered at the real
+3x3 geometry of ``../shared/data/captures/yellow_box`` (its calibration JSON: camera and light
+positions, light power, image size). Each is fitted with views 0-6 and evaluated on views 7-8
+(held-out RMSE, gamma space) and on the maps (RMSE of albedo, normal (n+1)/2, roughness,
+specular), with ``--prior gan`` (latent fit through the model) and ``--prior none`` (per-pixel
+Adam, the classic baseline) in the same run, with the same loss and iterations. The real
+yellow_box capture is fitted the same way (held-out RMSE only: it has no ground truth).
+
+Target (with the default model): mean held-out RMSE and mean map RMSE of the GAN prior each at
+most 0.8 times the per-pixel baseline's. ``--model`` defaults to ``models/default/``.
+
+``--study fallback`` needs no model: with a small random generator it fits synthetic captures
+(targets inside the generator's range) and, per pixel, the bundled metalplates006 material, with
+the feature term off and with the weight-free pyramid term at several weights, and reports the
+held-out RMSE of each.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mgan_runtime import maps as M
+from mgan_runtime.capture import Capture, grid_views, load_capture
+from mgan_runtime.errors import MganError
+from mgan_runtime.mapio import load_maps
+from mgan_runtime.metrics import rmse
+from mgan_runtime.render import render_flash as np_render
+from mgan_training import fit as F
+from mgan_training.vgg import PyramidFeatures, load_feature_extractor
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "data"
+YELLOW_BOX = SHARED / "captures" / "yellow_box"
+LIBRARY = SHARED / "materials"
+HELDOUT_CSV = REPO / "models" / "default" / "HELDOUT.csv"
+BENCH_SEED = (0x4D47, 0xB3)
+FIT_VIEWS = list(range(7))
+HOLDOUT = [7, 8]
+
+
+def yellow_box_geometry() -> dict:
+    d = json.loads((YELLOW_BOX / "optim_latent_256.json").read_text())
+    cam = np.array(d["camera_pos"], np.float64)
+    return {"camera_pos": cam, "light_pos": np.array(d.get("light_pos", cam), np.float64),
+            "light_power": np.broadcast_to(np.array(d["light_pow"], np.float64), (3,)).copy(),
+            "image_size": float(d["im_size"])}
+
+
+def heldout_library(csv_path: Path = HELDOUT_CSV) -> list[str]:
+    """``source/material`` of the held-out library materials marked for fit quality."""
+    import csv
+    if not csv_path.is_file():
+        return []
+    with open(csv_path, newline="", encoding="utf-8") as f:
+        return [f"{r['source']}/{r['material']}" for r in csv.DictReader(f)
+                if "fit quality" in r.get("use", "")]
+
+
+def materials(resolution: int, n_proc: int, library: list[str]) -> list[tuple[str, np.ndarray]]:
+    from mgan_training import procedural
+    out = []
+    fams = procedural.FAMILIES
+    for i in range(n_proc):
+        fam = fams[i % len(fams)]
+        maps = procedural.sample_material(resolution, [*BENCH_SEED, i], fam)
+        out.append((f"procedural/{fam}-{i}", maps))
+    for name in library:
+        path = LIBRARY / name
+        if not path.is_dir():
+            print(f"fit_quality: library material {name} not found, skipped", file=sys.stderr)
+            continue
+        out.append((name, load_maps(path, resolution)))
+    return out
+
+
+def render_capture(maps: np.ndarray, geo: dict) -> Capture:
+    imgs = np_render(maps, geo["camera_pos"], geo["light_pos"], geo["light_power"], geo["image_size"])
+    return Capture(imgs, geo["camera_pos"], geo["light_pos"], geo["light_power"], geo["image_size"])
+
+
+def heldout_rmse(maps, cap: Capture, clamps) -> float:
+    hold = cap.select(HOLDOUT)
+    r = np_render(maps, hold.camera_pos, hold.light_pos, hold.light_power, hold.image_size,
+                  clamps=clamps)
+    return rmse(r, hold.images)
+
+
+def fit_both(cap: Capture, ctx: dict) -> dict:
+    views = F.Views.from_capture(cap.select(FIT_VIEWS), ctx["device"])
+    out = {}
+    t = time.perf_counter()
+    r = F.fit_latent(ctx["G"], views, ctx["fit_cfg"], ctx["extractor"], ctx["starts"])
+    out["gan"] = {"maps": r.maps, "seconds": time.perf_counter() - t, "start": r.start,
+                  "status": r.status}
+    t = time.perf_counter()
+    p = F.fit_pixels(views, ctx["pixel_cfg"], ctx["extractor"])
+    out["none"] = {"maps": p.maps, "seconds": time.perf_counter() - t, "status": p.status}
+    return out
+
+
+def _mean(rows, key, sub=None):
+    vals = [(r[key][sub] if sub else r[key]) for r in rows]
+    return float(np.mean(vals)) if vals else None
+
+
+def benchmark(args) -> dict:
+    from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint
+    from mgan_training.fit_cli import resolve_model_path
+
+    device = F.resolve_device(args.device)
+    model_path = resolve_model_path(args.model)
+    ckpt = load_checkpoint(model_path)
+    G = generator_from_checkpoint(ckpt, source=str(model_path)).to(device).eval().requires_grad_(False)
+    res = G.config.resolution
+    precision = F.resolve_precision(args.precision, device, res)
+    extractor = load_feature_extractor(args.vgg)
+    starts = F.initial_latents(G, ckpt.get("latents"), seed=0)
+    ctx = {"device": device, "G": G, "extractor": extractor, "starts": starts,
+           "fit_cfg": F.FitConfig(iterations=args.iters, precision=precision,
+                                  select_iterations=min(80, max(1, args.iters // 4))),
+           "pixel_cfg": F.PixelFitConfig(iterations=args.iters, precision=precision)}
+    geo = yellow_box_geometry()
+    n_proc = args.procedural
+    library = [a for a in args.library.split(",") if a] if args.library is not None \
+        else heldout_library()
+    rows = []
+    t0 = time.perf_counter()
+    for name, gt in materials(res, n_proc, library):
+        cap = render_capture(gt, geo)
+        fits = fit_both(cap, ctx)
+        row = {"material": name}
+        for prior, f in fits.items():
+            row[prior] = {"heldout_rmse": heldout_rmse(f["maps"], cap, M.PAPER_CLAMPS),
+                          "map_rmse": F.map_rmse(f["maps"], gt), "seconds": f["seconds"],
+                          "status": f["status"], **({"start": f["start"]} if "start" in f else {})}
+        rows.append(row)
+        print(json.dumps({"material": name, **{p: {"heldout": row[p]["heldout_rmse"],
+                                                   "map": row[p]["map_rmse"]["mean"]}
+                                               for p in ("gan", "none")}}), file=sys.stderr, flush=True)
+    means = {}
+    for prior in ("gan", "none"):
+        pr = [r[prior] for r in rows]
+        means[prior] = {"heldout_rmse": _mean(pr, "heldout_rmse"),
+                        "map_rmse": {k: _mean(pr, "map_rmse", k) for k in
+                                     ("albedo", "normal", "roughness", "specular", "mean")}}
+    ratio = {}
+    if rows:
+        ratio = {"heldout_rmse": means["gan"]["heldout_rmse"] / means["none"]["heldout_rmse"],
+                 "map_rmse": means["gan"]["map_rmse"]["mean"] / means["none"]["map_rmse"]["mean"]}
+    real = {}
+    if not args.skip_real and YELLOW_BOX.is_dir():
+        cap = load_capture(YELLOW_BOX, res)
+        fits = fit_both(cap, ctx)
+        real = {p: {"heldout_rmse": heldout_rmse(f["maps"], cap, M.PAPER_CLAMPS), "seconds": f["seconds"]}
+                for p, f in fits.items()}
+        real["capture"] = str(YELLOW_BOX)
+    return {
+        "benchmark": "fit_quality",
+        "model": {"path": str(model_path), "kimg": float(ckpt.get("kimg", 0.0)),
+                  "config": G.config.to_dict()},
+        "features": {"kind": getattr(extractor, "kind", "none"), "source": getattr(extractor, "source", "")},
+        "setup": {"geometry": "yellow_box calibration (optim_latent_256.json), 9 views",
+                  "fitted_views": FIT_VIEWS, "holdout_views": HOLDOUT, "iterations": args.iters,
+                  "resolution": res, "precision": precision, "device": str(device),
+                  "procedural_seeds": f"[{BENCH_SEED[0]}, {BENCH_SEED[1]}, i]",
+                  "map_rmse": "RMSE of the encoded map images: albedo, normal (n+1)/2, roughness, specular"},
+        "materials": rows,
+        "mean": means,
+        "ratio_gan_over_none": ratio,
+        "target": {"ratio_at_most": 0.8,
+                   "met": bool(ratio) and ratio["heldout_rmse"] <= 0.8 and ratio["map_rmse"] <= 0.8},
+        "real_capture": real,
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# The fallback study
+
+
+def _small_generator(seed: int = 0):
+    from mgan_training.networks import Generator, GeneratorConfig
+    cfg = GeneratorConfig(resolution=32, z_dim=32, w_dim=32, mapping_layers=2, fmaps_base=512, fmaps_max=32)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        G = Generator(cfg)
+        with torch.no_grad():
+            for layer in G.synthesis.layers:
+                layer.noise_strength.fill_(0.2)
+            for t in G.synthesis.torgbs:
+                t.weight.mul_(0.4)
+            G.w_avg.copy_(G.mapping(torch.randn(2048, cfg.z_dim)).mean(0))
+    return G.eval().requires_grad_(False)
+
+
+def fallback_study(args) -> dict:
+    """Held-out RMSE with the feature term off and with the pyramid term at several weights."""
+    weights = [float(w) for w in args.weights.split(",")]
+    G = _small_generator()
+    pos = grid_views()
+    net = PyramidFeatures()
+    gan_rows = []
+    for seed in range(args.targets):
+        g = torch.Generator().manual_seed(100 + seed)
+        mean = F.mean_latent(G)
+        with torch.no_grad():
+            w = G.mapping(torch.randn(1, G.config.z_dim, generator=g))[:, None]
+            code = F.LatentCode(mean.w_plus + 0.6 * (w - mean.w_plus), G.make_noise(1, "random", generator=g))
+            maps = G.synthesis(code.w_plus, code.noise)[0].numpy()
+        cap = render_capture(maps, {"camera_pos": pos, "light_pos": pos, "light_power": np.full(3, 1500.0),
+                                    "image_size": 6.848})
+        views = F.Views.from_capture(cap.select(FIT_VIEWS))
+        row = {"target": seed}
+        for fw in weights:
+            r = F.fit_latent(G, views, F.FitConfig(iterations=args.iters, feature_weight=fw), net,
+                             {"mean": mean})
+            row[f"w={fw:g}"] = {"heldout_rmse": heldout_rmse(r.maps, cap, M.PAPER_CLAMPS),
+                                "map_rmse": F.map_rmse(r.maps, M.clamp(maps))["mean"]}
+        gan_rows.append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    # per pixel on the bundled example (a real material, not in any generator's range)
+    ex = REPO / "examples" / "metalplates006"
+    res = args.pixel_resolution
+    cap = load_capture(ex, res)
+    gt = load_maps(ex / "maps", res)
+    views = F.Views.from_capture(cap.select(FIT_VIEWS))
+    px = {}
+    for fw in weights:
+        r = F.fit_pixels(views, F.PixelFitConfig(iterations=args.iters, feature_weight=fw), net)
+        px[f"w={fw:g}"] = {"heldout_rmse": heldout_rmse(r.maps, cap, M.PAPER_CLAMPS),
+                           "map_rmse": F.map_rmse(r.maps, gt)["mean"]}
+    mean = {k: {m: float(np.mean([row[k][m] for row in gan_rows])) for m in ("heldout_rmse", "map_rmse")}
+            for k in gan_rows[0] if k != "target"}
+    return {"study": "fallback feature term (weight-free pyramid) vs none",
+            "gan_small_random_generator": {"iterations": args.iters, "resolution": 32,
+                                           "targets": gan_rows, "mean": mean},
+            "per_pixel_metalplates006": {"iterations": args.iters, "resolution": res, **px}}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", help="checkpoint (default models/default/)")
+    p.add_argument("--iters", type=int, default=2000)
+    p.add_argument("--procedural", type=int, default=11, help="procedural materials (default: one per family)")
+    p.add_argument("--library", help="comma-separated source/material of the shared library "
+                   "(default: the fit-quality rows of models/default/HELDOUT.csv)")
+    p.add_argument("--vgg", help="VGG-19 weights (else MGAN_VGG, hub cache, or the fallback)")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"))
+    p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--skip-real", action="store_true", help="leave out the yellow_box capture")
+    p.add_argument("--study", choices=("fallback",), help="run a study instead of the benchmark")
+    p.add_argument("--targets", type=int, default=4, help="fallback study: synthetic targets")
+    p.add_argument("--weights", default="0,0.5,2", help="fallback study: feature weights")
+    p.add_argument("--pixel-resolution", type=int, default=64, help="fallback study: per-pixel size")
+    p.add_argument("--json", help="also write the JSON here")
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        out = fallback_study(args) if args.study == "fallback" else benchmark(args)
+    except MganError as e:
+        print(f"fit_quality: error: {e}", file=sys.stderr)
+        return 2
+    out["loadavg"] = [round(x, 2) for x in os.getloadavg()]
+    text = json.dumps(out, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

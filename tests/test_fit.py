@@ -1,0 +1,686 @@
+"""Fitting (mgan_training.fit, .vgg, .fit_cli): losses, optimizers, strategies, start selection,
+embedding, per-pixel baseline, recovery of a known latent, the mgan-fit outputs, resume, NaN
+and bad input. Small random generators (32 px) keep it fast; VGG weights are random state
+dicts in the two file layouts (the real files are not on this machine)."""
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import REPO
+from mgan_runtime import maps as M
+from mgan_runtime.capture import Capture, grid_views, load_capture, save_capture
+from mgan_runtime.errors import MganError, ModelError
+from mgan_runtime.latent import load_latent
+from mgan_runtime.mapio import load_maps
+from mgan_training import fit as F
+from mgan_training import fit_cli
+from mgan_training import vgg as V
+from mgan_training.checkpoint import save_checkpoint
+from mgan_training.networks import Generator, GeneratorConfig
+from mgan_training.render import render_flash
+
+EXAMPLE = REPO / "examples" / "metalplates006"
+SMALL = GeneratorConfig(resolution=32, z_dim=32, w_dim=32, mapping_layers=2, fmaps_base=512,
+                        fmaps_max=32)
+SIZE = 6.848
+POWER = [1500.0] * 3
+
+
+def small_generator(seed: int = 0) -> Generator:
+    """A random 32-px generator whose noise matters and whose maps mostly stay in [-1, 1]."""
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        G = Generator(SMALL)
+        with torch.no_grad():
+            for layer in G.synthesis.layers:
+                layer.noise_strength.fill_(0.2)
+            for t in G.synthesis.torgbs:
+                t.weight.mul_(0.4)
+            G.w_avg.copy_(G.mapping(torch.randn(2048, SMALL.z_dim)).mean(0))
+    return G.eval().requires_grad_(False)
+
+
+def target_latent(G, alpha=0.5, seed=1) -> F.LatentCode:
+    """A latent between the mean and a random mapped w, with random noise."""
+    g = torch.Generator().manual_seed(seed)
+    mean = F.mean_latent(G)
+    with torch.no_grad():
+        w = G.mapping(torch.randn(1, SMALL.z_dim, generator=g))[:, None]
+    return F.LatentCode(mean.w_plus + alpha * (w - mean.w_plus), G.make_noise(1, "random", generator=g))
+
+
+def synthetic_capture(G, code, views=9) -> tuple[Capture, np.ndarray]:
+    pos = grid_views()[:views]
+    with torch.no_grad():
+        maps = G.synthesis(code.w_plus, code.noise)
+        imgs = render_flash(maps, pos, pos, POWER, SIZE).numpy()
+    return Capture(imgs, pos, pos, POWER, SIZE), M.clamp(maps[0].numpy())
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One torch thread: on this shared 2-core machine two OpenMP threads wait on each other
+    (measured 5x slower under load for these small networks)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def gen():
+    return small_generator()
+
+
+@pytest.fixture(scope="module")
+def target(gen):
+    code = target_latent(gen)
+    cap, maps = synthetic_capture(gen, code)
+    return code, cap, maps
+
+
+@pytest.fixture(scope="module")
+def files(gen, target, tmp_path_factory):
+    """A checkpoint with both initial latents and a capture folder of the synthetic target."""
+    root = tmp_path_factory.mktemp("fit")
+    starts = F.initial_latents(gen, None, embed_iterations=20)
+    latents = {k: {"w_plus": v.w_plus, "noise": v.noise} for k, v in starts.items()}
+    ckpt = root / "small.pt"
+    save_checkpoint(ckpt, G=gen, latents=latents)
+    cap_dir = save_capture(root / "synth", target[1], bits=16)
+    return {"ckpt": ckpt, "capture": cap_dir, "root": root}
+
+
+def _views(cap, idx):
+    return F.Views.from_capture(cap.select(idx))
+
+
+def run_cli(args, capsys):
+    code = fit_cli.main([str(a) for a in args] + ["--threads", "1"])   # see one_thread()
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def _tree(path):
+    return sorted((str(p.relative_to(path)), p.stat().st_mtime_ns) for p in path.rglob("*")) \
+        if path.exists() else []
+
+
+# ---------------------------------------------------------------------------------------------
+# VGG loading and the fallback
+
+
+@pytest.mark.parametrize("layout", ["torchvision", "caffe"])
+def test_vgg_loads_both_layouts(tmp_path, layout):
+    state = V.random_vgg_state(layout, seed=3)
+    assert set(state) == set(V.expected_shapes(layout))
+    assert len(state) == 32
+    if layout == "torchvision":
+        state["classifier.0.weight"] = torch.zeros(4, 4)       # ignored, as in the real file
+    path = tmp_path / (V.TORCHVISION_FILE if layout == "torchvision" else V.CAFFE_FILE)
+    torch.save(state, path)
+    used, found = V.load_vgg_state(path)
+    assert found == layout and len(used) == 20
+    first = "features.0.weight" if layout == "torchvision" else "conv1_1.weight"
+    assert torch.equal(used["conv1_1.weight"], state[first])
+    net = V.load_feature_extractor(path)
+    assert net.kind == f"vgg19-{layout}" and str(path) in net.source
+    feats = net(torch.rand(2, 3, 32, 32))
+    assert [tuple(f.shape) for f in feats] == [(2, 64, 32, 32), (2, 64, 32, 32), (2, 256, 8, 8),
+                                               (2, 512, 4, 4)]
+    assert not any(p.requires_grad for p in net.parameters())
+
+
+def test_vgg_input_normalization():
+    x = torch.rand(1, 3, 8, 8)
+    used = {k: v for k, v in V.random_vgg_state("caffe").items() if k.split(".")[0] in V.USED_CONVS}
+    tv = V.VGGFeatures(used, "torchvision")
+    mean = torch.tensor([0.485, 0.456, 0.406]).reshape(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).reshape(1, 3, 1, 1)   # not the authors' 0.255
+    torch.testing.assert_close(tv.normalize(x), (x - mean) / std)
+    caffe = V.VGGFeatures(used, "caffe")
+    bgr = x[:, [2, 1, 0]]
+    mean_bgr = torch.tensor([0.40760392, 0.45795686, 0.48501961]).reshape(1, 3, 1, 1)
+    torch.testing.assert_close(caffe.normalize(x), (bgr - mean_bgr) * 255)
+
+
+def test_vgg_wrong_layouts(tmp_path):
+    def save(obj, name="w.pth"):
+        torch.save(obj, tmp_path / name)
+        return tmp_path / name
+
+    with pytest.raises(ModelError, match="not a VGG-19 weights file"):
+        V.load_vgg_state(save({"layer.weight": torch.zeros(2)}))
+    vgg16 = {k: v for k, v in V.random_vgg_state("torchvision").items() if not k.startswith("features.16.")}
+    with pytest.raises(ModelError, match="missing.*features.16"):
+        V.load_vgg_state(save(vgg16))
+    bad = V.random_vgg_state("caffe")
+    bad["conv2_1.weight"] = torch.zeros(128, 3, 3, 3)
+    with pytest.raises(ModelError, match="misshaped.*conv2_1"):
+        V.load_vgg_state(save(bad))
+    with pytest.raises(ModelError, match="not a VGG-19 weights file"):
+        V.load_vgg_state(save(torch.zeros(3)))
+    (tmp_path / "text.pth").write_text("hello")
+    with pytest.raises(ModelError, match="cannot read VGG weights"):
+        V.load_vgg_state(tmp_path / "text.pth")
+
+
+def test_find_vgg_weights_and_fallback(tmp_path, caplog):
+    with pytest.raises(ModelError, match="not found"):
+        V.find_vgg_weights(tmp_path / "nope.pth")
+    with pytest.raises(ModelError, match="MGAN_VGG"):
+        V.find_vgg_weights(environ={"MGAN_VGG": str(tmp_path / "nope.pth")})
+    assert V.find_vgg_weights(environ={"TORCH_HOME": str(tmp_path)}) is None
+    hub = tmp_path / "hub" / "checkpoints"
+    hub.mkdir(parents=True)
+    torch.save(V.random_vgg_state("caffe"), hub / V.CAFFE_FILE)
+    assert V.find_vgg_weights(environ={"TORCH_HOME": str(tmp_path)}) == hub / V.CAFFE_FILE
+    env = {"TORCH_HOME": str(tmp_path / "empty")}
+    with caplog.at_level(logging.WARNING, logger="mgan_training.vgg"):
+        net = V.load_feature_extractor(environ=env)
+    assert net.kind == "pyramid" and "weight-free" in caplog.text
+    with pytest.raises(ModelError, match="no VGG-19 weights"):
+        V.load_feature_extractor(environ=env, fallback=False)
+
+
+def test_pyramid_features():
+    net = V.PyramidFeatures()
+    x = torch.rand(2, 3, 32, 32, requires_grad=True)
+    feats = net(x)
+    assert [tuple(f.shape) for f in feats] == [(2, 6, 32, 32), (2, 3, 32, 32), (2, 3, 8, 8), (2, 3, 4, 4)]
+    sum(f.square().sum() for f in feats).backward()
+    assert x.grad.abs().sum() > 0
+    flat = net(torch.full((1, 3, 32, 32), 0.4))
+    assert all(float(f.abs().max()) < 1e-6 for f in flat)   # no structure, no features
+
+
+def test_feature_loss_definition():
+    """L_feat = sum_l w_l^2 sum (phi_l(R) - phi_l(T))^2 / sum_l numel(phi_l(T))."""
+    imgs = torch.rand(3, 3, 32, 32)
+    views = F.Views(imgs, torch.zeros(3, 3), torch.zeros(3, 3), torch.ones(3), 1.0)
+    net = V.PyramidFeatures()
+    loss = F.FitLoss(views, net, pixel_weight=2.0, feature_weight=0.5)
+    renders = torch.rand(6, 3, 32, 32)               # two starts x three views
+    w = (0.1, 0.2, 0.3, 0.4)
+    total, pixel, feature = loss(renders, w)
+    t = net(imgs)
+    for s in range(2):
+        r = net(renders[3 * s:3 * s + 3])
+        want = sum(wl ** 2 * (a - b).square().sum() for wl, a, b in zip(w, r, t)) / sum(x.numel() for x in t)
+        torch.testing.assert_close(feature[s], want)
+        torch.testing.assert_close(pixel[s], (renders[3 * s:3 * s + 3] - imgs).square().mean())
+    torch.testing.assert_close(total, 2.0 * pixel + 0.5 * feature)
+
+
+# ---------------------------------------------------------------------------------------------
+# Optimizers, strategies, start selection
+
+
+def test_sign_step_is_exactly_lr():
+    g = torch.Generator().manual_seed(0)
+    p0 = torch.zeros(1000)
+    grad = torch.randn(1000, generator=g).sign() * torch.logspace(-2, 1.3, 1000)
+    p_sign = p0.clone().requires_grad_(True)
+    p_sign.grad = grad.clone()
+    F.SignAdam([p_sign], lr=0.02).step()
+    step = p_sign.detach() - p0
+    # -lr g / (|g| + 1e-8): +-lr to within eps / |g| <= 1e-6
+    torch.testing.assert_close(step, -0.02 * grad.sign(), rtol=1.5e-6, atol=0)
+    # ... which is what a freshly built Adam does (the authors' code)
+    p0 = torch.randn(1000, generator=g)
+    p_sign = p0.clone().requires_grad_(True)
+    p_sign.grad = grad.clone()
+    F.SignAdam([p_sign], lr=0.02).step()
+    p_adam = p0.clone().requires_grad_(True)
+    p_adam.grad = grad.clone()
+    torch.optim.Adam([p_adam], lr=0.02, betas=(0.9, 0.999)).step()
+    torch.testing.assert_close(p_sign.detach(), p_adam.detach(), rtol=1e-6, atol=1e-7)
+
+
+def test_sign_optimizer_in_a_fit_moves_every_w_entry_by_lr(gen, target):
+    code, cap, _ = target
+    start = F.mean_latent(gen)
+    r = F.fit_latent(gen, _views(cap, range(7)), F.FitConfig(iterations=1, optimizer="sign", strategy=1),
+                     None, {"mean": start})
+    delta = np.abs(r.state.w_plus - start.w_plus.numpy())
+    moved = delta > 0
+    assert moved.mean() > 0.99
+    # lr |g| / (|g| + 1e-8): lr itself except for the tiniest gradients
+    assert np.all(delta[moved] <= 0.02 * (1 + 1e-5)) and np.all(delta[moved] >= 0.019)
+    assert np.median(delta[moved]) == pytest.approx(0.02, rel=2e-5)   # float32 rounding of w
+    assert all(np.array_equal(a, b.numpy()) for a, b in zip(r.state.noise, start.noise))
+
+
+def test_phase_schedules():
+    assert [F.phase_of(1, i) for i in range(3)] == ["w"] * 3
+    assert [F.phase_of(2, i) for i in range(3)] == ["joint"] * 3
+    seq = [F.phase_of(3, i) for i in range(45)]
+    assert seq == (["w"] * 10 + ["noise"] * 10) * 2 + ["w"] * 5
+    assert [F.phase_of(3, i, 2, 3) for i in range(6)] == ["w", "w", "noise", "noise", "noise", "w"]
+    cfg = F.FitConfig()
+    assert F.layer_weights_of(cfg, "w") == pytest.approx((1 / 14, 1 / 14, 4 / 14, 8 / 14))
+    assert F.layer_weights_of(cfg, "noise") == pytest.approx((8 / 19, 8 / 19, 2 / 19, 1 / 19))
+    with pytest.raises(MganError):
+        F.FitConfig(strategy=4)
+
+
+@pytest.mark.parametrize("strategy", [1, 2, 3])
+def test_strategies_update_what_they_say(gen, target, strategy):
+    _, cap, _ = target
+    start = F.mean_latent(gen)
+    snaps = []
+    F.fit_latent(gen, _views(cap, range(7)),
+                 F.FitConfig(iterations=24, strategy=strategy, latent_steps=4, noise_steps=3),
+                 None, {"mean": start}, callback=lambda it, info: snaps.append(info["snapshot"]()))
+    prev_w, prev_n = start.w_plus.numpy(), [n.numpy() for n in start.noise]
+    for it, s in enumerate(snaps):
+        w_changed = not np.array_equal(s.w_plus, prev_w)
+        n_changed = any(not np.array_equal(a, b) for a, b in zip(s.noise, prev_n))
+        phase = F.phase_of(strategy, it, 4, 3)
+        assert s.history[0]["phase"][it] == phase
+        assert w_changed == (phase in ("w", "joint")), it
+        assert n_changed == (phase in ("noise", "joint")), it
+        prev_w, prev_n = s.w_plus, s.noise
+
+
+def test_choose_start_uses_a_smoothed_loss():
+    hist = {"spiky": [5.0, 5.0, 5.0, 5.0, 1.0], "steady": [2.0] * 5}
+    assert F.choose_start(hist, window=1)[0] == "spiky"       # the authors' last-value rule
+    chosen, scores = F.choose_start(hist, window=5)
+    assert chosen == "steady" and scores["spiky"] == pytest.approx(4.2)
+
+
+def test_two_starts_batched_pick_the_better_and_equal_row_by_row(gen, target):
+    code, cap, _ = target
+    views = _views(cap, range(7))
+    near = F.LatentCode(code.w_plus + 0.05, [n * 0.9 for n in code.noise], "near")
+    starts = {"mean": F.mean_latent(gen), "near": near}
+    cfg = F.FitConfig(iterations=14, select_iterations=10, select_window=5, batch_starts=True)
+    a = F.fit_latent(gen, views, cfg, None, starts)
+    b = F.fit_latent(gen, views, F.FitConfig(iterations=14, select_iterations=10, select_window=5,
+                                             batch_starts=False), None, starts)
+    assert a.start == b.start == "near"
+    assert a.selection["chosen"] == "near" and a.selection["batched"] and not b.selection["batched"]
+    s = a.selection["smoothed_pixel_mse"]
+    assert s["near"] < s["mean"]
+    # the same computation up to float summation order (a batch of 2 vs two of 1), which
+    # Adam's normalization amplifies over the iterations
+    np.testing.assert_allclose(a.history["pixel"][:3], b.history["pixel"][:3], rtol=1e-4)
+    assert len(a.history["pixel"]) == 14     # the warm-up counts and is kept
+
+
+# ---------------------------------------------------------------------------------------------
+# Recovery, embedding, per-pixel
+
+
+def test_recovery_of_a_known_latent(gen, target):
+    code, cap, _ = target
+    fit_v, hold_v = _views(cap, range(7)), _views(cap, [7, 8])
+    start = F.mean_latent(gen)
+    hold_before = F.image_loss(F.decode_latent(gen, start), hold_v) ** 0.5
+    r = F.fit_latent(gen, fit_v, F.FitConfig(iterations=120, lr=0.05), V.PyramidFeatures(),
+                     {"mean": start})
+    assert r.status == "done" and r.iterations == 120
+    first, best = r.history["pixel"][0], r.best_loss
+    assert best < 0.15 * first, (first, best)
+    hold_after = F.image_loss(r.maps, hold_v) ** 0.5
+    assert hold_after < 0.4 * hold_before and hold_after < 0.1, (hold_before, hold_after)
+    assert r.best_loss == min(r.history["pixel"])
+
+
+def test_embedding_error_decreases_w_wplus_wplusn(gen):
+    gt = load_maps(EXAMPLE / "maps", 32)
+    res = F.embed_maps(gen, gt, F.EmbedConfig(iterations=25))
+    assert [r.space for r in res] == ["w", "w+", "w+n"]
+    rmse = [r.map_rmse["mean"] for r in res]
+    assert rmse[0] >= rmse[1] >= rmse[2] and rmse[2] < rmse[0], rmse
+    assert set(res[0].map_rmse) == {"albedo", "normal", "roughness", "specular", "mean"}
+    w = res[0].latent.w_plus
+    assert torch.allclose(w, w[:, :1].expand_as(w))       # W: one w in every row
+
+
+def test_map_rmse_and_upsample():
+    gt = load_maps(EXAMPLE / "maps", 32)
+    assert F.map_rmse(gt, gt)["mean"] == 0
+    up = F.upsample_maps(gt, 64)
+    assert up.shape == (9, 64, 64) and up.min() >= -1 and up.max() <= 1
+    assert F.map_rmse(up, gt)["mean"] < 0.05            # resized back for the comparison
+
+
+def test_per_pixel_baseline_improves_the_fit():
+    cap = load_capture(EXAMPLE, 32)
+    views = _views(cap, range(7))
+    start = F.pixel_start(32, "random", seed=0)
+    before = F.image_loss(start, views)
+    r = F.fit_pixels(views, F.PixelFitConfig(iterations=60, lr=0.02), V.PyramidFeatures())
+    assert r.best_loss < 0.5 * before
+    lo, hi = M.PAPER_CLAMPS.bounds()
+    assert np.all(r.maps >= lo[:, None, None] - 1e-6) and np.all(r.maps <= hi[:, None, None] + 1e-6)
+    # post-refinement (pixel loss only) from slightly wrong maps
+    gt = load_maps(EXAMPLE / "maps", 32)
+    off = np.clip(gt + 0.15, -1, 1)
+    rr = F.fit_pixels(views, F.PixelFitConfig(iterations=20, feature_weight=0.0), None, off)
+    assert rr.best_loss < 0.7 * F.image_loss(off, views)
+
+
+def test_nan_stops_and_keeps_the_best(gen, target, monkeypatch):
+    _, cap, _ = target
+    real = F.render_views
+    calls = [0]
+
+    def flaky(maps, views, clamps):
+        calls[0] += 1
+        out = real(maps, views, clamps)
+        return out * float("nan") if calls[0] > 6 else out
+
+    monkeypatch.setattr(F, "render_views", flaky)
+    r = F.fit_latent(gen, _views(cap, range(7)), F.FitConfig(iterations=50), None,
+                     {"mean": F.mean_latent(gen)})
+    assert r.status == "nan" and r.iterations == 6
+    assert "iteration 6" in r.message and "kept the best latent" in r.message
+    assert np.isfinite(r.maps).all() and len(r.history["pixel"]) == 6
+    assert r.best_loss == min(r.history["pixel"])
+
+
+def test_abort_flag_and_resume_state(gen, target):
+    import threading
+    _, cap, _ = target
+    views = _views(cap, range(7))
+    flag = threading.Event()
+
+    def cb(it, info):
+        if it == 4:
+            flag.set()
+
+    cfg = F.FitConfig(iterations=14, latent_steps=3, noise_steps=3)
+    start = {"mean": F.mean_latent(gen)}
+    r = F.fit_latent(gen, views, cfg, None, start, callback=cb, abort=flag)
+    assert r.status == "stopped" and r.iterations == 5
+    cont = F.fit_latent(gen, views, cfg, None, resume=r.state)   # Adam moments restored
+    full = F.fit_latent(gen, views, cfg, None, start)
+    assert cont.iterations == 14 and len(cont.history["pixel"]) == 14
+    np.testing.assert_allclose(cont.history["pixel"], full.history["pixel"], rtol=1e-5)
+    with pytest.raises(MganError, match="lr"):
+        F.fit_latent(gen, views, F.FitConfig(iterations=14, latent_steps=3, noise_steps=3, lr=0.1),
+                     None, resume=r.state)
+
+
+# ---------------------------------------------------------------------------------------------
+# mgan-fit
+
+
+def test_cli_outputs(gen, files, tmp_path, capsys):
+    from mgan_training.digest import weights_digest
+
+    out = tmp_path / "out"
+    code, stdout, err = run_cli([files["capture"], "--model", files["ckpt"], "--out", out,
+                                 "--iters", 25, "--views", "0-6", "--holdout", "7,8",
+                                 "--select-iters", 10, "--save-every", 10, "--refine", 3], capsys)
+    assert code == 0, err
+    d = out / "synth"
+    assert "held-out RMSE" in stdout
+    for f in ("latent.npz", "fit_state.npz", "report.json", "summary.png", "maps/albedo.png",
+              "maps/tex.png", "maps/16bit/normal.png", "maps_latent/albedo.png",
+              "renders/00.png", "renders/08_vs_photo.png"):
+        assert (d / f).is_file(), f
+    lat = load_latent(d / "latent.npz")
+    assert lat.model_sha256 == weights_digest(gen.state_dict())
+    assert lat.w_plus.shape == (1, SMALL.num_ws, SMALL.w_dim) and len(lat.noise) == SMALL.num_layers
+    assert lat.camera_pos.shape == (7, 3) and lat.image_size == pytest.approx(SIZE)
+    decoded = F.decode_latent(gen, F.latent_from_numpy(lat.w_plus, lat.noise))
+    np.testing.assert_allclose(lat.maps[0], decoded, atol=1e-5)
+    saved = load_maps(d / "maps_latent")          # 16-bit PNGs of the latent's decode
+    keep = [0, 1, 2, 5, 6, 7, 8]
+    np.testing.assert_allclose(saved[keep], decoded[keep], atol=1e-4)
+    unit_xy = M.normal_from_xy(decoded[3:5])[:2]     # the files hold the normalized normal
+    np.testing.assert_allclose(saved[3:5], unit_xy, atol=2e-3)
+    rep = json.loads((d / "report.json").read_text())
+    assert rep["status"] == "done" and rep["prior"] == "gan" and rep["iterations"] == 25
+    assert len(rep["loss"]["total"]) == len(rep["loss"]["pixel"]) == 25
+    assert rep["views"] == {"fitted": [f"{i:02d}" for i in range(7)], "holdout": ["07", "08"]}
+    for role, n in (("fitted", 7), ("holdout", 2)):
+        m = rep["metrics"][role]
+        assert len(m["views"]) == n and {"rmse", "ssim", "view"} <= set(m["views"][0])
+        assert 0 <= m["mean_rmse"] < 1
+    assert rep["features"]["kind"] == "pyramid" and rep["model"]["sha256"] == lat.model_sha256
+    assert rep["seconds_per_iteration"] > 0 and rep["wall_seconds"] > 0
+    assert rep["start"]["chosen"] in ("mean", "low_roughness")
+    assert [s["stage"] for s in rep["stages"]] == ["latent", "refine"]
+    assert "metrics_latent" in rep
+
+
+def test_cli_resume_continues(files, tmp_path, capsys):
+    out = tmp_path / "out"
+    base = [files["capture"], "--model", files["ckpt"], "--out", out, "--holdout", "7,8",
+            "--select-iters", 6, "--save-every", 5, "--init", "mean"]
+    assert run_cli(base + ["--iters", 10], capsys)[0] == 0
+    first = json.loads((out / "synth" / "report.json").read_text())
+    code, _, err = run_cli(base + ["--iters", 10], capsys)        # results exist: refused
+    assert code == 2 and "--resume" in err and len(err.strip().splitlines()) == 1
+    code, stdout, err = run_cli(base + ["--iters", 18, "--resume"], capsys)
+    assert code == 0, err
+    rep = json.loads((out / "synth" / "report.json").read_text())
+    assert rep["resumed_from"] == 10 and rep["iterations"] == 18
+    assert rep["loss"]["pixel"][:10] == first["loss"]["pixel"]
+    assert len(rep["loss"]["pixel"]) == 18
+    assert load_latent(out / "synth" / "latent.npz").extra["fit_iterations"] == 18
+    code, stdout, _ = run_cli(base + ["--iters", 18, "--resume"], capsys)
+    assert code == 0 and "already fitted" in stdout
+
+
+def test_cli_nan_stops_with_one_line_and_keeps_the_best(files, tmp_path, capsys, monkeypatch):
+    real = F.render_views
+    calls = [0]
+
+    def flaky(maps, views, clamps):
+        calls[0] += 1
+        out = real(maps, views, clamps)
+        return out * float("nan") if calls[0] > 8 else out
+
+    monkeypatch.setattr(F, "render_views", flaky)
+    out = tmp_path / "out"
+    code, _, err = run_cli([files["capture"], "--model", files["ckpt"], "--out", out, "--iters", 40,
+                            "--init", "mean", "--holdout", "8"], capsys)
+    assert code == 2
+    lines = [x for x in err.strip().splitlines() if "no VGG-19 weights" not in x]  # the notice
+    assert len(lines) == 1 and lines[0].startswith("mgan-fit: error:"), err
+    assert "nan" in lines[0] and "kept the best latent" in lines[0]
+    lat = load_latent(out / "synth" / "latent.npz")
+    assert np.isfinite(lat.w_plus).all()
+    rep = json.loads((out / "synth" / "report.json").read_text())
+    assert rep["status"] == "nan" and len(rep["loss"]["pixel"]) == 8
+
+
+def _bad_capture(root, kind):
+    pos = grid_views()
+    imgs = np.full((9, 3, 16, 16), 0.5, np.float32)
+    if kind == "one":
+        return save_capture(root / "one", Capture(imgs[:1], pos[:1], pos[:1], POWER, SIZE))
+    d = save_capture(root / kind, Capture(imgs, pos, pos, POWER, SIZE))
+    if kind == "sizes":
+        from mgan_runtime.fileio import write_image
+        write_image(d / "03.png", np.full((3, 24, 24), 0.5, np.float32))
+    elif kind == "rows":
+        (d / "camera_pos.txt").write_text("0,0,10\n" * 5)
+    return d
+
+
+@pytest.mark.parametrize("case", ["sizes", "rows", "holdout_range", "one_image_holdout", "overlap",
+                                  "model_kind", "model_text", "vgg_layout", "no_default_model",
+                                  "default_model_untrained",
+                                  "iters", "resolution"])
+def test_cli_bad_input_one_line_exit_2(files, tmp_path, capsys, monkeypatch, case):
+    out = tmp_path / "out"
+    cap = files["capture"]
+    extra = ["--model", files["ckpt"]]
+    if case in ("sizes", "rows"):
+        cap = _bad_capture(tmp_path, case)
+    elif case == "holdout_range":
+        extra += ["--holdout", "7,9"]
+    elif case == "one_image_holdout":
+        cap = _bad_capture(tmp_path, "one")
+        extra += ["--holdout", "0"]
+    elif case == "overlap":
+        extra += ["--views", "0-6", "--holdout", "6,7"]
+    elif case == "model_kind":
+        torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+        extra = ["--model", tmp_path / "other.pt"]
+    elif case == "model_text":
+        (tmp_path / "notes.pt").write_text("not a model")
+        extra = ["--model", tmp_path / "notes.pt"]
+    elif case == "vgg_layout":
+        torch.save({"conv.weight": torch.zeros(2)}, tmp_path / "vgg.pth")
+        extra += ["--vgg", tmp_path / "vgg.pth"]
+    elif case == "no_default_model":
+        monkeypatch.chdir(tmp_path)
+        monkeypatch.setattr(fit_cli, "REPO_ROOT", tmp_path)
+        extra = []
+    elif case == "default_model_untrained":
+        (tmp_path / "models" / "default").mkdir(parents=True)
+        (tmp_path / "models" / "default" / "training-state.pt").write_bytes(b"x")
+        monkeypatch.chdir(tmp_path)
+        extra = []
+    elif case == "iters":
+        extra += ["--iters", "0"]
+    elif case == "resolution":
+        extra += ["--resolution", "64"]
+    before = _tree(cap)
+    code, stdout, err = run_cli([cap, "--out", out] + extra, capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and lines[0].startswith("mgan-fit: error:"), err
+    assert "Traceback" not in err and not out.exists()
+    assert _tree(cap) == before
+    if case in ("no_default_model", "default_model_untrained"):
+        assert "mgan-import" in err and "mgan-train" in err
+    if case == "default_model_untrained":
+        assert "not trained yet" in err and "training-state.pt" in err
+    if case == "vgg_layout":
+        assert "not a VGG-19" in err
+
+
+def test_cli_one_image_capture_fits(files, tmp_path, capsys):
+    G = small_generator()
+    cap, _ = synthetic_capture(G, target_latent(G), views=1)
+    d = save_capture(tmp_path / "single", cap)
+    code, _, err = run_cli([d, "--model", files["ckpt"], "--out", tmp_path / "out", "--iters", 4,
+                            "--init", "mean"], capsys)
+    assert code == 0, err
+    rep = json.loads((tmp_path / "out" / "single" / "report.json").read_text())
+    assert rep["views"]["holdout"] == [] and "holdout" not in rep["metrics"]
+
+
+def test_cli_parent_folder_prior_none_and_ranks(files, target, tmp_path, capsys, monkeypatch):
+    parent = tmp_path / "captures"
+    for name in ("a", "b"):
+        save_capture(parent / name, target[1])
+    code, stdout, err = run_cli([parent, "--out", tmp_path / "px", "--prior", "none", "--iters", 5,
+                                 "--holdout", "8", "--resolution", "32"], capsys)
+    assert code == 0, err
+    for name in ("a", "b"):
+        rep = json.loads((tmp_path / "px" / name / "report.json").read_text())
+        assert rep["prior"] == "none" and rep["model"] is None and len(rep["loss"]["pixel"]) == 5
+        assert not (tmp_path / "px" / name / "latent.npz").exists()
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    code, _, err = run_cli([parent, "--out", tmp_path / "rk", "--model", files["ckpt"], "--iters", 3,
+                            "--init", "mean"], capsys)
+    assert code == 0, err
+    assert not (tmp_path / "rk" / "a").exists() and (tmp_path / "rk" / "b" / "latent.npz").is_file()
+
+
+def test_cli_embed_and_init_maps(files, target, tmp_path, capsys):
+    _, _, maps = target
+    np.save(tmp_path / "gt.npy", maps)
+    code, stdout, err = run_cli(["--embed", tmp_path / "gt.npy", "--model", files["ckpt"],
+                                 "--out", tmp_path / "emb", "--embed-iters", 15], capsys)
+    assert code == 0, err
+    rep = json.loads((tmp_path / "emb" / "gt" / "embed.json").read_text())
+    assert list(rep["map_rmse"]) == ["w", "w+", "w+n"]
+    r = [rep["map_rmse"][s]["mean"] for s in ("w", "w+", "w+n")]
+    assert r[0] >= r[1] >= r[2] and "w+n" in stdout
+    code, _, err = run_cli([files["capture"], "--model", files["ckpt"], "--out", tmp_path / "init",
+                            "--init-maps", tmp_path / "gt.npy", "--embed-iters", 10, "--iters", 5],
+                           capsys)
+    assert code == 0, err
+    rep = json.loads((tmp_path / "init" / "synth" / "report.json").read_text())
+    assert rep["start"]["chosen"] == "init_maps" and set(rep["init_maps"]["spaces"]) == {"w", "w+", "w+n"}
+
+
+def test_cli_ctrl_c_saves_and_resume_continues(files, tmp_path):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "mgan_training.fit_cli", str(files["capture"]), "--model",
+           str(files["ckpt"]), "--out", str(out), "--iters", "100000", "--save-every", "5",
+           "--init", "mean", "--holdout", "8", "--threads", "1"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    state = out / "synth" / fit_cli.STATE_FILE
+    t0 = time.time()
+    while not state.exists() and time.time() - t0 < 60 and proc.poll() is None:
+        time.sleep(0.2)
+    assert state.exists(), proc.communicate()[1] if proc.poll() is not None else "no state saved"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "--resume" in err and "Traceback" not in err
+    rep = json.loads((out / "synth" / "report.json").read_text())
+    assert rep["status"] == "stopped"
+    done = rep["iterations"]
+    assert done >= 5 and load_latent(out / "synth" / "latent.npz").extra["fit_iterations"] == done
+    res = subprocess.run(cmd[:cmd.index("--iters") + 1] + [str(done + 4)] + cmd[cmd.index("--iters") + 2:]
+                         + ["--resume"], capture_output=True, text=True, timeout=120, env=env)
+    assert res.returncode == 0, res.stderr
+    rep = json.loads((out / "synth" / "report.json").read_text())
+    assert rep["resumed_from"] == done and rep["iterations"] == done + 4
+
+
+@pytest.mark.slow
+def test_cli_out_res(files, tmp_path, capsys):
+    code, _, err = run_cli([files["capture"], "--model", files["ckpt"], "--out", tmp_path / "o",
+                            "--iters", 4, "--init", "mean", "--out-res", "512", "--out-res-iters", 2],
+                           capsys)
+    assert code == 0, err
+    rep = json.loads((tmp_path / "o" / "synth" / "report.json").read_text())
+    assert [s["resolution"] for s in rep["stages"]] == [32, 64, 128, 256, 512]
+    assert load_maps(tmp_path / "o" / "synth" / "maps").shape == (9, 512, 512)
+
+
+@pytest.mark.slow
+def test_bench_fit_quality_smoke(files, tmp_path):
+    """bench/fit_quality.py end to end on the small random model (numbers meaningless)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("fq", REPO / "bench" / "fit_quality.py")
+    fq = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fq)
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    res = subprocess.run([sys.executable, str(REPO / "bench" / "fit_quality.py"), "--model",
+                          str(files["ckpt"]), "--iters", "2", "--procedural", "11", "--library",
+                          "ambientcg/Metal012,polyhaven/denim_fabric", "--threads", "1"], capture_output=True, text=True,
+                         timeout=300, env=env)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert len(out["materials"]) == 13
+    assert len(fq.heldout_library()) >= 12   # the default benchmark: 11 procedural + 12 library
+    assert {"heldout_rmse", "map_rmse"} <= set(out["materials"][0]["gan"])
+    assert set(out["mean"]) == {"gan", "none"} and "met" in out["target"]
+    assert set(out["real_capture"]) >= {"gan", "none"}
+
+
+@pytest.mark.slow
+def test_bench_fit_speed_smoke():
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    res = subprocess.run([sys.executable, str(REPO / "bench" / "fit_speed.py"), "--resolution", "32",
+                          "--iters", "1", "--warmup", "1", "--configs", "fp32,bf16-cl-x2",
+                          "--threads", "1"], capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert [r["config"] for r in out["results"]] == ["fp32", "bf16-cl-x2"]
+    assert all(r["seconds_per_iteration"] > 0 for r in out["results"])

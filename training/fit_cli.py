@@ -1,0 +1,901 @@
+"""``mgan-fit``: capture folders -> latent.npz, maps, re-renderings, held-out error, report.
+
+    mgan-fit CAPTURE [CAPTURE ...] --out OUT [--model CKPT] [--views 0-6 --holdout 7,8]
+    mgan-fit PARENT_FOLDER --out OUT                 # every capture folder inside, in turn
+    torchrun --nproc-per-node 4 -m mgan_training.fit_cli PARENT --out OUT  # spread over ranks
+    mgan-fit --embed MAPS --out OUT                  # map RMSE of the W, W+, W+N embeddings
+
+Each capture gets ``OUT/<capture>/``:
+
+* ``latent.npz`` (the DESIGN.md contract; the best latent, written every ``--save-every``
+  iterations, on Ctrl-C and at the end) and ``fit_state.npz`` (optimizer state, for
+  ``--resume``);
+* ``maps/`` (8-bit, with ``tex.png``) and ``maps/16bit/`` (``save_maps``): the final maps
+  (after ``--refine`` / ``--out-res`` when given; ``maps_latent/`` then holds the latent's own
+  decode, 16-bit);
+* ``renders/<view>.png`` and ``renders/<view>_vs_photo.png`` (photo | render) for fitted and
+  held-out views;
+* ``report.json``: settings, model and feature-loss source, per-view RMSE and SSIM of the fitted
+  and held-out views, loss per iteration, wall time, seconds per iteration;
+* ``summary.png``: the maps and the loss curve, then the photos and the renders of every view
+  (held-out renders framed in red).
+
+Views: ``--views`` (default: all views not held out) are fitted, ``--holdout`` views are only
+evaluated. Any number of views from 1 to 25 works; a held-out evaluation needs at least one
+held-out view, and a holdout that leaves no view to fit, overlapping lists or indices out of
+range are errors. A capture with one image is fitted with that image (there is nothing left to
+hold out, so ``--holdout`` is refused for it).
+
+Ranks: under ``torchrun`` (``WORLD_SIZE`` > 1) rank r fits the captures whose index i (in the
+sorted list) has ``i % WORLD_SIZE == r``, on ``cuda:LOCAL_RANK`` when CUDA is used; no process
+group is needed. Bad input (captures, model, VGG file, options) is checked for every capture
+before anything is fitted or written: one line on stderr, exit status 2. A loss that becomes NaN
+stops that capture with the best latent written and exits 2 at the end; Ctrl-C stops after the
+current iteration, writes everything and exits 130 (``--resume`` continues).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import logging
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from mgan_runtime import maps as M
+from mgan_runtime.capture import Capture, find_capture_json, load_capture
+from mgan_runtime.cli import image_grid, view_metrics
+from mgan_runtime.cliutil import parse_index_list, run_cli, setup_logging
+from mgan_runtime.errors import CaptureError, MganError, ModelError
+from mgan_runtime.fileio import atomic_write_bytes, read_json, write_image, write_json
+from mgan_runtime.latent import Latent, save_latent
+from mgan_runtime.mapio import MAP_FILES, load_maps, maps_to_images, save_maps
+from mgan_runtime.render import render_flash as np_render
+
+log = logging.getLogger(__name__)
+
+PROG = "mgan-fit"
+DEFAULT_MODEL = Path("models") / "default"
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CLAMP_PRESETS = {"paper": M.PAPER_CLAMPS, "new": M.NEW_CODE_CLAMPS, "full": M.FULL_RANGE}
+MAX_VIEWS = 25
+REPORT_FORMAT = "mgan-fit-report"
+STATE_FILE = "fit_state.npz"
+
+
+class _UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # noqa: D401 - argparse API
+        raise _UsageError(message)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=PROG, description="Fit SVBRDF maps to flash photos through the MaterialGAN "
+                "generator (or per pixel), write latent, maps, renders and a report.")
+    p.add_argument("captures", nargs="*", metavar="CAPTURE",
+                   help="capture folders (or their JSON), or parent folders of captures")
+    p.add_argument("--out", required=True, help="output folder (one sub-folder per capture)")
+    p.add_argument("--model", help=f"checkpoint file or folder (default {DEFAULT_MODEL}/)")
+    g = p.add_argument_group("views")
+    g.add_argument("--views", help="views to fit, e.g. 0-6 (default: all not held out)")
+    g.add_argument("--holdout", help="views only evaluated, e.g. 7,8")
+    g.add_argument("--resolution", type=int, help="working resolution (default: the model's; "
+                   "256 with --prior none)")
+    g = p.add_argument_group("optimization")
+    g.add_argument("--prior", choices=("gan", "none"), default="gan",
+                   help="gan: optimize the latent (default); none: the maps per pixel")
+    g.add_argument("--iters", type=int, default=2000, help="iterations (default 2000)")
+    g.add_argument("--strategy", type=int, choices=(1, 2, 3), default=3,
+                   help="1: W+ only; 2: W+ and noise jointly; 3: alternate 10/10 (default)")
+    g.add_argument("--optimizer", choices=("adam", "sign"), default="adam",
+                   help="adam: persistent Adam (default); sign: the authors' re-created Adam")
+    g.add_argument("--lr", type=float, help="learning rate (default 0.02; 0.01 per pixel)")
+    g.add_argument("--init", choices=("auto", "mean", "low_roughness"), default="auto",
+                   help="start: both and keep the better (default), or one of them")
+    g.add_argument("--select-iters", type=int, default=80,
+                   help="warm-up iterations of the two starts (default 80)")
+    g.add_argument("--init-maps", metavar="MAPS", help="start from these maps (any load_maps "
+                   "input; '{capture}' is replaced by the capture name): embedded first")
+    g.add_argument("--embed", metavar="MAPS", help="only embed MAPS into W, W+ and W+N and "
+                   "report the map RMSE of each")
+    g.add_argument("--embed-iters", type=int, default=300,
+                   help="iterations per latent space of the embedding (default 300)")
+    g.add_argument("--refine", type=int, default=0, metavar="N",
+                   help="per-pixel post-refinement iterations after the fit (default 0)")
+    g.add_argument("--out-res", type=int, choices=(512, 1024),
+                   help="continue per-pixel refinement at 512 (and 1024) from upsampled maps")
+    g.add_argument("--out-res-iters", type=int, default=20,
+                   help="refinement iterations per doubling of --out-res (default 20)")
+    g = p.add_argument_group("loss")
+    g.add_argument("--vgg", help="VGG-19 weights (vgg19-dcbb9e9d.pth or vgg_conv.pt; default "
+                   "$MGAN_VGG, then torch hub's cache; without: a weight-free fallback)")
+    g.add_argument("--vgg-pool", choices=("max", "avg"), default="max", help="VGG pooling")
+    g.add_argument("--pixel-weight", type=float, default=1.0, help="lambda1 (default 1)")
+    g.add_argument("--feature-weight", type=float,
+                   help="lambda2 (default per feature source; 0 turns the feature loss off)")
+    g.add_argument("--clamps", choices=sorted(CLAMP_PRESETS), default="paper",
+                   help="value ranges (paper: roughness [-0.3, 1]; new: [-0.5, 0.5])")
+    g.add_argument("--roughness-clamp", metavar="LO,HI", help="roughness range, overrides --clamps")
+    g = p.add_argument_group("run")
+    g.add_argument("--device", default="auto", help="auto (default), cpu or cuda[:N]")
+    g.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="bf16 autocast of generator and VGG (auto: where measured faster)")
+    g.add_argument("--no-channels-last", dest="channels_last", action="store_false",
+                   help="NCHW networks instead of channels_last copies (slower on CPU)")
+    g.add_argument("--threads", default="auto",
+                   help="CPU threads of torch; auto (default): the cores not already busy by the "
+                   "1-minute load average (on a shared CPU, threads waiting on each other were "
+                   "measured 3-5x slower than one thread)")
+    g.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    g.add_argument("--save-every", type=int, default=100,
+                   help="save the best latent every N iterations (default 100)")
+    g.add_argument("--resume", action="store_true", help="continue the fits found in OUT")
+    g.add_argument("--force", action="store_true", help="overwrite results found in OUT")
+    g.add_argument("-q", "--quiet", action="store_true", help="only errors")
+    g.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    return p
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+
+
+@dataclass
+class _Job:
+    name: str
+    path: Path
+    capture: Capture             # at the working resolution
+    fit_idx: list[int]
+    hold_idx: list[int]
+    out: Path
+    resume: dict | None = None   # loaded fit_state.npz
+    skip: str = ""               # reason to skip (resume of a finished fit)
+
+
+def _is_capture(path: Path) -> bool:
+    if path.is_file():
+        return path.suffix.lower() == ".json"
+    return path.is_dir() and ((path / "camera_pos.txt").is_file()
+                              or find_capture_json(path) is not None)
+
+
+def expand_captures(paths: Sequence[str]) -> list[Path]:
+    """Capture folders from the command line: captures as given, parents expanded (sorted)."""
+    out = []
+    for raw in paths:
+        p = Path(raw)
+        if _is_capture(p):
+            out.append(p)
+        elif p.is_dir():
+            subs = [q for q in sorted(p.iterdir()) if q.is_dir() and _is_capture(q)]
+            if not subs:
+                raise CaptureError(f"{p}: not a capture folder (no camera_pos.txt or calibration "
+                                   f"JSON) and no capture folders inside")
+            out.extend(subs)
+        else:
+            raise CaptureError(f"{p}: capture folder not found")
+    return out
+
+
+def _capture_name(path: Path) -> str:
+    return (path.parent if path.is_file() else path).resolve().name
+
+
+def select_views(num: int, views: str | None, holdout: str | None, where: str) -> tuple[list, list]:
+    """Fitted and held-out view indices of a capture with ``num`` images (see module docstring)."""
+    if num > MAX_VIEWS:
+        raise CaptureError(f"{where}: {num} images; at most {MAX_VIEWS} views are supported")
+    hold = parse_index_list(holdout, "--holdout") if holdout else []
+    fit = parse_index_list(views, "--views") if views else [i for i in range(num) if i not in hold]
+    for label, idx in (("--views", fit), ("--holdout", hold)):
+        bad = [i for i in idx if not 0 <= i < num]
+        if bad:
+            raise CaptureError(f"{where}: {label} indices {bad} out of range: the capture has "
+                               f"{num} image{'s' if num != 1 else ''} (0-{num - 1})")
+        if len(set(idx)) != len(idx):
+            raise CaptureError(f"{where}: {label} lists a view twice")
+    both = sorted(set(fit) & set(hold))
+    if both:
+        raise CaptureError(f"{where}: views {both} are both fitted and held out")
+    if not fit:
+        raise CaptureError(f"{where}: the holdout leaves no view to fit ({num} image"
+                           f"{'s' if num != 1 else ''}, holdout {hold})")
+    return fit, hold
+
+
+TRAINING_STATE = "training-state.pt"   # an unfinished run's state (scripts/train_default.sh)
+
+
+def _how_to_get_a_model() -> str:
+    return (f"pass --model CKPT, import the authors' weights with `mgan-import materialgan.pth "
+            f"--out {DEFAULT_MODEL}/model.pt`, or train one with `mgan-train`")
+
+
+def resolve_model_path(arg: str | None) -> Path:
+    """The checkpoint file of ``--model`` (a file or a folder), default ``models/default/``.
+
+    In a folder: ``model.pt``, ``checkpoint.pt`` or ``latest.pt``, else the newest
+    ``network-snapshot-*.pt``, else its only ``*.pt`` / ``*.pth``. The training state of an
+    unfinished run (``training-state.pt``) is never picked on its own.
+    """
+    if arg is None:
+        candidates = [DEFAULT_MODEL, REPO_ROOT / DEFAULT_MODEL]
+        found = next((c for c in candidates if c.is_dir()), None)
+        if found is None:
+            raise ModelError(f"no model at {DEFAULT_MODEL}/ (the default model is not there): "
+                             + _how_to_get_a_model())
+        path = found
+    else:
+        path = Path(arg)
+    if path.is_file():
+        return path
+    if not path.is_dir():
+        raise ModelError(f"{path}: model checkpoint not found")
+    for name in ("model.pt", "checkpoint.pt", "latest.pt"):
+        if (path / name).is_file():
+            return path / name
+    snaps = sorted(path.glob("network-snapshot-*.pt"))
+    if snaps:
+        return snaps[-1]
+    files = sorted(f for f in list(path.glob("*.pt")) + list(path.glob("*.pth")) if f.name != TRAINING_STATE)
+    if len(files) == 1:
+        return files[0]
+    if not files:
+        state = " (only the training state of an unfinished run, " + TRAINING_STATE + \
+            ": pass it as --model to use it anyway)" if (path / TRAINING_STATE).is_file() else ""
+        what = "the default model is not trained yet" if arg is None else "no checkpoint (*.pt)"
+        raise ModelError(f"{path}: {what}{state}; " + _how_to_get_a_model())
+    raise ModelError(f"{path}: several checkpoints ({', '.join(f.name for f in files[:4])}): "
+                     f"pass --model FILE")
+
+
+def _clamps(args) -> M.Clamps:
+    c = CLAMP_PRESETS[args.clamps]
+    if args.roughness_clamp:
+        try:
+            lo, hi = (float(v) for v in args.roughness_clamp.split(","))
+        except ValueError:
+            raise MganError(f"--roughness-clamp: expected LO,HI such as -0.3,1, found "
+                            f"{args.roughness_clamp!r}") from None
+        if not (-1 <= lo < hi <= 1):
+            raise MganError(f"--roughness-clamp: need -1 <= LO < HI <= 1, found {lo}, {hi}")
+        c = M.Clamps(c.albedo, c.normal, (lo, hi), c.specular)
+    return c
+
+
+def _check_args(args) -> None:
+    if args.iters < 1:
+        raise MganError(f"--iters must be >= 1, found {args.iters}")
+    for name in ("refine", "out_res_iters", "embed_iters"):
+        if getattr(args, name) < 0:
+            raise MganError(f"--{name.replace('_', '-')} must be >= 0")
+    if args.save_every < 1:
+        raise MganError("--save-every must be >= 1")
+    if args.select_iters < 1:
+        raise MganError("--select-iters must be >= 1")
+    if args.lr is not None and not args.lr > 0:
+        raise MganError(f"--lr must be > 0, found {args.lr}")
+    if args.resume and args.force:
+        raise MganError("give --resume or --force, not both")
+    if args.embed and args.captures:
+        raise MganError("--embed takes maps, not captures: leave the captures out")
+    if not args.embed and not args.captures:
+        raise MganError("give one or more capture folders (or --embed MAPS)")
+    if args.resolution is not None and (args.resolution < 16 or args.resolution % 16):
+        raise MganError(f"--resolution must be a multiple of 16, found {args.resolution}")
+
+
+def _load_state(path: Path) -> dict:
+    from .fit import FitState
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        meta = json.loads(str(data["meta"]))
+        k = len(meta["noise_shapes"])
+        return FitState(
+            iteration=int(meta["iteration"]), stage=meta["stage"], rows=list(meta["rows"]),
+            w_plus=data["w_plus"], noise=[data[f"noise_{i:02d}"] for i in range(k)],
+            optimizer={key[4:]: v for key, v in data.items() if key.startswith("opt.")},
+            best_w_plus=data["best_w_plus"], best_noise=[data[f"best_noise_{i:02d}"] for i in range(k)],
+            best_loss=[math.inf if x is None else float(x) for x in meta["best_loss"]],
+            best_iteration=meta["best_iteration"],
+            history=meta["history"], selection=meta["selection"], config=meta["config"])
+    except MganError:
+        raise
+    except Exception as e:
+        raise MganError(f"{path}: cannot read the saved fit state ({type(e).__name__}: {e}); "
+                        f"start over with --force") from None
+
+
+def _save_state(path: Path, state) -> None:
+    meta = {"iteration": state.iteration, "stage": state.stage, "rows": state.rows,
+            "best_loss": [x if math.isfinite(x) else None for x in state.best_loss],
+            "best_iteration": state.best_iteration, "history": state.history,
+            "selection": state.selection, "config": state.config,
+            "noise_shapes": [list(n.shape) for n in state.noise]}
+    arrays = {"meta": np.array(json.dumps(meta)), "w_plus": state.w_plus,
+              "best_w_plus": state.best_w_plus}
+    for i, (n, b) in enumerate(zip(state.noise, state.best_noise)):
+        arrays[f"noise_{i:02d}"] = n
+        arrays[f"best_noise_{i:02d}"] = b
+    for k, v in state.optimizer.items():
+        arrays[f"opt.{k}"] = v
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+# ---------------------------------------------------------------------------------------------
+# Outputs
+
+
+def _loss_curve(values: Sequence[float], size: tuple[int, int], marks=()) -> np.ndarray:
+    """A log-scale curve drawn with OpenCV: float32 ``[3, H, W]`` in [0, 1]."""
+    import cv2
+    h, w = size
+    img = np.full((h, w, 3), 255, np.uint8)
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x) and x > 0], np.float64)
+    if len(v) >= 2:
+        lv = np.log10(v)
+        lo, hi = lv.min(), lv.max()
+        span = max(hi - lo, 1e-6)
+        m = max(4, h // 16)
+        xs = np.linspace(m, w - m, len(lv))
+        ys = h - m - (lv - lo) / span * (h - 2 * m)
+        pts = np.stack([xs, ys], 1).astype(np.int32)[:, None]
+        cv2.polylines(img, [pts], False, (40, 40, 200), max(1, h // 128), cv2.LINE_AA)
+        scale = max(h / 256, 0.3)
+        cv2.putText(img, f"{v[0]:.3g}", (m, m + int(12 * scale)), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4 * scale, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{v[-1]:.3g}", (w // 2, h - m), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4 * scale, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.rectangle(img, (0, 0), (w - 1, h - 1), (0, 0, 0), 1)
+    return np.transpose(img[:, :, ::-1], (2, 0, 1)).astype(np.float32) / 255.0
+
+
+def _framed(img: np.ndarray, color=(1.0, 0.0, 0.0), width: int = 2) -> np.ndarray:
+    out = img.copy()
+    c = np.asarray(color, np.float32)[:, None, None]
+    out[:, :width], out[:, -width:] = c, c
+    out[:, :, :width], out[:, :, -width:] = c, c
+    return out
+
+
+def summary_image(maps: np.ndarray, photos: np.ndarray, renders: np.ndarray, held: Sequence[bool],
+                  loss: Sequence[float], per_row: int = 9) -> np.ndarray:
+    """Maps and loss curve, then photos and renders of every view: float32 ``[3, H, W]``."""
+    imgs = maps_to_images(maps)
+    r = photos.shape[-1]
+    top = [imgs[k] for k in MAP_FILES] + [_loss_curve(loss, (r, r))]
+    rows = [top]
+    n = len(photos)
+    for i in range(0, n, per_row):
+        rows.append(list(photos[i:i + per_row]))
+        rows.append([_framed(x) if held[i + j] else x for j, x in enumerate(renders[i:i + per_row])])
+    return image_grid(rows)
+
+
+def evaluate(maps: np.ndarray, capture: Capture, fit_idx, hold_idx, clamps) -> tuple[np.ndarray, dict]:
+    """Render maps at every view of a capture (numpy renderer): ``(renders, metrics)``."""
+    renders = np_render(maps, capture.camera_pos, capture.light_pos, capture.light_power,
+                        capture.image_size, clamps=clamps)
+    out = {}
+    for role, idx in (("fitted", fit_idx), ("holdout", hold_idx)):
+        if idx:
+            out[role] = view_metrics(capture.images[idx], renders[idx], [capture.names[i] for i in idx])
+    return renders, out
+
+
+def _write_maps(folder: Path, maps: np.ndarray, both: bool = True) -> None:
+    if both:
+        save_maps(folder, maps, bits=8)
+        save_maps(folder / "16bit", maps, bits=16)
+    else:
+        save_maps(folder, maps, bits=16)
+
+
+# ---------------------------------------------------------------------------------------------
+# The work
+
+
+@dataclass
+class _Context:
+    args: argparse.Namespace
+    device: object
+    precision: str
+    clamps: M.Clamps
+    extractor: object
+    G: object = None
+    ckpt_latents: dict | None = None
+    model_path: Path | None = None
+    model_sha256: str = ""
+    starts: dict | None = None
+    abort: threading.Event = field(default_factory=threading.Event)
+    quiet: bool = False
+    rank: int = 0
+
+
+def _progress(ctx: _Context, total: int, desc: str, initial: int = 0):
+    from tqdm import tqdm
+    disable = ctx.quiet or not sys.stderr.isatty()
+    return tqdm(total=total, initial=initial, desc=desc, disable=disable, dynamic_ncols=True,
+                leave=False, file=sys.stderr)
+
+
+def _ticker(bar):
+    def tick(iteration, info):
+        bar.update(1)
+        return False
+    return tick
+
+
+def _model_digest(G) -> str:
+    try:
+        from .digest import weights_digest
+    except ImportError:  # pragma: no cover - digest.py is part of the package
+        log.warning("mgan_training.digest is missing: model_sha256 left empty")
+        return ""
+    return weights_digest(G.state_dict())
+
+
+def _fit_config(ctx: _Context):
+    from .fit import FitConfig
+    a = ctx.args
+    return FitConfig(iterations=a.iters, strategy=a.strategy, optimizer=a.optimizer,
+                     lr=a.lr if a.lr is not None else 0.02, pixel_weight=a.pixel_weight,
+                     feature_weight=a.feature_weight, clamps=ctx.clamps, init=a.init,
+                     select_iterations=a.select_iters, precision=ctx.precision,
+                     channels_last=a.channels_last, seed=a.seed)
+
+
+def _latent_record(ctx: _Context, job: _Job | None, code, maps, loss, extra) -> Latent:
+    w, noise = code.numpy()
+    cap = job.capture.select(job.fit_idx) if job is not None else None
+    return Latent(w_plus=w, noise=noise, model=ctx.model_path.stem if ctx.model_path else "",
+                  model_sha256=ctx.model_sha256, maps=maps[None], loss=loss, seed=ctx.args.seed,
+                  camera_pos=cap.camera_pos if cap else None, light_pos=cap.light_pos if cap else None,
+                  light_power=cap.light_power if cap else None,
+                  image_size=cap.image_size if cap else None,
+                  extra={k: np.asarray(v) for k, v in extra.items()})
+
+
+def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
+    """Fit one capture and write its outputs. Returns ``(status code, summary line)``."""
+    import torch
+
+    from . import fit as F
+
+    args = ctx.args
+    out = job.out
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    fit_cap = job.capture.select(job.fit_idx)
+    views = F.Views.from_capture(fit_cap, ctx.device)
+    report: dict = {"format": REPORT_FORMAT, "format_version": 1, "capture": str(job.path),
+                    "name": job.name, "prior": args.prior, "stages": []}
+    status, message, latent_maps = "done", "", None
+    embed_report = None
+    history: dict = {}
+    torch.manual_seed(args.seed)
+
+    if args.prior == "gan":
+        G = ctx.G
+        cfg = _fit_config(ctx)
+        starts = ctx.starts
+        if args.init_maps and job.resume is None:   # a resumed fit continues its own latent
+            init_path = args.init_maps.replace("{capture}", job.name)
+            init = load_maps(init_path, G.config.resolution)
+            bar = _progress(ctx, args.embed_iters * 3, f"{job.name} embed")
+            res = F.embed_maps(G, init, F.EmbedConfig(iterations=args.embed_iters, clamps=ctx.clamps,
+                                                      precision=ctx.precision, seed=args.seed),
+                               start=ctx.starts["mean"] if ctx.starts else None,
+                               callback=_ticker(bar), abort=ctx.abort)
+            bar.close()
+            embed_report = {"maps": init_path, "iterations": args.embed_iters,
+                            "spaces": {r.space: {"map_rmse": r.map_rmse, "loss": r.loss}
+                                       for r in res}}
+            starts = {"init_maps": F.LatentCode(res[-1].latent.w_plus, res[-1].latent.noise, "init_maps")}
+        resume_state = job.resume
+        bar = _progress(ctx, cfg.iterations, job.name, resume_state.iteration if resume_state else 0)
+
+        def save_snapshot(state):
+            k = int(np.argmin(state.best_loss)) if len(state.rows) > 1 else 0
+            code = F.latent_from_numpy(state.best_w_plus[k:k + 1], [b[k:k + 1] for b in state.best_noise])
+            maps = F.decode_latent(G, code, ctx.clamps)
+            save_latent(out / "latent.npz", _latent_record(
+                ctx, job, code, maps, state.best_loss[k],
+                {"fit_iterations": state.iteration, "best_iteration": state.best_iteration[k]}))
+            _save_state(out / STATE_FILE, state)
+
+        def callback(it, info):
+            bar.update(1)
+            if bar.disable is False:
+                bar.set_postfix_str(f"{info['stage']} loss {min(info['loss']):.4g} "
+                                    f"pix {min(info['pixel']):.4g} best {info['best_loss']:.4g}")
+            elif (it + 1) % args.save_every == 0 and not ctx.quiet:
+                log.info("%s: iteration %d/%d, pixel MSE %.5g", job.name, it + 1, cfg.iterations,
+                         min(info["pixel"]))
+            if (it + 1) % args.save_every == 0:
+                save_snapshot(info["snapshot"]())
+            return False
+
+        result = F.fit_latent(G, views, cfg, ctx.extractor, None if resume_state else starts,
+                              callback=callback, abort=ctx.abort, resume=resume_state)
+        bar.close()
+        save_snapshot(result.state)
+        status, message = result.status, result.message
+        maps = result.maps
+        latent_maps = maps
+        history = result.history
+        report["start"] = {"chosen": result.start, **result.selection}
+        report["best"] = {"iteration": result.best_iteration, "pixel_mse": result.best_loss}
+        report["stages"].append({"stage": "latent", "resolution": views.resolution,
+                                 "iterations": result.iterations, "seconds": result.seconds,
+                                 "seconds_per_iteration": result.seconds_per_iteration,
+                                 "status": result.status})
+        if resume_state is not None:
+            report["resumed_from"] = resume_state.iteration
+        if embed_report:
+            report["init_maps"] = embed_report
+    else:
+        cfg = F.PixelFitConfig(iterations=args.iters, lr=args.lr if args.lr is not None else 0.01,
+                               pixel_weight=args.pixel_weight, feature_weight=args.feature_weight,
+                               clamps=ctx.clamps, precision=ctx.precision,
+                               channels_last=args.channels_last, seed=args.seed)
+        init = None
+        if args.init_maps:
+            init = load_maps(args.init_maps.replace("{capture}", job.name), views.resolution)
+        bar = _progress(ctx, cfg.iterations, f"{job.name} per-pixel")
+        result = F.fit_pixels(views, cfg, ctx.extractor, init, abort=ctx.abort,
+                              callback=_ticker(bar))
+        bar.close()
+        status, message, maps, history = result.status, result.message, result.maps, result.history
+        report["best"] = {"iteration": result.best_iteration, "pixel_mse": result.best_loss}
+        report["stages"].append({"stage": "per-pixel", "resolution": views.resolution,
+                                 "iterations": result.iterations, "seconds": result.seconds,
+                                 "seconds_per_iteration": result.seconds_per_iteration,
+                                 "status": result.status})
+
+    # post-refinement and higher resolutions (pixel loss only, as the newer code)
+    capture_final = job.capture
+    if status == "done":
+        plan = []
+        if args.refine > 0:
+            plan.append((views.resolution, args.refine, "refine"))
+        if args.out_res:
+            r = views.resolution
+            while r < args.out_res:
+                r *= 2
+                plan.append((min(r, args.out_res), args.out_res_iters, f"refine-{min(r, args.out_res)}"))
+        for res, iters, name in plan:
+            if iters <= 0 and res == maps.shape[-1]:
+                continue
+            cap_r = job.capture if res == job.capture.resolution else load_capture(job.path, res)
+            v_r = F.Views.from_capture(cap_r.select(job.fit_idx), ctx.device)
+            start = F.upsample_maps(maps, res)
+            bar = _progress(ctx, iters, f"{job.name} {name}")
+            r_cfg = F.PixelFitConfig(iterations=iters, lr=0.01, feature_weight=0.0, clamps=ctx.clamps,
+                                     seed=args.seed)
+            rr = F.fit_pixels(v_r, r_cfg, None, start, abort=ctx.abort, stage=name,
+                              callback=_ticker(bar))
+            bar.close()
+            maps, capture_final = rr.maps, cap_r
+            report["stages"].append({"stage": name, "resolution": res, "iterations": rr.iterations,
+                                     "seconds": rr.seconds, "pixel_mse_before": F.image_loss(start, v_r, ctx.clamps),
+                                     "pixel_mse_after": rr.best_loss, "status": rr.status})
+            if rr.status != "done":
+                status, message = rr.status, rr.message
+                break
+
+    # evaluation and files (numpy renderer, the runtime's metrics)
+    renders, metrics = evaluate(maps, capture_final, job.fit_idx, job.hold_idx, ctx.clamps)
+    if latent_maps is not None and len(report["stages"]) > 1:
+        _, metrics_latent = evaluate(latent_maps, job.capture, job.fit_idx, job.hold_idx, ctx.clamps)
+        report["metrics_latent"] = metrics_latent
+        _write_maps(out / "maps_latent", latent_maps, both=False)
+    _write_maps(out / "maps", maps)
+    held = [i in job.hold_idx for i in range(capture_final.num_views)]
+    for i, name in enumerate(capture_final.names):
+        if i not in job.fit_idx and i not in job.hold_idx:
+            continue
+        write_image(out / "renders" / f"{name}.png", renders[i])
+        write_image(out / "renders" / f"{name}_vs_photo.png",
+                    image_grid([[capture_final.images[i], renders[i]]]))
+    used = sorted(job.fit_idx + job.hold_idx)
+    write_image(out / "summary.png", summary_image(
+        maps, capture_final.images[used], renders[used], [held[i] for i in used],
+        history.get("pixel", [])))
+    wall = time.perf_counter() - t_start
+    iters = sum(s.get("iterations", 0) for s in report["stages"][:1])
+    report.update({
+        "status": status, "message": message,
+        "settings": {k: v for k, v in vars(args).items() if k not in ("captures",)},
+        "model": None if ctx.G is None else {
+            "path": str(ctx.model_path), "sha256": ctx.model_sha256,
+            "config": ctx.G.config.to_dict()},
+        "features": {"kind": getattr(ctx.extractor, "kind", "none"),
+                     "source": getattr(ctx.extractor, "source", "pixel loss only"),
+                     "weight": _feature_weight(ctx)},
+        "fit_config": _cfg_dict(cfg),
+        "views": {"fitted": [job.capture.names[i] for i in job.fit_idx],
+                  "holdout": [job.capture.names[i] for i in job.hold_idx]},
+        "resolution": int(maps.shape[-1]),
+        "metrics": metrics,
+        "loss": {"total": history.get("loss", []), "pixel": history.get("pixel", []),
+                 "feature": history.get("feature", []), "phase": history.get("phase", [])},
+        "iterations": iters,
+        "wall_seconds": wall,
+        "seconds_per_iteration": report["stages"][0]["seconds_per_iteration"],
+        "device": str(ctx.device), "precision": ctx.precision, "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "rank": ctx.rank,
+    })
+    write_json(out / "report.json", _jsonable(report))
+    fit_m = metrics.get("fitted", {}).get("mean_rmse")
+    hold_m = metrics.get("holdout", {}).get("mean_rmse")
+    line = (f"{job.name}: {status}, {iters} iterations in {wall:.1f} s "
+            f"({report['seconds_per_iteration']:.3f} s/it), fit RMSE {fit_m:.4f}"
+            + (f", held-out RMSE {hold_m:.4f}" if hold_m is not None else "") + f" -> {out}")
+    code = {"done": 0, "stopped": 130, "nan": 2}.get(status, 2)
+    if status == "nan":
+        line = f"{job.name}: {message}; outputs written to {out}"
+    return code, line
+
+
+def _feature_weight(ctx):
+    from .vgg import DEFAULT_FEATURE_WEIGHTS
+    if ctx.args.feature_weight is not None:
+        return ctx.args.feature_weight
+    return DEFAULT_FEATURE_WEIGHTS.get(getattr(ctx.extractor, "kind", ""), 0.0)
+
+
+def _cfg_dict(cfg) -> dict:
+    if hasattr(cfg, "to_dict"):
+        return cfg.to_dict()
+    import dataclasses
+    d = dataclasses.asdict(cfg)
+    d["clamps"] = cfg.clamps.to_dict()
+    return d
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(float(obj)) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def _maps_name(path: str) -> str:
+    p = Path(path)
+    return p.stem if p.is_file() else p.resolve().name
+
+
+def _embed_only(ctx: _Context) -> int:
+    from . import fit as F
+    args = ctx.args
+    G = ctx.G
+    target = load_maps(args.embed, G.config.resolution)
+    name = _maps_name(args.embed)
+    out = Path(args.out) / name
+    bar = _progress(ctx, args.embed_iters * 3, f"{name} embed")
+    res = F.embed_maps(G, target, F.EmbedConfig(iterations=args.embed_iters, clamps=ctx.clamps,
+                                                 precision=ctx.precision, seed=args.seed),
+                       start=ctx.starts["mean"], callback=_ticker(bar),
+                       abort=ctx.abort)
+    bar.close()
+    out.mkdir(parents=True, exist_ok=True)
+    rows = [list(maps_to_images(target).values())]
+    for r in res:
+        _write_maps(out / f"maps_{r.space.replace('+', 'plus')}", r.maps, both=False)
+        rows.append(list(maps_to_images(r.maps).values()))
+    save_latent(out / "latent.npz", _latent_record(ctx, None, res[-1].latent, res[-1].maps,
+                                                   res[-1].loss, {"space": res[-1].space}))
+    write_image(out / "summary.png", image_grid(rows))
+    report = {"format": "mgan-embed-report", "format_version": 1, "maps": args.embed,
+              "model": {"path": str(ctx.model_path), "sha256": ctx.model_sha256},
+              "iterations_per_space": args.embed_iters,
+              "map_rmse": {r.space: r.map_rmse for r in res},
+              "loss": {r.space: r.loss for r in res},
+              "seconds": {r.space: r.seconds for r in res}}
+    write_json(out / "embed.json", _jsonable(report))
+    if not ctx.quiet:
+        print(f"{PROG}: embedded {args.embed} -> {out}")
+        print("  space  albedo  normal  rough   spec    mean   (map RMSE)")
+        for r in res:
+            m = r.map_rmse
+            print(f"  {r.space:<5}  {m['albedo']:.4f}  {m['normal']:.4f}  {m['roughness']:.4f}  "
+                  f"{m['specular']:.4f}  {m['mean']:.4f}")
+    return 2 if ctx.abort.is_set() else 0
+
+
+def _check_out(out: Path, args) -> None:
+    if out.exists() and not out.is_dir():
+        raise MganError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (args.force or args.resume):
+        raise MganError(f"{out}: holds results already: pass --resume to continue them or "
+                        f"--force to overwrite them")
+
+
+def _prepare_jobs(args, resolution: int) -> list[_Job]:
+    paths = expand_captures(args.captures)
+    jobs, names = [], {}
+    for p in paths:
+        name = _capture_name(p)
+        if name in names:
+            raise CaptureError(f"two captures are named {name!r} ({names[name]} and {p}): fit them "
+                               f"into different --out folders")
+        names[name] = p
+        cap = load_capture(p, resolution)
+        fit_idx, hold_idx = select_views(cap.num_views, args.views, args.holdout, str(p))
+        out = Path(args.out) / name
+        _check_out(out, args)
+        job = _Job(name, p, cap, fit_idx, hold_idx, out)
+        if args.resume:
+            state_file = out / STATE_FILE
+            if args.prior == "gan" and state_file.is_file():
+                job.resume = _load_state(state_file)
+                rep = out / "report.json"
+                if rep.is_file():
+                    prev = read_json(rep, MganError)
+                    if prev.get("status") == "done" and job.resume.iteration >= args.iters:
+                        job.skip = f"already fitted ({job.resume.iteration} iterations)"
+        jobs.append(job)
+    return jobs
+
+
+def _run(args) -> int:
+    _check_args(args)
+    clamps = _clamps(args)
+    from . import fit as F
+    from .vgg import load_feature_extractor
+
+    import torch
+    torch.set_num_threads(_threads(args.threads))
+    world = int(os.environ.get("WORLD_SIZE", "1") or 1)
+    rank = int(os.environ.get("RANK", "0") or 0)
+    device = F.resolve_device(args.device)
+    if device.type == "cuda" and world > 1 and device.index is None:
+        import torch
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0") or 0))
+
+    G, ckpt_latents, model_path, sha = None, None, None, ""
+    if args.prior == "gan" or args.embed:
+        from .checkpoint import generator_from_checkpoint, load_checkpoint
+        model_path = resolve_model_path(args.model)
+        ckpt = load_checkpoint(model_path)
+        G = generator_from_checkpoint(ckpt, source=str(model_path)).to(device).eval().requires_grad_(False)
+        ckpt_latents = ckpt.get("latents") or {}
+        sha = _model_digest(G)
+        del ckpt
+        if args.resolution is not None and args.resolution != G.config.resolution:
+            raise MganError(f"--resolution {args.resolution}: the model makes "
+                            f"{G.config.resolution}x{G.config.resolution} maps (use --out-res for more)")
+    resolution = args.resolution or (G.config.resolution if G is not None else 256)
+    precision = F.resolve_precision(args.precision, device, resolution)
+    if args.embed:
+        load_maps(args.embed, G.config.resolution)          # readable maps, before any work
+        _check_out(Path(args.out) / _maps_name(args.embed), args)
+    jobs = [] if args.embed else _prepare_jobs(args, resolution)   # all validated before any work
+    use_features = not (args.feature_weight == 0) and not args.embed
+    extractor = load_feature_extractor(args.vgg, pool=args.vgg_pool) if use_features else None
+    ctx = _Context(args=args, device=device, precision=precision, clamps=clamps, extractor=extractor,
+                   G=G, ckpt_latents=ckpt_latents, model_path=model_path, model_sha256=sha,
+                   quiet=args.quiet, rank=rank)
+    with _sigint_to(ctx.abort, quiet=args.quiet):
+        if G is not None:
+            names = ["mean"] if args.embed or args.init_maps or args.init == "mean" else \
+                (["low_roughness"] if args.init == "low_roughness" else ["mean", "low_roughness"])
+            if args.init_maps and "mean" not in names:
+                names = ["mean"]
+            ctx.starts = F.initial_latents(G, ckpt_latents, names=names, seed=args.seed)
+        if args.embed:
+            return _embed_only(ctx)
+        worst = 0
+        mine = [j for i, j in enumerate(jobs) if i % world == rank]
+        for job in mine:
+            if job.skip:
+                if not args.quiet:
+                    print(f"{PROG}: {job.name}: {job.skip}, skipped")
+                continue
+            if ctx.abort.is_set():
+                break
+            code, line = _fit_one(ctx, job)
+            if code == 2:
+                print(f"{PROG}: error: {line}", file=sys.stderr)
+            elif not args.quiet:
+                print(f"{PROG}: {line}")
+            worst = max(worst, code) if code != 130 else 130
+            if code == 130:
+                print(f"{PROG}: interrupted; the best latent is saved, continue with --resume",
+                      file=sys.stderr)
+                break
+        return worst
+
+
+def auto_threads() -> int:
+    """CPU cores not already busy: ``cpu_count - floor(load average over 1 minute)``, >= 1."""
+    n = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except (OSError, AttributeError):
+        return n
+    return max(1, min(n, n - int(load)))
+
+
+def _threads(value: str) -> int:
+    if value == "auto":
+        n = auto_threads()
+        log.info("using %d CPU thread(s)", n)
+        return n
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise MganError(f"--threads must be auto or an integer >= 1, found {value!r}")
+    return n
+
+
+class _sigint_to:
+    """Context: the first Ctrl-C sets ``event`` (the fit stops after its iteration and saves);
+    a second one interrupts at once. Only installed in the main thread."""
+
+    def __init__(self, event: threading.Event, quiet: bool = False):
+        self.event = event
+        self.quiet = quiet
+        self.old = None
+
+    def _handler(self, signum, frame):
+        if self.event.is_set():
+            raise KeyboardInterrupt
+        self.event.set()
+        print(f"\n{PROG}: stopping after this iteration and saving (Ctrl-C again to quit now)",
+              file=sys.stderr)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            self.old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            signal.signal(signal.SIGINT, self.old)
+        return False
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``mgan-fit``; returns the exit status (0; 2 on bad input or NaN; 130 on
+    Ctrl-C)."""
+    try:
+        args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    except _UsageError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+    setup_logging(args.verbose, args.quiet or not args.verbose)
+    return run_cli(PROG, lambda: _run(args))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
