@@ -25,7 +25,7 @@ from pathlib import Path
 
 from . import markers as MK
 from . import rectify as RC
-from .cliutil import run_cli, setup_logging
+from .cliutil import progress_bar, run_cli, setup_logging
 from .errors import MarkerError
 
 log = logging.getLogger(__name__)
@@ -120,19 +120,15 @@ def frame_command(args) -> int:
 
 
 def _progress():
-    """A tqdm bar on a terminal, else None (the pipeline logs a line per photo)."""
+    """Per-stage bars on a terminal, else (None, None) (the pipeline logs a line per photo)."""
     if not sys.stderr.isatty():
-        return None, None
-    try:
-        from tqdm import tqdm
-    except ImportError:
         return None, None
     bars = {}
 
     def update(stage, done, total):
         bar = bars.get(stage)
         if bar is None:
-            bar = bars[stage] = tqdm(total=total, desc=stage, unit="photo", leave=False)
+            bar = bars[stage] = progress_bar(total, stage, unit="photo")
         bar.update(done - bar.n)
         if done >= total:
             bar.close()

@@ -18,7 +18,7 @@ from . import maps as M
 from .capture import load_capture
 from .cli import (_write_video, clamps_extra, image_grid, latent_clamps, latent_maps, load_model,
                   material_row, single_material, view_metrics)
-from .cliutil import parse_index_list
+from .cliutil import parse_index_list, progress_bar
 from .errors import MganError
 from .fileio import write_image, write_json
 from .latent import Latent, load_latent, save_latent
@@ -264,14 +264,19 @@ def refine_command(args) -> int:
     hold = cap.select(hold_idx) if hold_idx else None
     if args.iters < 1:
         raise MganError(f"--iters must be >= 1, found {args.iters}")
-    progress = _progress(args.iters, args.quiet)
+    bar = progress_bar(args.iters, "refine", quiet=args.quiet)
+
+    def progress(it, loss):
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.5f}", refresh=False)
+
     try:
         result = refine_maps(maps, fit, holdout=hold, callback=progress,
                              config=RefineConfig(iterations=args.iters,
                                                  prior_weight=args.prior_weight,
                                                  clamps=clamps))
     finally:
-        progress.close()
+        bar.close()
     out = Path(args.out)
     save_maps(out / "maps", result.maps, clamps=clamps)
     save_maps(out / "maps16", result.maps, bits=16, clamps=clamps)
@@ -307,29 +312,6 @@ def refine_command(args) -> int:
                      f"{result.holdout_rmse_after:.4f}")
         print(f"{line} -> {out} ({time.perf_counter() - t0:.1f} s)")
     return 0
-
-
-class _progress:
-    """A tqdm bar on a terminal, nothing otherwise; called as callback(iteration, loss)."""
-
-    def __init__(self, total: int, quiet: bool):
-        import sys
-        self.bar = None
-        if not quiet and sys.stderr.isatty():
-            try:
-                from tqdm import tqdm
-                self.bar = tqdm(total=total, desc="refine", unit="it", leave=False)
-            except ImportError:
-                self.bar = None
-
-    def __call__(self, it: int, loss: float) -> None:
-        if self.bar is not None:
-            self.bar.update(1)
-            self.bar.set_postfix(loss=f"{loss:.5f}")
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
 
 
 COMMANDS = {"sample": sample_command, "morph": morph_command, "vary": vary_command,

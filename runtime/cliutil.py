@@ -29,6 +29,14 @@ def run_cli(prog: str, body: Callable[[], int | None]) -> int:
         return 130
 
 
+def progress_bar(total: int, desc: str, *, quiet: bool = False, initial: int = 0,
+                 unit: str = "it"):
+    """A tqdm bar on stderr, shown only on a terminal (and not with ``quiet``)."""
+    from tqdm import tqdm
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, leave=False,
+                dynamic_ncols=True, file=sys.stderr, disable=quiet or not sys.stderr.isatty())
+
+
 def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
     level = logging.WARNING if quiet else (logging.DEBUG if verbose > 1 else logging.INFO)
     logging.basicConfig(level=level, format="%(message)s", stream=sys.stderr, force=True)

@@ -238,7 +238,7 @@ def frame_page(config: FrameConfig) -> np.ndarray:
         f"(print at 100 %, no fit-to-page).",
         f"AprilTag 36h11, ids 0-15 clockwise from the top-left. Frame size "
         f"{config.size:g} cm = left edge of tag 0",
-        f"to right edge of tag 4: measure it and pass it as mgan-capture --size.",
+        "to right edge of tag 4: measure it and pass it as mgan-capture --size.",
         f"Place the sample inside the grey corner marks (working crop "
         f"{config.crop * config.size:.2f} cm).",
     ]

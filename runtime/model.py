@@ -19,7 +19,6 @@ with the batch axis as -1), ``channel_layout``, ``clamps``, ``graphs`` (``{"mapp
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 from dataclasses import dataclass
@@ -29,7 +28,7 @@ import numpy as np
 
 from . import maps as M
 from .errors import ModelError
-from .fileio import read_json
+from .fileio import read_json, sha256_file
 from .latent import Latent, check_compatible, noise_name
 
 log = logging.getLogger(__name__)
@@ -40,14 +39,6 @@ MANIFEST = "manifest.json"
 REQUIRED_KEYS = ("format", "format_version", "name", "model_sha256", "resolution",
                  "img_channels", "z_dim", "w_dim", "num_ws", "noise", "clamps", "graphs",
                  "w_stats", "files")
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def read_manifest(bundle: str | os.PathLike) -> dict:

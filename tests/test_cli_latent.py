@@ -6,8 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from helpers import REPO
-from mgan_runtime.capture import grid_views, load_capture
+from mgan_runtime.capture import grid_views
 from mgan_runtime.cli import main
 from mgan_runtime.fileio import read_image
 from mgan_runtime.latent import Latent, load_latent, save_latent

@@ -3,3 +3,5 @@
 __version__ = "0.1.0"
 
 from .checkpoint import load_generator  # noqa: E402,F401
+
+__all__ = ["load_generator"]

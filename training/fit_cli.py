@@ -55,7 +55,7 @@ import numpy as np
 from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture, find_capture_json, load_capture
 from mgan_runtime.cli import image_grid, view_metrics
-from mgan_runtime.cliutil import parse_index_list, run_cli, setup_logging
+from mgan_runtime.cliutil import parse_index_list, progress_bar, run_cli, setup_logging
 from mgan_runtime.errors import CaptureError, MganError, ModelError
 from mgan_runtime.fileio import atomic_write_bytes, read_json, write_image, write_json
 from mgan_runtime.latent import Latent, save_latent
@@ -429,10 +429,7 @@ class _Context:
 
 
 def _progress(ctx: _Context, total: int, desc: str, initial: int = 0):
-    from tqdm import tqdm
-    disable = ctx.quiet or not sys.stderr.isatty()
-    return tqdm(total=total, initial=initial, desc=desc, disable=disable, dynamic_ncols=True,
-                leave=False, file=sys.stderr)
+    return progress_bar(total, desc, quiet=ctx.quiet, initial=initial)
 
 
 def _ticker(bar):

@@ -36,7 +36,6 @@ read with ``map_location="cpu"`` (the authors' code did not, so CUDA-saved files
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 from dataclasses import dataclass
@@ -46,6 +45,7 @@ from typing import Any, Mapping
 import torch
 
 from mgan_runtime.errors import CheckpointError
+from mgan_runtime.fileio import sha256_file
 
 from .checkpoint import FORMAT, FORMAT_VERSION, _describe_mismatch, _package_version, load_torch_file
 from .networks import GeneratorConfig, fir_kernel_2d
@@ -275,14 +275,6 @@ def load_official_noise(path: str | os.PathLike, config: GeneratorConfig = OFFIC
     return out
 
 
-def _sha256(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def import_official(
     generator_path: str | os.PathLike,
     latent_avg: str | os.PathLike | None = None,
@@ -320,7 +312,7 @@ def import_official(
     state_dict = load_torch_file(generator_path, "generator")  # after the small files: fail fast
     if isinstance(state_dict, Mapping) and state_dict.get("format") == FORMAT:
         raise CheckpointError(f"{generator_path}: is already a {FORMAT} file, not the authors' weights")
-    provenance = {"files": {k: {"name": Path(p).name, "sha256": _sha256(p)}
+    provenance = {"files": {k: {"name": Path(p).name, "sha256": sha256_file(p)}
                             for k, p in paths.items() if p is not None}}
     if latent_avg is None:
         provenance["mean_latent"] = "w_avg of the generator file repeated over W+, zero noise"
