@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from .fileio import FILE_MODE, _cv2, to_uint, write_image
+from .fileio import _cv2, atomic_output, to_uint, write_image
 
 log = logging.getLogger(__name__)
+
+
+class _Unsupported(Exception):
+    """This OpenCV build cannot write the requested container."""
 
 
 def _bgr_frames(frames: np.ndarray) -> list[np.ndarray]:
@@ -40,37 +43,34 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, fps: float = 24.0) 
     bgr = _bgr_frames(frames)
     if ext in (".mp4", ".avi", ".mov"):
         fourcc = "MJPG" if ext == ".avi" else "mp4v"
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=ext)
-        os.close(fd)
-        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*fourcc), float(fps), (w, h))
-        if writer.isOpened():
-            for f in bgr:
-                writer.write(f)
-            writer.release()
-            if os.path.getsize(tmp) > 0:
-                os.chmod(tmp, FILE_MODE)
-                os.replace(tmp, path)
-                return path
-        else:
-            writer.release()
-        os.unlink(tmp)
-        log.warning("%s: OpenCV cannot write %s video here; writing PNG frames instead", path,
-                    ext)
+        try:
+            with atomic_output(path, ext) as tmp:
+                writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*fourcc), float(fps),
+                                         (w, h))
+                try:
+                    if not writer.isOpened():
+                        raise _Unsupported
+                    for f in bgr:
+                        writer.write(f)
+                finally:
+                    writer.release()
+                if os.path.getsize(tmp) == 0:
+                    raise _Unsupported
+            return path
+        except _Unsupported:
+            log.warning("%s: OpenCV cannot write %s video here; writing PNG frames instead",
+                        path, ext)
     elif ext == ".gif" and hasattr(cv2, "imwriteanimation") and hasattr(cv2, "Animation"):
         anim = cv2.Animation()
         anim.frames = bgr
         anim.durations = [int(round(1000 / fps))] * len(bgr)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=ext)
-        os.close(fd)
         try:
-            if cv2.imwriteanimation(tmp, anim):
-                os.chmod(tmp, FILE_MODE)
-                os.replace(tmp, path)
-                return path
-        except cv2.error as e:
+            with atomic_output(path, ext) as tmp:
+                if not cv2.imwriteanimation(tmp, anim):
+                    raise _Unsupported
+            return path
+        except (_Unsupported, cv2.error) as e:
             log.warning("%s: GIF writer failed (%s); writing PNG frames instead", path, e)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     folder = path.with_name(path.stem + "_frames")
     for i, f in enumerate(frames):
         write_image(folder / f"{i:04d}.png", f)
