@@ -36,7 +36,7 @@ import dataclasses
 import logging
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -58,17 +58,23 @@ def _check_resolution(name: str, resolution: int) -> int:
     return int(math.log2(resolution))
 
 
-def _config_from_dict(cls, d: dict):
-    if not isinstance(d, dict):
-        raise ModelError(f"{cls.__name__} must be a dict, got {type(d).__name__}")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - names)
+def config_from_dict(cls, d, error=ModelError):
+    """A frozen config dataclass from a plain dict (JSON, checkpoint): unknown fields raise
+    ``error``; lists become tuples (of the element type of the field's default)."""
+    if not isinstance(d, Mapping):
+        raise error(f"{cls.__name__} must be a dict, got {type(d).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(fields))
     if unknown:
-        raise ModelError(f"{cls.__name__}: unknown field(s) {', '.join(unknown)}")
+        raise error(f"{cls.__name__}: unknown field(s) {', '.join(unknown)}")
     kw = dict(d)
-    if "fir_kernel" in kw:
-        kw["fir_kernel"] = tuple(int(v) for v in kw["fir_kernel"])
+    for name, value in kw.items():
+        default = fields[name].default
+        if isinstance(default, tuple) and isinstance(value, (list, tuple)):
+            kind = type(default[0]) if default else (lambda v: v)
+            kw[name] = tuple(kind(v) for v in value)
     return cls(**kw)
+
 
 
 def _config_to_dict(cfg) -> dict:
@@ -146,7 +152,7 @@ class GeneratorConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "GeneratorConfig":
         """Inverse of :meth:`to_dict`; unknown fields raise :class:`ModelError`."""
-        return _config_from_dict(cls, d)
+        return config_from_dict(cls, d)
 
 
 @dataclass(frozen=True)
@@ -185,7 +191,7 @@ class DiscriminatorConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "DiscriminatorConfig":
-        return _config_from_dict(cls, d)
+        return config_from_dict(cls, d)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -55,7 +55,7 @@ from mgan_runtime import maps as M
 from mgan_runtime.errors import CheckpointError, DataError, MganError, ModelError
 
 from . import checkpoint as ckpt_io
-from .networks import Discriminator, DiscriminatorConfig, Generator, GeneratorConfig
+from .networks import Discriminator, DiscriminatorConfig, Generator, GeneratorConfig, config_from_dict
 from .render import render_flash
 
 log = logging.getLogger(__name__)
@@ -142,16 +142,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: Mapping) -> "TrainConfig":
         """Inverse of :meth:`to_dict`; unknown fields raise :class:`MganError`."""
-        if not isinstance(d, Mapping):
-            raise MganError(f"TrainConfig must be a dict, found {type(d).__name__}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise MganError(f"TrainConfig: unknown field(s) {', '.join(unknown)}")
-        kw = dict(d)
-        if "betas" in kw:
-            kw["betas"] = tuple(float(b) for b in kw["betas"])
-        return cls(**kw)
+        return config_from_dict(cls, d, MganError)
 
 
 # Presets: (GeneratorConfig, DiscriminatorConfig, TrainConfig).
