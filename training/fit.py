@@ -78,7 +78,7 @@ from mgan_runtime.errors import MganError, ModelError
 from mgan_runtime.fileio import resize
 from mgan_runtime.mapio import maps_to_images
 
-from .render import clamp_maps, render_flash
+from .render import FlashGeometry, clamp_maps, flash_geometry, render_flash
 from .vgg import DEFAULT_FEATURE_WEIGHTS
 
 log = logging.getLogger(__name__)
@@ -260,6 +260,17 @@ class Views:
     light_power: torch.Tensor
     image_size: float
     names: list[str] = field(default_factory=list)
+    _geometry: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def geometry(self, starts: int = 1) -> FlashGeometry:
+        """The direction fields of these views, repeated for ``starts`` materials (start-major),
+        computed once: the views do not change during a fit."""
+        if starts not in self._geometry:
+            r = self.resolution
+            self._geometry[starts] = flash_geometry(
+                self.camera_pos.repeat(starts, 1), self.light_pos.repeat(starts, 1),
+                self.image_size, r, r, dtype=self.images.dtype, device=self.images.device)
+        return self._geometry[starts]
 
     @classmethod
     def from_capture(cls, capture: Capture, device: torch.device | str = "cpu") -> "Views":
@@ -567,12 +578,10 @@ def upsample_maps(maps: np.ndarray, resolution: int) -> np.ndarray:
 def render_views(maps: torch.Tensor, views: Views, clamps: M.Clamps) -> torch.Tensor:
     """Render ``S`` materials ``[S, 9, R, R]`` at every view: ``[S * V, 3, R, R]`` (start-major)."""
     s, v = maps.shape[0], len(views)
-    if s == 1:
-        return render_flash(maps, views.camera_pos, views.light_pos, views.light_power,
-                            views.image_size, clamps=clamps)
-    return render_flash(maps.repeat_interleave(v, 0), views.camera_pos.repeat(s, 1),
-                        views.light_pos.repeat(s, 1), views.light_power, views.image_size,
-                        clamps=clamps)
+    if s > 1:
+        maps = maps.repeat_interleave(v, 0)
+    return render_flash(maps, None, None, views.light_power, views.image_size, clamps=clamps,
+                        geometry=views.geometry(s))
 
 
 class _SquaredDistance(torch.autograd.Function):

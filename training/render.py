@@ -55,7 +55,7 @@ def decode(maps: torch.Tensor, clamps: M.Clamps | None = M.PAPER_CLAMPS):
     y = t[..., 4:5, :, :]
     z = torch.sqrt(1 - (x * x + y * y).clamp(0.0, M.NORMAL_XY2_MAX))
     n = torch.cat([x, y, z], dim=-3)
-    n = n / torch.linalg.vector_norm(n, dim=-3, keepdim=True)
+    n = n * torch.rsqrt((n * n).sum(dim=-3, keepdim=True))
     return albedo, n, rho, rho * rho, f0
 
 
@@ -155,8 +155,11 @@ def render_flash(maps: torch.Tensor, camera_pos, light_pos, light_power, image_s
 
     a2 = alpha * alpha
     # (n.h)^2 (a^2 - 1) + 1 with 1 - (n.h)^2 = |n x h|^2 (stable near the highlight)
-    s2 = torch.where(ndh > 0, torch.linalg.cross(n.expand_as(g.h), g.h, dim=1).square().sum(
-        1, keepdim=True), torch.ones_like(ndh))
+    # the cross product by components: torch.linalg.cross is several times slower on CPU
+    nx, ny, nz = n[:, 0:1], n[:, 1:2], n[:, 2:3]
+    hx, hy, hz = g.h[:, 0:1], g.h[:, 1:2], g.h[:, 2:3]
+    s2 = torch.where(ndh > 0, (ny * hz - nz * hy).square() + (nz * hx - nx * hz).square()
+                     + (nx * hy - ny * hx).square(), torch.ones_like(ndh))
     D = a2 / (math.pi * (s2 * (1 - a2) + a2) ** 2 + EPS)
     k = alpha * 0.5 + EPS
     G = nv / (nv * (1 - k) + k) * (nl / (nl * (1 - k) + k))
