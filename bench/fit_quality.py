@@ -40,6 +40,7 @@ import torch
 from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture, grid_views, load_capture
 from mgan_runtime.errors import MganError
+from mgan_runtime.fileio import write_image
 from mgan_runtime.mapio import load_maps
 from mgan_runtime.metrics import rmse
 from mgan_runtime.render import render_flash as np_render
@@ -110,6 +111,12 @@ def fit_both(cap: Capture, ctx: dict) -> dict:
     r = F.fit_latent(ctx["G"], views, ctx["fit_cfg"], ctx["extractor"], ctx["starts"])
     out["gan"] = {"maps": r.maps, "seconds": time.perf_counter() - t, "start": r.start,
                   "status": r.status}
+    if ctx["refine"]:
+        t = time.perf_counter()
+        cfg = F.PixelFitConfig(iterations=ctx["refine"], lr=0.01, feature_weight=0.0)
+        rr = F.fit_pixels(views, cfg, None, r.maps, stage="refine")
+        out["gan+refine"] = {"maps": rr.maps, "status": rr.status,
+                             "seconds": out["gan"]["seconds"] + time.perf_counter() - t}
     t = time.perf_counter()
     p = F.fit_pixels(views, ctx["pixel_cfg"], ctx["extractor"])
     out["none"] = {"maps": p.maps, "seconds": time.perf_counter() - t, "status": p.status}
@@ -136,7 +143,8 @@ def benchmark(args) -> dict:
     ctx = {"device": device, "G": G, "extractor": extractor, "starts": starts,
            "fit_cfg": F.FitConfig(iterations=args.iters, precision=precision,
                                   select_iterations=min(80, max(1, args.iters // 4))),
-           "pixel_cfg": F.PixelFitConfig(iterations=args.iters, precision=precision)}
+           "pixel_cfg": F.PixelFitConfig(iterations=args.iters + args.refine, precision=precision),
+           "refine": args.refine}
     geo = yellow_box_geometry()
     n_proc = args.procedural
     library = [a for a in args.library.split(",") if a] if args.library is not None \
@@ -152,19 +160,12 @@ def benchmark(args) -> dict:
                           "map_rmse": F.map_rmse(f["maps"], gt), "seconds": f["seconds"],
                           "status": f["status"], **({"start": f["start"]} if "start" in f else {})}
         rows.append(row)
+        if args.pictures:
+            save_sheet(Path(args.pictures) / f"{name.replace('/', '_')}.jpg",
+                       [gt] + [f["maps"] for f in fits.values()], cap)
         print(json.dumps({"material": name, **{p: {"heldout": row[p]["heldout_rmse"],
                                                    "map": row[p]["map_rmse"]["mean"]}
-                                               for p in ("gan", "none")}}), file=sys.stderr, flush=True)
-    means = {}
-    for prior in ("gan", "none"):
-        pr = [r[prior] for r in rows]
-        means[prior] = {"heldout_rmse": _mean(pr, "heldout_rmse"),
-                        "map_rmse": {k: _mean(pr, "map_rmse", k) for k in
-                                     ("albedo", "normal", "roughness", "specular", "mean")}}
-    ratio = {}
-    if rows:
-        ratio = {"heldout_rmse": means["gan"]["heldout_rmse"] / means["none"]["heldout_rmse"],
-                 "map_rmse": means["gan"]["map_rmse"]["mean"] / means["none"]["map_rmse"]["mean"]}
+                                               for p in fits}}), file=sys.stderr, flush=True)
     real = {}
     if not args.skip_real and YELLOW_BOX.is_dir():
         cap = load_capture(YELLOW_BOX, res)
@@ -172,6 +173,9 @@ def benchmark(args) -> dict:
         real = {p: {"heldout_rmse": heldout_rmse(f["maps"], cap, M.PAPER_CLAMPS), "seconds": f["seconds"]}
                 for p, f in fits.items()}
         real["capture"] = str(YELLOW_BOX)
+        if args.pictures:
+            save_sheet(Path(args.pictures) / "yellow_box.jpg", [f["maps"] for f in fits.values()], cap)
+        real["methods"] = list(fits)
     return {
         "benchmark": "fit_quality",
         "model": {"path": str(model_path), "kimg": float(ckpt.get("kimg", 0.0)),
@@ -179,17 +183,72 @@ def benchmark(args) -> dict:
         "features": {"kind": getattr(extractor, "kind", "none"), "source": getattr(extractor, "source", "")},
         "setup": {"geometry": "yellow_box calibration (optim_latent_256.json), 9 views",
                   "fitted_views": FIT_VIEWS, "holdout_views": HOLDOUT, "iterations": args.iters,
+                  "refine_iterations": args.refine, "baseline_iterations": args.iters + args.refine,
                   "resolution": res, "precision": precision, "device": str(device),
                   "procedural_seeds": f"[{BENCH_SEED[0]}, {BENCH_SEED[1]}, i]",
                   "map_rmse": "RMSE of the encoded map images: albedo, normal (n+1)/2, roughness, specular"},
         "materials": rows,
-        "mean": means,
-        "ratio_gan_over_none": ratio,
-        "target": {"ratio_at_most": 0.8,
-                   "met": bool(ratio) and ratio["heldout_rmse"] <= 0.8 and ratio["map_rmse"] <= 0.8},
+        **summarize(rows),
         "real_capture": real,
         "seconds": time.perf_counter() - t0,
     }
+
+
+def save_sheet(path: Path, maps: list[np.ndarray], cap: Capture) -> None:
+    """Rows: the held-out photos (left blank under the map columns), then per material its
+    maps and its renders of the held-out views (same order as the JSON's methods; with ground
+    truth first for synthetic materials)."""
+    from mgan_runtime.cli import image_grid
+    from mgan_runtime.mapio import maps_to_images
+    hold = cap.select(HOLDOUT)
+    blank = np.ones_like(hold.images[0])
+    rows = [[blank] * 4 + list(hold.images)]
+    for m in maps:
+        imgs = maps_to_images(m)
+        r = np_render(m, hold.camera_pos, hold.light_pos, hold.light_power, hold.image_size,
+                      clamps=M.PAPER_CLAMPS)
+        rows.append([imgs[k] for k in ("albedo", "normal", "roughness", "specular")] + list(r))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_image(path, image_grid(rows, pad=2, fill=1.0))
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Means per method over the materials, ratios to the per-pixel baseline, the target."""
+    methods = [k for k in rows[0] if k != "material"] if rows else []
+    means = {}
+    for prior in methods:
+        pr = [r[prior] for r in rows]
+        means[prior] = {"heldout_rmse": _mean(pr, "heldout_rmse"),
+                        "map_rmse": {k: _mean(pr, "map_rmse", k) for k in
+                                     ("albedo", "normal", "roughness", "specular", "mean")}}
+    ratio = {}
+    for m in methods:
+        if m != "none":
+            ratio[m] = {"heldout_rmse": means[m]["heldout_rmse"] / means["none"]["heldout_rmse"],
+                        "map_rmse": means[m]["map_rmse"]["mean"] / means["none"]["map_rmse"]["mean"]}
+    return {"num_materials": len(rows), "mean": means, "ratio_gan_over_none": ratio,
+            "target": {"ratio_at_most": 0.8,
+                       "met": {m: r["heldout_rmse"] <= 0.8 and r["map_rmse"] <= 0.8
+                               for m, r in ratio.items()}}}
+
+
+def merge(paths: list[str]) -> dict:
+    """One result from runs over disjoint material sets (same model and setup), e.g. two
+    processes of one thread each on a 2-core machine."""
+    parts = [json.loads(Path(p).read_text()) for p in paths]
+    first = parts[0]
+    for p, part in zip(paths, parts):
+        for key in ("model", "setup", "features"):
+            if part.get(key) != first.get(key):
+                raise MganError(f"--merge: {p} has another {key} than {paths[0]}")
+    rows = [r for part in parts for r in part["materials"]]
+    names = [r["material"] for r in rows]
+    if len(set(names)) != len(names):
+        raise MganError("--merge: a material appears in more than one run")
+    real = next((part["real_capture"] for part in parts if part.get("real_capture")), {})
+    return {**{k: first[k] for k in ("benchmark", "model", "features", "setup")},
+            "materials": rows, **summarize(rows), "real_capture": real,
+            "seconds": sum(part["seconds"] for part in parts), "merged_from": paths}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -266,7 +325,14 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="auto")
     p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"))
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--refine", type=int, default=0, metavar="N",
+                   help="also report 'gan+refine': the latent fit then N per-pixel iterations "
+                   "(pixel loss), as mgan-fit --refine N")
     p.add_argument("--skip-real", action="store_true", help="leave out the yellow_box capture")
+    p.add_argument("--pictures", metavar="DIR", help="write one sheet per material here: "
+                   "held-out photos, then maps and held-out renders of each method")
+    p.add_argument("--merge", nargs="+", metavar="JSON", help="combine the JSON of runs over "
+                   "disjoint materials (same model and setup) instead of running")
     p.add_argument("--study", choices=("fallback",), help="run a study instead of the benchmark")
     p.add_argument("--targets", type=int, default=4, help="fallback study: synthetic targets")
     p.add_argument("--weights", default="0,0.5,2", help="fallback study: feature weights")
@@ -276,7 +342,10 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
-        out = fallback_study(args) if args.study == "fallback" else benchmark(args)
+        if args.merge:
+            out = merge(args.merge)
+        else:
+            out = fallback_study(args) if args.study == "fallback" else benchmark(args)
     except MganError as e:
         print(f"fit_quality: error: {e}", file=sys.stderr)
         return 2
