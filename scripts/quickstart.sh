@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# Quickstart: install, then run the main job on the bundled example.
-# For now that is re-rendering the example's ground-truth maps under its capture views and
-# printing the per-view error (mgan-fit takes this place once the generator is trained).
+# Quickstart: install, then run the main job on the bundled example: mgan-fit with the default
+# model (models/default/), fitting views 0-6 of examples/metalplates006 and evaluating 7-8.
+#   ITERS (default 500; the paper's 2000 is mgan-fit's default), REFINE (default 200),
+#   THREADS (default: all cores)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
-.venv/bin/mgan-render examples/metalplates006/maps --capture examples/metalplates006 \
-    --out out/quickstart
-echo "results: out/quickstart (compare.png, metrics.json, NN.png)"
+.venv/bin/mgan-fit examples/metalplates006 --views 0-6 --holdout 7,8 \
+    --iters "${ITERS:-500}" --refine "${REFINE:-200}" ${THREADS:+--threads "$THREADS"} \
+    --out out/quickstart --force
+echo "results: out/quickstart/metalplates006 (summary.png, report.json, maps/, renders/, latent.npz)"

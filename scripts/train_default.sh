@@ -25,8 +25,13 @@ for src in sorted({r["source"] for r in keep}):
 print(f"training library: {len(keep)} of {len(rows)} materials ({len(rows) - len(keep)} held out)")
 PY
 export OMP_NUM_THREADS="${THREADS:-1}"
-# the training state travels between sessions in models/default/training-state.pt
-if [ ! -e training-runs/default/latest.pt ] && [ -e models/default/training-state.pt ]; then
+# without a local run, continue from the committed model (a full checkpoint: G, G_ema, D and the
+# optimizer states), or from the training state of an unfinished one
+if ls training-runs/default/*/latest.pt >/dev/null 2>&1; then
+  RESUME=auto
+elif [ -e models/default/model.pt ]; then
+  RESUME=models/default/model.pt
+elif [ -e models/default/training-state.pt ]; then
   RESUME=models/default/training-state.pt
 else
   RESUME=auto

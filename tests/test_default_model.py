@@ -1,0 +1,64 @@
+"""The committed default model: what mgan-fit and mgan-render pick up without --model."""
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from helpers import MATERIALS, REPO
+
+from mgan_runtime.model import Model
+from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint
+from mgan_training.digest import weights_digest
+from mgan_training.fit_cli import resolve_model_path
+
+DEFAULT = REPO / "models" / "default"
+
+
+@pytest.fixture(scope="module")
+def model():
+    path = resolve_model_path(None)
+    ckpt = load_checkpoint(path)
+    G = generator_from_checkpoint(ckpt, source=str(path)).eval().requires_grad_(False)
+    return path, ckpt, G
+
+
+def test_default_model_is_the_finished_checkpoint(model):
+    path, ckpt, G = model
+    assert path.resolve() == (DEFAULT / "model.pt").resolve()
+    assert path.stat().st_size < 30 * 2**20
+    # finished training stores both initial latents of the paper, with matching noise
+    lat = ckpt["latents"]
+    assert set(lat) >= {"mean", "low_roughness"}
+    for code in lat.values():
+        assert tuple(code["w_plus"].shape) == (1, G.config.num_ws, G.config.w_dim)
+        assert [tuple(n.shape) for n in code["noise"]] == list(G.config.noise_shapes)
+    # the low-roughness latent decodes to a glossier material than the mean latent
+    rough = {k: float(G.synthesis(v["w_plus"], list(v["noise"]))[0, 5].mean()) for k, v in lat.items()}
+    assert rough["low_roughness"] < rough["mean"]
+
+
+def test_bundle_matches_checkpoint(model):
+    _, ckpt, G = model
+    bundle = Model.load(DEFAULT / "bundle")
+    assert bundle.model_sha256 == weights_digest(ckpt["G_ema"])
+    assert set(bundle.latent_names) >= {"mean", "low_roughness"}
+    rng = np.random.default_rng(3)
+    z = rng.standard_normal((2, G.config.z_dim)).astype(np.float32)
+    w = bundle.mapping(z)
+    with torch.no_grad():
+        w_t = G.mapping(torch.from_numpy(z)).numpy()
+    np.testing.assert_allclose(w, w_t, atol=1e-4)
+
+
+def test_heldout_materials_are_not_in_training_data():
+    """The materials of the model card and fit benchmark exist and were left out of training."""
+    held = list(csv.DictReader(open(DEFAULT / "HELDOUT.csv", newline="")))
+    assert sum("model card embedding" in r["use"] for r in held) == 8
+    assert sum("fit quality" in r["use"] for r in held) >= 8
+    index = {(r["source"], r["material"]) for r in csv.DictReader(open(MATERIALS / "index.csv", newline=""))}
+    for r in held:
+        assert (r["source"], r["material"]) in index, r
+    opts = load_checkpoint(DEFAULT / "model.pt")["training_options"]
+    assert opts["data"] == "mix:procedural,training-data/library-train"
