@@ -72,6 +72,30 @@ def main():
     res["gradient"] = {"numpy_vjp_ms_per_view": 1e3 * vjp / n,
                        "torch_fwd_bwd_precomputed_geometry_ms_per_view": 1e3 * tfb / n,
                        "torch_over_numpy": tfb / vjp}
+    # what a fit iteration did before: the direction fields recomputed in every render
+    def torch_fb_per_call():
+        m = maps_t.clone().requires_grad_(True)
+        TR.render_flash(m, cam, cam, 1500, 10.88).backward(torch.from_numpy(grad))
+
+    tpc = timeit(torch_fb_per_call, args.repeats)
+    res["gradient"]["torch_fwd_bwd_geometry_per_call_ms_per_view"] = 1e3 * tpc / n
+    res["gradient"]["precomputed_over_per_call"] = tfb / tpc
+
+    # |n x h|^2 of the GGX term: torch.linalg.cross against the component formula (render.py)
+    nrm = torch.nn.functional.normalize(torch.randn(1, 3, r, r), dim=1).expand(n, 3, r, r)
+
+    def by_linalg():
+        return torch.linalg.cross(nrm, geo.h, dim=1).square().sum(1, keepdim=True)
+
+    def by_components():
+        nx, ny, nz = nrm[:, 0:1], nrm[:, 1:2], nrm[:, 2:3]
+        hx, hy, hz = geo.h[:, 0:1], geo.h[:, 1:2], geo.h[:, 2:3]
+        return (ny * hz - nz * hy).square() + (nz * hx - nx * hz).square() + (nx * hy - ny * hx).square()
+
+    assert torch.allclose(by_linalg(), by_components(), atol=1e-6)
+    t_lin, t_comp = timeit(by_linalg, args.repeats), timeit(by_components, args.repeats)
+    res["cross_product"] = {"linalg_cross_ms": 1e3 * t_lin, "components_ms": 1e3 * t_comp,
+                            "components_over_linalg": t_comp / t_lin}
     res["setup"] = {"views": n, "resolution": r, "repeats": args.repeats,
                     "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
                     "numpy": np.__version__, "cpu": platform.processor() or platform.machine()}
