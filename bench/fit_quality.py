@@ -1,6 +1,7 @@
 """Fitting quality against ground truth: GAN prior vs per-pixel baseline; prints JSON.
 
-    python bench/fit_quality.py [--model CKPT] [--iters 2000] [--resolution 256] [--vgg FILE]
+    python bench/fit_quality.py [--model CKPT] [--iters 2000] [--refine N] [--vgg FILE] [--pictures DIR]
+    python bench/fit_quality.py --merge A.json B.json
     python bench/fit_quality.py --study fallback      # effect of the weight-free feature term
 
 Benchmark: materials not used to train the model, procedural (one per family of
@@ -12,12 +13,19 @@ that the default model's training leaves out (``models/default/HELDOUT.csv``, ro
 3x3 geometry of ``../shared/data/captures/yellow_box`` (its calibration JSON: camera and light
 positions, light power, image size). Each is fitted with views 0-6 and evaluated on views 7-8
 (held-out RMSE, gamma space) and on the maps (RMSE of albedo, normal (n+1)/2, roughness,
-specular), with ``--prior gan`` (latent fit through the model) and ``--prior none`` (per-pixel
-Adam, the classic baseline) in the same run, with the same loss and iterations. The real
-yellow_box capture is fitted the same way (held-out RMSE only: it has no ground truth).
+specular), with ``--prior gan`` (latent fit through the model), with ``--refine N`` also
+"gan+refine" (that fit, then N per-pixel iterations of the pixel loss, as ``mgan-fit --refine``),
+and ``--prior none`` (per-pixel Adam, the classic baseline, with the same loss and
+``--iters`` + N iterations) in the same run. The real yellow_box capture is fitted the same way
+(held-out RMSE only: it has no ground truth).
+
+``--pictures DIR`` writes one sheet per material (held-out photos, then ground truth and each
+method's maps with its held-out renders). ``--merge A.json B.json`` combines runs over disjoint
+materials with the same model and setup (for example one process per core).
 
 Target (with the default model): mean held-out RMSE and mean map RMSE of the GAN prior each at
-most 0.8 times the per-pixel baseline's. ``--model`` defaults to ``models/default/``.
+most 0.8 times the per-pixel baseline's ("target.met" per method). The default model's figures
+are in ``models/default/fit-quality/fit_quality.json``. ``--model`` defaults to ``models/default/``.
 
 ``--study fallback`` needs no model: with a small random generator it fits synthetic captures
 (targets inside the generator's range) and, per pixel, the bundled metalplates006 material, with

@@ -81,16 +81,14 @@ def main():
     res["gradient"]["torch_fwd_bwd_geometry_per_call_ms_per_view"] = 1e3 * tpc / n
     res["gradient"]["precomputed_over_per_call"] = tfb / tpc
 
-    # |n x h|^2 of the GGX term: torch.linalg.cross against the component formula (render.py)
+    # |n x h|^2 of the GGX term: torch.linalg.cross against render.cross_norm2 (by components)
     nrm = torch.nn.functional.normalize(torch.randn(1, 3, r, r), dim=1).expand(n, 3, r, r)
 
     def by_linalg():
         return torch.linalg.cross(nrm, geo.h, dim=1).square().sum(1, keepdim=True)
 
     def by_components():
-        nx, ny, nz = nrm[:, 0:1], nrm[:, 1:2], nrm[:, 2:3]
-        hx, hy, hz = geo.h[:, 0:1], geo.h[:, 1:2], geo.h[:, 2:3]
-        return (ny * hz - nz * hy).square() + (nz * hx - nx * hz).square() + (nx * hy - ny * hx).square()
+        return TR.cross_norm2(nrm, geo.h)
 
     assert torch.allclose(by_linalg(), by_components(), atol=1e-6)
     t_lin, t_comp = timeit(by_linalg, args.repeats), timeit(by_components, args.repeats)

@@ -52,13 +52,15 @@ def test_bundle_matches_checkpoint(model):
     np.testing.assert_allclose(w, w_t, atol=1e-4)
 
 
-def test_heldout_materials_are_not_in_training_data():
-    """The materials of the model card and fit benchmark exist and were left out of training."""
+def test_heldout_list_names_shared_materials(model):
+    """HELDOUT.csv (what scripts/train_default.sh leaves out of the training library) names real
+    materials of the shared library: 8 for the model card's embedding, the rest for the fit
+    benchmark; the model was trained on that filtered library."""
     held = list(csv.DictReader(open(DEFAULT / "HELDOUT.csv", newline="")))
     assert sum("model card embedding" in r["use"] for r in held) == 8
     assert sum("fit quality" in r["use"] for r in held) >= 8
     index = {(r["source"], r["material"]) for r in csv.DictReader(open(MATERIALS / "index.csv", newline=""))}
     for r in held:
         assert (r["source"], r["material"]) in index, r
-    opts = load_checkpoint(DEFAULT / "model.pt")["training_options"]
+    opts = model[1]["training_options"]
     assert opts["data"] == "mix:procedural,training-data/library-train"

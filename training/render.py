@@ -68,6 +68,14 @@ def _unit(pos: torch.Tensor, px: torch.Tensor, py: torch.Tensor):
     return d / torch.sqrt(d2), d2
 
 
+def cross_norm2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``|a x b|²`` of ``[N, 3, H, W]`` vector fields (broadcast), ``[N, 1, H, W]``; by
+    components, since ``torch.linalg.cross`` is several times slower on CPU (bench/render.py)."""
+    ax, ay, az = a[:, 0:1], a[:, 1:2], a[:, 2:3]
+    bx, by, bz = b[:, 0:1], b[:, 1:2], b[:, 2:3]
+    return (ay * bz - az * by).square() + (az * bx - ax * bz).square() + (ax * by - ay * bx).square()
+
+
 @dataclass(frozen=True)
 class FlashGeometry:
     """Direction fields of a set of views (independent of the material): precompute them once
@@ -155,11 +163,7 @@ def render_flash(maps: torch.Tensor, camera_pos, light_pos, light_power, image_s
 
     a2 = alpha * alpha
     # (n.h)^2 (a^2 - 1) + 1 with 1 - (n.h)^2 = |n x h|^2 (stable near the highlight)
-    # the cross product by components: torch.linalg.cross is several times slower on CPU
-    nx, ny, nz = n[:, 0:1], n[:, 1:2], n[:, 2:3]
-    hx, hy, hz = g.h[:, 0:1], g.h[:, 1:2], g.h[:, 2:3]
-    s2 = torch.where(ndh > 0, (ny * hz - nz * hy).square() + (nz * hx - nx * hz).square()
-                     + (nx * hy - ny * hx).square(), torch.ones_like(ndh))
+    s2 = torch.where(ndh > 0, cross_norm2(n, g.h), torch.ones_like(ndh))
     D = a2 / (math.pi * (s2 * (1 - a2) + a2) ** 2 + EPS)
     k = alpha * 0.5 + EPS
     G = nv / (nv * (1 - k) + k) * (nl / (nl * (1 - k) + k))
