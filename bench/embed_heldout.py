@@ -17,7 +17,6 @@ its W+N embedding below it.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import sys
@@ -33,15 +32,7 @@ from mgan_runtime.fileio import resize, write_image
 from mgan_runtime.mapio import load_maps
 from mgan_training import fit as F
 
-REPO = Path(__file__).resolve().parents[1]
-LIBRARY = REPO.parent / "shared" / "data" / "materials"
-HELDOUT_CSV = REPO / "models" / "default" / "HELDOUT.csv"
-
-
-def heldout_embedding(csv_path: Path = HELDOUT_CSV) -> list[str]:
-    with open(csv_path, newline="", encoding="utf-8") as f:
-        return [f"{r['source']}/{r['material']}" for r in csv.DictReader(f)
-                if "model card embedding" in r.get("use", "")]
+from fit_quality import LIBRARY, heldout_library  # noqa: E402  (bench/ is on sys.path)
 
 
 def main(argv=None) -> int:
@@ -63,7 +54,8 @@ def main(argv=None) -> int:
         model_path = resolve_model_path(args.model)
         ckpt = load_checkpoint(model_path)
         G = generator_from_checkpoint(ckpt, source=str(model_path)).eval().requires_grad_(False)
-        names = [a for a in args.library.split(",") if a] if args.library else heldout_embedding()
+        names = [a for a in args.library.split(",") if a] if args.library \
+            else heldout_library(use="model card embedding")
         res = G.config.resolution
         targets = [(n, load_maps(LIBRARY / n, res)) for n in names]
     except MganError as e:

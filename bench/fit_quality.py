@@ -73,14 +73,14 @@ def yellow_box_geometry() -> dict:
             "image_size": float(d["im_size"])}
 
 
-def heldout_library(csv_path: Path = HELDOUT_CSV) -> list[str]:
-    """``source/material`` of the held-out library materials marked for fit quality."""
+def heldout_library(csv_path: Path = HELDOUT_CSV, use: str = "fit quality") -> list[str]:
+    """``source/material`` of the held-out library materials whose use names ``use``."""
     import csv
     if not csv_path.is_file():
         return []
     with open(csv_path, newline="", encoding="utf-8") as f:
         return [f"{r['source']}/{r['material']}" for r in csv.DictReader(f)
-                if "fit quality" in r.get("use", "")]
+                if use in r.get("use", "")]
 
 
 def materials(resolution: int, n_proc: int, library: list[str]) -> list[tuple[str, np.ndarray]]:
