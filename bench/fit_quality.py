@@ -263,25 +263,11 @@ def merge(paths: list[str]) -> dict:
 # The fallback study
 
 
-def _small_generator(seed: int = 0):
-    from mgan_training.networks import Generator, GeneratorConfig
-    cfg = GeneratorConfig(resolution=32, z_dim=32, w_dim=32, mapping_layers=2, fmaps_base=512, fmaps_max=32)
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        G = Generator(cfg)
-        with torch.no_grad():
-            for layer in G.synthesis.layers:
-                layer.noise_strength.fill_(0.2)
-            for t in G.synthesis.torgbs:
-                t.weight.mul_(0.4)
-            G.w_avg.copy_(G.mapping(torch.randn(2048, cfg.z_dim)).mean(0))
-    return G.eval().requires_grad_(False)
-
-
 def fallback_study(args) -> dict:
     """Held-out RMSE with the feature term off and with the pyramid term at several weights."""
     weights = [float(w) for w in args.weights.split(",")]
-    G = _small_generator()
+    from mgan_training.networks import toy_generator
+    G = toy_generator()
     pos = grid_views()
     net = PyramidFeatures()
     gan_rows = []

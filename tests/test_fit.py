@@ -25,28 +25,14 @@ from mgan_training import fit as F
 from mgan_training import fit_cli
 from mgan_training import vgg as V
 from mgan_training.checkpoint import save_checkpoint
-from mgan_training.networks import Generator, GeneratorConfig
+from mgan_training.networks import TOY_CONFIG, toy_generator
 from mgan_training.render import render_flash
 
 EXAMPLE = REPO / "examples" / "metalplates006"
-SMALL = GeneratorConfig(resolution=32, z_dim=32, w_dim=32, mapping_layers=2, fmaps_base=512,
-                        fmaps_max=32)
+SMALL = TOY_CONFIG
 SIZE = 6.848
 POWER = [1500.0] * 3
-
-
-def small_generator(seed: int = 0) -> Generator:
-    """A random 32-px generator whose noise matters and whose maps mostly stay in [-1, 1]."""
-    with torch.random.fork_rng():
-        torch.manual_seed(seed)
-        G = Generator(SMALL)
-        with torch.no_grad():
-            for layer in G.synthesis.layers:
-                layer.noise_strength.fill_(0.2)
-            for t in G.synthesis.torgbs:
-                t.weight.mul_(0.4)
-            G.w_avg.copy_(G.mapping(torch.randn(2048, SMALL.z_dim)).mean(0))
-    return G.eval().requires_grad_(False)
+small_generator = toy_generator   # a random 32-px generator whose noise matters
 
 
 def target_latent(G, alpha=0.5, seed=1) -> F.LatentCode:
@@ -372,17 +358,21 @@ def test_per_pixel_baseline_improves_the_fit():
     assert rr.best_loss < 0.7 * F.image_loss(off, views)
 
 
-def test_nan_stops_and_keeps_the_best(gen, target, monkeypatch):
-    _, cap, _ = target
-    real = F.render_views
-    calls = [0]
+def _nan_renders_after(monkeypatch, calls: int) -> None:
+    """Make ``F.render_views`` return NaN from its call ``calls + 1`` on."""
+    real, count = F.render_views, [0]
 
     def flaky(maps, views, clamps):
-        calls[0] += 1
+        count[0] += 1
         out = real(maps, views, clamps)
-        return out * float("nan") if calls[0] > 6 else out
+        return out * float("nan") if count[0] > calls else out
 
     monkeypatch.setattr(F, "render_views", flaky)
+
+
+def test_nan_stops_and_keeps_the_best(gen, target, monkeypatch):
+    _, cap, _ = target
+    _nan_renders_after(monkeypatch, 6)
     r = F.fit_latent(gen, _views(cap, range(7)), F.FitConfig(iterations=50), None,
                      {"mean": F.mean_latent(gen)})
     assert r.status == "nan" and r.iterations == 6
@@ -478,15 +468,7 @@ def test_cli_resume_continues(files, tmp_path, capsys):
 
 
 def test_cli_nan_stops_with_one_line_and_keeps_the_best(files, tmp_path, capsys, monkeypatch):
-    real = F.render_views
-    calls = [0]
-
-    def flaky(maps, views, clamps):
-        calls[0] += 1
-        out = real(maps, views, clamps)
-        return out * float("nan") if calls[0] > 8 else out
-
-    monkeypatch.setattr(F, "render_views", flaky)
+    _nan_renders_after(monkeypatch, 8)
     out = tmp_path / "out"
     code, _, err = run_cli([files["capture"], "--model", files["ckpt"], "--out", out, "--iters", 40,
                             "--init", "mean", "--holdout", "8"], capsys)

@@ -585,6 +585,29 @@ def make_noise(
     raise ModelError(f"noise mode must be 'zero' or 'random', got {mode!r}")
 
 
+TOY_CONFIG = GeneratorConfig(resolution=32, z_dim=32, w_dim=32, mapping_layers=2, fmaps_base=512,
+                             fmaps_max=32)
+
+
+def toy_generator(seed: int = 0) -> Generator:
+    """A random 32-px generator (:data:`TOY_CONFIG`) whose noise matters and whose maps mostly
+    stay in [-1, 1]: for tests and studies of the fitting that need no trained model.
+
+    Noise strengths are set to 0.2, ToRGB weights scaled by 0.4 and ``w_avg`` set to the mean
+    of 2048 mapped draws; the global RNG state is left as it was. Frozen, in eval mode.
+    """
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        G = Generator(TOY_CONFIG)
+        with torch.no_grad():
+            for layer in G.synthesis.layers:
+                layer.noise_strength.fill_(0.2)
+            for t in G.synthesis.torgbs:
+                t.weight.mul_(0.4)
+            G.w_avg.copy_(G.mapping(torch.randn(2048, TOY_CONFIG.z_dim)).mean(0))
+    return G.eval().requires_grad_(False)
+
+
 # ---------------------------------------------------------------------------------------------
 # Discriminator
 
