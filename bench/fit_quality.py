@@ -164,7 +164,7 @@ def benchmark(args) -> dict:
         fits = fit_both(cap, ctx)
         row = {"material": name}
         for prior, f in fits.items():
-            row[prior] = {"heldout_rmse": heldout_rmse(f["maps"], cap, M.PAPER_CLAMPS),
+            row[prior] = {"heldout_rmse": heldout_rmse(f["maps"], cap, M.FULL_RANGE),
                           "map_rmse": F.map_rmse(f["maps"], gt), "seconds": f["seconds"],
                           "status": f["status"], **({"start": f["start"]} if "start" in f else {})}
         rows.append(row)
@@ -178,7 +178,7 @@ def benchmark(args) -> dict:
     if not args.skip_real and YELLOW_BOX.is_dir():
         cap = load_capture(YELLOW_BOX, res)
         fits = fit_both(cap, ctx)
-        real = {p: {"heldout_rmse": heldout_rmse(f["maps"], cap, M.PAPER_CLAMPS), "seconds": f["seconds"]}
+        real = {p: {"heldout_rmse": heldout_rmse(f["maps"], cap, M.FULL_RANGE), "seconds": f["seconds"]}
                 for p, f in fits.items()}
         real["capture"] = str(YELLOW_BOX)
         if args.pictures:
@@ -214,7 +214,7 @@ def save_sheet(path: Path, maps: list[np.ndarray], cap: Capture) -> None:
     for m in maps:
         imgs = maps_to_images(m)
         r = np_render(m, hold.camera_pos, hold.light_pos, hold.light_power, hold.image_size,
-                      clamps=M.PAPER_CLAMPS)
+                      clamps=M.FULL_RANGE)
         rows.append([imgs[k] for k in ("albedo", "normal", "roughness", "specular")] + list(r))
     path.parent.mkdir(parents=True, exist_ok=True)
     write_image(path, image_grid(rows, pad=2, fill=1.0))
@@ -285,7 +285,7 @@ def fallback_study(args) -> dict:
         for fw in weights:
             r = F.fit_latent(G, views, F.FitConfig(iterations=args.iters, feature_weight=fw), net,
                              {"mean": mean})
-            row[f"w={fw:g}"] = {"heldout_rmse": heldout_rmse(r.maps, cap, M.PAPER_CLAMPS),
+            row[f"w={fw:g}"] = {"heldout_rmse": heldout_rmse(r.maps, cap, M.FULL_RANGE),
                                 "map_rmse": F.map_rmse(r.maps, M.clamp(maps))["mean"]}
         gan_rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
@@ -298,7 +298,7 @@ def fallback_study(args) -> dict:
     px = {}
     for fw in weights:
         r = F.fit_pixels(views, F.PixelFitConfig(iterations=args.iters, feature_weight=fw), net)
-        px[f"w={fw:g}"] = {"heldout_rmse": heldout_rmse(r.maps, cap, M.PAPER_CLAMPS),
+        px[f"w={fw:g}"] = {"heldout_rmse": heldout_rmse(r.maps, cap, M.FULL_RANGE),
                            "map_rmse": F.map_rmse(r.maps, gt)["mean"]}
     mean = {k: {m: float(np.mean([row[k][m] for row in gan_rows])) for m in ("heldout_rmse", "map_rmse")}
             for k in gan_rows[0] if k != "target"}

@@ -134,14 +134,14 @@ def latent_maps(lat: Latent, model, where: str) -> np.ndarray:
 
 
 def latent_clamps(lat: Latent, model) -> M.Clamps:
-    """The clamps of a latent's maps: the model's, else those recorded in the latent, else
-    the paper's."""
-    if model is not None:
-        return model.clamps
+    """The clamps of a latent's maps: those recorded in the latent (the fit's), else the
+    model's, else none beyond the valid range (stored maps were clamped when they were made)."""
     if "clamps" in lat.extra:
         import json
         return M.Clamps.from_dict(json.loads(str(lat.extra["clamps"])))
-    return M.PAPER_CLAMPS
+    if model is not None:
+        return model.clamps
+    return M.FULL_RANGE
 
 
 def clamps_extra(clamps: M.Clamps) -> dict:
@@ -187,8 +187,8 @@ def _render_parser() -> argparse.ArgumentParser:
     p.add_argument("--resolution", type=int, default=None,
                    help="render resolution (default: the maps' resolution)")
     p.add_argument("--clamps", choices=sorted(CLAMP_PRESETS), default=None,
-                   help="value ranges applied to the maps (default: the model's, else paper: "
-                   "roughness [-0.3, 1])")
+                   help="value ranges applied to the maps (default: a latent's own, else the "
+                   "model's; maps are rendered as they are, within [-1, 1])")
     p.add_argument("--save-capture", action="store_true",
                    help="write the rendered main views (--views, or a latent's fitted views) "
                    "as a capture folder (txt format) with the ground-truth maps (16-bit, "
@@ -237,7 +237,7 @@ def render_command(args: argparse.Namespace) -> int:
             log.info("--model is not used: %s is a set of maps", source)
         maps = load_maps(source, args.resolution)
     clamps = CLAMP_PRESETS[args.clamps] if args.clamps else \
-        (latent_clamps(latent, model) if latent is not None else M.PAPER_CLAMPS)
+        (latent_clamps(latent, model) if latent is not None else M.FULL_RANGE)
     res = maps.shape[-1]
 
     # the main views: a capture, else the latent's geometry, else synthetic views

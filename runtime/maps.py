@@ -41,6 +41,7 @@ CHANNEL_LAYOUT = {
 }
 GAMMA = 2.2                  # the official code's plain power curve (not piecewise sRGB)
 NORMAL_XY2_MAX = 1.0 - 1e-6  # clamp of x^2 + y^2 before sqrt, as the official decoder
+NORMAL_Z2_MIN = 1e-6         # the same clamp seen from z: z^2 = max(1 - x^2 - y^2, 1e-6)
 DIELECTRIC_F0 = 0.04         # specular albedo of a dielectric in metallic-roughness workflows
 
 
@@ -129,16 +130,27 @@ def from_linear(v: np.ndarray) -> np.ndarray:
     return (2.0 * np.power(np.clip(v, 0.0, None), 1.0 / GAMMA) - 1.0).astype(np.float32)
 
 
+def normal_z2(r2: np.ndarray) -> np.ndarray:
+    """z^2 of the decoded normal before it is normalized, from ``r2 = x^2 + y^2``.
+
+    This is the official ``1 - clamp(r2, 0, 1 - 1e-6)``, computed as ``max(1 - r2, 1e-6)``:
+    the same value, but exact in float32 for grazing normals (r2 >= 1), where float32's
+    ``1 - 1e-6`` (0.99999899) would make z 0.7 % too large and n.l, close to 0 there, wrong.
+    The renderers decode through this function.
+    """
+    return np.maximum(1 - r2, NORMAL_Z2_MIN)
+
+
 def normal_from_xy(xy: np.ndarray) -> np.ndarray:
     """Unit normal ``[..., 3, H, W]`` from the encoded x, y channels ``[..., 2, H, W]``."""
     x = xy[..., 0:1, :, :]
     y = xy[..., 1:2, :, :]
-    z = np.sqrt(1.0 - np.clip(x * x + y * y, 0.0, NORMAL_XY2_MAX))
+    z = np.sqrt(normal_z2(x * x + y * y))
     n = np.concatenate([x, y, z], axis=-3)
     return n / np.linalg.norm(n, axis=-3, keepdims=True)
 
 
-def decode(maps: np.ndarray, clamps: Clamps | None = PAPER_CLAMPS) -> DecodedMaps:
+def decode(maps: np.ndarray, clamps: Clamps | None = FULL_RANGE) -> DecodedMaps:
     """Decode a map tensor to physical quantities.
 
     Args:
@@ -271,7 +283,7 @@ def from_metallic_roughness(base_color: np.ndarray, metallic: np.ndarray | None,
     return encode(albedo, normal, roughness, f0)
 
 
-def to_metallic_roughness(maps: np.ndarray, clamps: Clamps | None = PAPER_CLAMPS,
+def to_metallic_roughness(maps: np.ndarray, clamps: Clamps | None = FULL_RANGE,
                           base_color_srgb: bool = True) -> dict[str, np.ndarray]:
     """Approximate metallic-roughness maps of a material (the inverse of the conversion above).
 

@@ -13,6 +13,11 @@ The model is that of the official MaterialGAN code (reference section 2), term f
 * light: L = I f (n.l) / d^2, d in cm;
 * output: clamp(L, 1e-6, 1) ** (1 / 2.2).
 
+The renderer draws the maps it is given: by default it clamps only to the valid encoding range
+[-1, 1] (``M.FULL_RANGE``). A generator's output clamps (the paper's roughness >= -0.3, the
+newer code's [-0.5, 0.5]) are applied by whoever decodes the generator, or on request with
+``clamps=``. The normal's z is computed as in :func:`mgan_runtime.maps.normal_z2`.
+
 ``mgan_training.render`` is the torch twin with the same functions and signatures; a test
 holds the two equal to 1e-5. :func:`render_flash_vjp` gives the exact vector-Jacobian product
 with respect to the maps, which the numpy optimizer (``mgan-render refine``) uses.
@@ -129,9 +134,9 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
     a2 = alpha * alpha
     ux, uy = t[:, 3:4], t[:, 4:5]
     r2 = ux * ux + uy * uy
-    r2c = np.clip(r2, f(0), f(M.NORMAL_XY2_MAX))
-    uz = np.sqrt(f(1) - r2c)
-    inv_u = f(1) / np.sqrt(r2 - r2c + f(1))                    # |(x, y, z)| = sqrt(r2 + 1 - r2c)
+    uz2 = M.normal_z2(r2)
+    uz = np.sqrt(uz2)
+    inv_u = f(1) / np.sqrt(r2 + uz2)                           # 1 / |(x, y, z)|
     nx, ny, nz = ux * inv_u, uy * inv_u, uz * inv_u
 
     ndv = nx * g.vx + ny * g.vy + nz * g.vz                    # [N, 1, H, W]
@@ -243,8 +248,8 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
     gux = (gnx - nx * ndotg) * inv_u
     guy = (gny - ny * ndotg) * inv_u
     guz = (gnz - nz * ndotg) * inv_u
-    # the norm depends on r2 - r2c (non-zero only when x^2 + y^2 > 1 - 1e-6)
-    inside = (r2 >= 0) & (r2 <= f(M.NORMAL_XY2_MAX))
+    # z depends on x, y only inside the clamp (x^2 + y^2 < 1 - 1e-6)
+    inside = (f(1) - r2) > f(M.NORMAL_Z2_MIN)
     dz = np.where(inside, -guz / np.maximum(uz, f(1e-12)), f(0))
     gx = gux + dz * ux
     gy = guy + dz * uy
@@ -274,7 +279,7 @@ def _check_geometry(geometry, maps, n):
 
 
 def render_flash(maps: np.ndarray, camera_pos, light_pos, light_power, image_size: float, *,
-                 clamps: M.Clamps | None = M.PAPER_CLAMPS, linear: bool = False,
+                 clamps: M.Clamps | None = M.FULL_RANGE, linear: bool = False,
                  geometry: FlashGeometry | None = None) -> np.ndarray:
     """Render a material under point-light (flash) views.
 
@@ -285,7 +290,8 @@ def render_flash(maps: np.ndarray, camera_pos, light_pos, light_power, image_siz
         light_pos: ``[N, 3]`` light positions, cm (equal to ``camera_pos`` for a flash).
         light_power: scalar or ``[3]`` intensity per RGB channel (1500 for a phone flash).
         image_size: width of the material, cm.
-        clamps: ranges applied to the maps first (``None``: no clamping).
+        clamps: ranges applied to the maps first (default: [-1, 1] for every channel; a
+            preset such as ``M.PAPER_CLAMPS`` changes the material; ``None``: no clamping).
         linear: return the linear radiance (not clamped) instead of the gamma image.
         geometry: :func:`flash_geometry` of these views, to skip recomputing it (it must
             match ``camera_pos``, ``light_pos``, ``image_size`` and the maps' size).
@@ -302,7 +308,7 @@ def render_flash(maps: np.ndarray, camera_pos, light_pos, light_power, image_siz
 
 
 def render_flash_vjp(maps: np.ndarray, camera_pos, light_pos, light_power, image_size: float,
-                     grad_output: np.ndarray, *, clamps: M.Clamps | None = M.PAPER_CLAMPS,
+                     grad_output: np.ndarray, *, clamps: M.Clamps | None = M.FULL_RANGE,
                      linear: bool = False, geometry: FlashGeometry | None = None
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Render and back-propagate: the vector-Jacobian product with respect to the maps.

@@ -39,10 +39,12 @@ def test_synthetic_grid_capture_round_trip(tmp_path):
     assert cap.num_views == 9 and cap.image_size == 6.848
     np.testing.assert_allclose(cap.camera_pos[0], [-3, 3, 16])
     gt = load_maps(out / "maps")
-    # the ground truth is what was rendered: the maps after the (paper) clamps
-    np.testing.assert_allclose(gt, M.clamp(load_maps(src, 64)), atol=1 / 65535 * 4)
+    # the ground truth is what was rendered: a set of maps is drawn as it is (no preset clamp)
+    np.testing.assert_allclose(gt, M.clamp(load_maps(src, 64), M.FULL_RANGE),
+                               atol=1 / 65535 * 4)
+    assert gt[5].min() < -0.3                     # glossy parts of the metal are kept
     assert json.loads((out / "maps" / "maps.json").read_text())["clamps"]["roughness"] == \
-        [-0.3, 1.0]
+        [-1.0, 1.0]
     # a second capture into the same folder with other views is refused, nothing written
     before = sorted(p.name for p in out.iterdir())
     write_image(out / "12.png", np.zeros((3, 8, 8)))

@@ -14,11 +14,13 @@ def test_decode_matches_the_contract():
     t[3], t[4] = 0.1, -0.2
     t[5] = -0.5                      # below the paper clamp -0.3
     t[6:9] = -0.8
-    d = M.decode(t)
+    d = M.decode(t, M.PAPER_CLAMPS)
     np.testing.assert_allclose(d.albedo, 0.6 ** 2.2, rtol=1e-6)
     np.testing.assert_allclose(d.specular, 0.1 ** 2.2, rtol=1e-5)
     np.testing.assert_allclose(d.roughness, 0.35 ** 2.2, rtol=1e-6)   # clamped to -0.3
     np.testing.assert_allclose(d.alpha, 0.35 ** 4.4, rtol=1e-5)
+    # by default maps decode as they are (no preset clamp)
+    np.testing.assert_allclose(M.decode(t).roughness, 0.25 ** 2.2, rtol=1e-6)
     n = np.array([0.1, -0.2, np.sqrt(1 - 0.05)])
     np.testing.assert_allclose(d.normal[:, 0, 0], n, rtol=1e-6)
     d_new = M.decode(t, M.NEW_CODE_CLAMPS)
@@ -30,6 +32,19 @@ def test_normal_xy_outside_unit_disc_is_renormalized():
     t[3], t[4] = 0.9, 0.9
     n = M.decode(t).normal[:, 0, 0]
     assert abs(np.linalg.norm(n) - 1) < 1e-6 and n[2] > 0
+
+
+def test_grazing_normal_z_is_exact_in_float32():
+    """z of a clamped normal is sqrt(1e-6) / |(x, y, sqrt(1e-6))| as in float64 (float32's
+    1 - 1e-6 would make it 0.7 % too large)."""
+    xy = np.array([0.9, 0.6], np.float64).reshape(1, 2, 1, 1)
+    exact = M.normal_from_xy(xy)[0, :, 0, 0]
+    r2 = 0.9 ** 2 + 0.6 ** 2
+    assert exact[2] == pytest.approx(1e-3 / np.sqrt(r2 + 1e-6), rel=1e-9)
+    got = M.normal_from_xy(xy.astype(np.float32))[0, :, 0, 0]
+    np.testing.assert_allclose(got, exact, rtol=2e-6)
+    for xy2, z2 in [(0.25, 0.75), (1.0, 1e-6), (1.5, 1e-6)]:
+        assert M.normal_z2(np.float32(xy2)) == pytest.approx(z2, rel=1e-4)
 
 
 def test_encode_inverts_decode(rng):

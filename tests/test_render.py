@@ -138,9 +138,9 @@ def test_numpy_vjp_equals_torch_autograd(rng):
     maps[0, 5, :3] = -0.6          # below the roughness clamp: zero gradient there
     maps[0, 3:5, :2] = 0.9         # x^2 + y^2 > 1: the normal's z is clamped
     g = rng.normal(size=(9, 3, 24, 24))
-    img, grad = render_flash_vjp(maps, cam, light, power, size, g)
+    img, grad = render_flash_vjp(maps, cam, light, power, size, g, clamps=M.PAPER_CLAMPS)
     img_t, grad_t = TR.render_flash_vjp(torch.from_numpy(maps), cam, light, power, size,
-                                        torch.from_numpy(g))
+                                        torch.from_numpy(g), clamps=M.PAPER_CLAMPS)
     np.testing.assert_allclose(img, img_t.numpy(), atol=1e-10)
     np.testing.assert_allclose(grad, grad_t.numpy(), rtol=1e-7, atol=1e-9)
     assert np.all(grad[0, 5, :3] == 0)
@@ -151,10 +151,14 @@ def test_clamps_are_applied(rng):
     maps = constant_maps((0.2, 0.0, -0.4), (0.1, -0.2), -0.9, (-0.8,) * 3, 8)
     clamped = maps.copy()
     clamped[5] = -0.3
-    np.testing.assert_array_equal(render_flash(maps, cam, cam, 1500, 6.848),
+    np.testing.assert_array_equal(render_flash(maps, cam, cam, 1500, 6.848,
+                                               clamps=M.PAPER_CLAMPS),
                                   render_flash(clamped, cam, cam, 1500, 6.848))
     other = render_flash(maps, cam, cam, 1500, 6.848, clamps=M.NEW_CODE_CLAMPS)
     assert not np.allclose(other, render_flash(clamped, cam, cam, 1500, 6.848))
+    # the default draws the maps as they are: no preset clamp
+    np.testing.assert_array_equal(render_flash(maps, cam, cam, 1500, 6.848),
+                                  render_flash(maps, cam, cam, 1500, 6.848, clamps=None))
 
 
 def test_bad_inputs(rng):

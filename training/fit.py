@@ -78,7 +78,7 @@ from mgan_runtime.errors import MganError, ModelError
 from mgan_runtime.fileio import resize
 from mgan_runtime.mapio import maps_to_images
 
-from .render import FlashGeometry, clamp_maps, flash_geometry, render_flash
+from .render import FlashGeometry, clamp_maps, flash_geometry, normal_from_xy, render_flash
 from .vgg import DEFAULT_FEATURE_WEIGHTS
 
 log = logging.getLogger(__name__)
@@ -539,11 +539,7 @@ def map_images(maps: torch.Tensor) -> list[torch.Tensor]:
     """The four encoded map images of ``[S, 9, H, W]`` maps (already clamped), each ``[S, 3, H, W]``
     in [0, 1]: albedo, normal ``(n + 1) / 2``, roughness (grey, 3 channels), specular."""
     enc = (maps + 1) * 0.5
-    x = maps[:, 3:4]
-    y = maps[:, 4:5]
-    z = torch.sqrt((1 - (x * x + y * y)).clamp(min=1e-6))
-    n = torch.cat([x, y, z], 1)
-    n = n / torch.linalg.vector_norm(n, dim=1, keepdim=True)
+    n = normal_from_xy(maps[:, M.NORMAL])
     return [enc[:, M.ALBEDO], (n + 1) * 0.5, enc[:, M.ROUGHNESS].expand(-1, 3, -1, -1),
             enc[:, M.SPECULAR]]
 

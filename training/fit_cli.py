@@ -54,7 +54,7 @@ import numpy as np
 
 from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture, find_capture_json, load_capture
-from mgan_runtime.cli import image_grid, view_metrics
+from mgan_runtime.cli import clamps_extra, image_grid, view_metrics
 from mgan_runtime.cliutil import parse_index_list, progress_bar, run_cli, setup_logging
 from mgan_runtime.errors import CaptureError, MganError, ModelError
 from mgan_runtime.fileio import atomic_write_bytes, read_json, write_image, write_json
@@ -466,7 +466,8 @@ def _latent_record(ctx: _Context, job: _Job | None, code, maps, loss, extra) -> 
                   camera_pos=cap.camera_pos if cap else None, light_pos=cap.light_pos if cap else None,
                   light_power=cap.light_power if cap else None,
                   image_size=cap.image_size if cap else None,
-                  extra={k: np.asarray(v) for k, v in extra.items()})
+                  extra={**clamps_extra(ctx.clamps),
+                         **{k: np.asarray(v) for k, v in extra.items()}})
 
 
 def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:

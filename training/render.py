@@ -45,17 +45,23 @@ def clamp_maps(maps: torch.Tensor, clamps: M.Clamps | None = M.PAPER_CLAMPS) -> 
     return torch.maximum(torch.minimum(maps, hi), lo)
 
 
-def decode(maps: torch.Tensor, clamps: M.Clamps | None = M.PAPER_CLAMPS):
+def normal_from_xy(xy: torch.Tensor) -> torch.Tensor:
+    """Torch twin of ``mgan_runtime.maps.normal_from_xy``: ``[..., 2, H, W]`` -> unit normal
+    ``[..., 3, H, W]``, z from ``M.normal_z2``."""
+    x = xy[..., 0:1, :, :]
+    y = xy[..., 1:2, :, :]
+    z = torch.sqrt((1 - (x * x + y * y)).clamp(min=M.NORMAL_Z2_MIN))
+    n = torch.cat([x, y, z], dim=-3)
+    return n * torch.rsqrt((n * n).sum(dim=-3, keepdim=True))
+
+
+def decode(maps: torch.Tensor, clamps: M.Clamps | None = M.FULL_RANGE):
     """Torch twin of ``mgan_runtime.maps.decode``: ``(albedo, normal, rho, alpha, f0)``."""
     t = clamp_maps(maps, clamps)
     albedo = ((t[..., M.ALBEDO, :, :] + 1) * 0.5).clamp(min=0) ** M.GAMMA
     f0 = ((t[..., M.SPECULAR, :, :] + 1) * 0.5).clamp(min=0) ** M.GAMMA
     rho = ((t[..., M.ROUGHNESS, :, :] + 1) * 0.5).clamp(min=0) ** M.GAMMA
-    x = t[..., 3:4, :, :]
-    y = t[..., 4:5, :, :]
-    z = torch.sqrt(1 - (x * x + y * y).clamp(0.0, M.NORMAL_XY2_MAX))
-    n = torch.cat([x, y, z], dim=-3)
-    n = n * torch.rsqrt((n * n).sum(dim=-3, keepdim=True))
+    n = normal_from_xy(t[..., M.NORMAL, :, :])
     return albedo, n, rho, rho * rho, f0
 
 
@@ -121,7 +127,7 @@ def flash_geometry(camera_pos, light_pos, image_size: float, height: int, width:
 
 
 def render_flash(maps: torch.Tensor, camera_pos, light_pos, light_power, image_size: float, *,
-                 clamps: M.Clamps | None = M.PAPER_CLAMPS, linear: bool = False,
+                 clamps: M.Clamps | None = M.FULL_RANGE, linear: bool = False,
                  geometry: FlashGeometry | None = None) -> torch.Tensor:
     """Render a material under point-light views, differentiably.
 
@@ -177,7 +183,7 @@ def render_flash(maps: torch.Tensor, camera_pos, light_pos, light_power, image_s
 
 
 def render_flash_vjp(maps, camera_pos, light_pos, light_power, image_size: float, grad_output,
-                     *, clamps: M.Clamps | None = M.PAPER_CLAMPS, linear: bool = False):
+                     *, clamps: M.Clamps | None = M.FULL_RANGE, linear: bool = False):
     """Autograd counterpart of ``mgan_runtime.render.render_flash_vjp``: ``(image, grad)``."""
     m = torch.as_tensor(maps).detach().clone().requires_grad_(True)
     img = render_flash(m, camera_pos, light_pos, light_power, image_size, clamps=clamps,
