@@ -1,21 +1,38 @@
-"""Seconds per iteration of the latent fit at the paper's configuration; prints JSON.
+"""Seconds per iteration of the latent fit at the paper's size, against the compute floor and the
+authors' loop in the same run; prints JSON.
 
-    python bench/fit_speed.py [--iters 3] [--warmup 1] [--configs fp32,bf16,...] [--device cpu]
+    python bench/fit_speed.py [--iters 3] [--warmup 1] [--configs authors,fp32-cl,bf16-cl,default]
+                              [--views 9] [--threads N] [--device cpu|cuda]
+    python bench/fit_speed.py --device cuda --gpu-fit 2000      # the H100 figure (one script)
 
-Paper configuration: the full-size generator (256², 14 W+ rows, 13 noise maps; random weights,
-since only the speed matters), 7 views at 256², the VGG-19 feature loss (random weights in the
-torchvision layout: the real file is not on this machine; the network and its cost are the
-same), strategy 3, persistent Adam, one start. Each configuration runs ``--warmup`` untimed and
-``--iters`` timed iterations of :func:`mgan_training.fit.fit_latent` (timestamps from its
-callback); the median is reported. "x2" configurations time the two-start warm-up (a batch of
-two latents). The load average is recorded: the machine is shared, so numbers move with it.
+Setup: the full-size generator (256², 14 W+ rows, 13 noise maps; random weights, since only the
+speed matters), ``--views`` views at 256² (9, as a real capture), the VGG-19 feature loss
+(random weights in the torchvision layout: the real file is not on this machine; the network
+and its cost are the same), strategy 3.
 
-Configurations (all with the unfused modulation unless "fused"): ``fp32`` (NCHW), ``fp32-cl``
-(channels_last copies of generator and VGG), ``bf16`` (generator and VGG on bf16 copies of their
-weights; W+, noise, render, pixel loss and Adam stay fp32), ``bf16-cl`` (the default of
-``mgan-fit --precision auto`` on this CPU), ``bf16-cl-fused``, ``bf16-cl-x2`` (the two-start
-warm-up as a batch of two latents, the CUDA default) and ``bf16-cl-x2-rows`` (the two starts row
-by row in each iteration, the CPU default).
+What it prints:
+
+* ``machine``: CPU model and the ISA features found (AVX2, AVX-512, AMX...), threads, load.
+* ``floor``: the multiply-accumulates of one iteration, counted by
+  ``torch.utils.flop_counter`` (VGG-19 to relu4_2 forward per view, its input gradient, the
+  generator forward and backward), divided by the fp32 rate measured here (the best of a
+  2048² matmul and a 256-channel 3x3 convolution, at the same threads): the time an fp32
+  iteration cannot go below. The bf16 rate and floor are printed too where bf16 is native.
+* ``results``: each configuration's median seconds per iteration and its ratio to the floor:
+  - ``authors``: the authors' loop as reference sections 3-4 describe it, same machine, same
+    threads: fp32 NCHW, the whole VGG-19 feature stack (37 layers, average pooling, features
+    hooked at relu1_1, relu1_2, relu3_2, relu4_2), a new Adam built at every iteration, the
+    target features computed once;
+  - ``fp32``, ``fp32-cl``, ``bf16``, ``bf16-cl``: our loop, one start, at that precision and
+    memory format; ``bf16-cl-x2-rows`` / ``fp32-cl-x2-rows``: the two-start warm-up (the starts
+    one after the other in each iteration, the CPU default); ``bf16-cl-x2``: as one batch;
+  - ``default``: what ``mgan-fit`` does with no flags: ``--threads auto``, ``--precision
+    auto`` (its probe included), the two starts for ``select_iterations`` iterations, then one.
+    Its ``seconds_per_iteration_2000`` is the average over a 2000-iteration fit from the
+    measured warm-up and steady iterations, and ``warmup_overhead`` what the second start adds.
+* ``ratios``: the authors' loop over each configuration (x faster).
+
+Timings move with the machine's load (recorded): the ratios in one run are what to quote.
 """
 
 from __future__ import annotations
@@ -23,19 +40,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import time
 
 import numpy as np
 import torch
+from torch import nn
 
 from mgan_runtime.capture import Capture, grid_views
-from mgan_training.fit import FitConfig, Views, fit_latent, mean_latent
+from mgan_runtime.sysinfo import cpu_has_native_bf16, cpu_info, free_cores
+from mgan_training.fit import (FitConfig, Views, choose_precision, fit_latent, mean_latent,
+                               precision_probe)
 from mgan_training.networks import Generator, GeneratorConfig
-from mgan_training.render import render_flash
-from mgan_training.vgg import VGGFeatures, load_vgg_state, random_vgg_state
+from mgan_training.render import clamp_maps, render_flash
+from mgan_training.vgg import VGG19_CONVS, VGGFeatures, load_vgg_state, random_vgg_state
 
 CONFIGS = {
     "fp32": dict(precision="fp32", channels_last=False),
@@ -45,7 +64,9 @@ CONFIGS = {
     "bf16-cl-fused": dict(precision="bf16", channels_last=True, fused_modconv=True),
     "bf16-cl-x2": dict(precision="bf16", channels_last=True, starts=2, batch_starts=True),
     "bf16-cl-x2-rows": dict(precision="bf16", channels_last=True, starts=2, batch_starts=False),
+    "fp32-cl-x2-rows": dict(precision="fp32", channels_last=True, starts=2, batch_starts=False),
 }
+SPECIAL = ("authors", "default")
 
 
 def _vgg(seed: int = 0) -> VGGFeatures:
@@ -60,7 +81,7 @@ def _vgg(seed: int = 0) -> VGGFeatures:
 
 
 def _capture(G, device, views: int) -> Views:
-    pos = grid_views()[:views]
+    pos = np.concatenate([grid_views(), grid_views(distance=20.0)])[:views]
     g = torch.Generator().manual_seed(1)
     with torch.no_grad():
         w = G.mapping(torch.randn(1, G.config.z_dim, generator=g).to(device))
@@ -69,6 +90,153 @@ def _capture(G, device, views: int) -> Views:
     cap = Capture(imgs, pos, pos, [1500.0] * 3, 6.848)
     return Views.from_capture(cap, device)
 
+
+def _sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+# ---- the compute floor -----------------------------------------------------------------------
+
+def _macs(fn) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops() / 2.0
+
+
+def count_macs(G, vgg, views: Views) -> dict:
+    """Multiply-accumulates of one fp32 iteration (one start), by part."""
+    device = views.images.device
+    code = mean_latent(G)
+    x = views.images.clone().requires_grad_(True)
+    vgg_fwd = _macs(lambda: vgg(views.images))
+
+    def vgg_both():
+        sum(f.square().mean() for f in vgg(x)).backward()
+
+    vgg_total = _macs(vgg_both)
+    w = code.w_plus.to(device).requires_grad_(True)
+    noise = [n.to(device) for n in code.noise]
+
+    def gen_both():
+        G.synthesis(w, noise, fused_modconv=False).square().mean().backward()
+
+    gen_fwd = _macs(lambda: G.synthesis(w.detach(), noise, fused_modconv=False))
+    gen_total = _macs(gen_both)
+    v = len(views)
+    return {"vgg_forward_per_view_gmac": vgg_fwd / v / 1e9,
+            "vgg_forward_and_input_grad_gmac": vgg_total / 1e9,
+            "generator_forward_gmac": gen_fwd / 1e9,
+            "generator_forward_and_backward_gmac": gen_total / 1e9,
+            "iteration_gmac": (vgg_total + gen_total) / 1e9}
+
+
+def _best_time(fn, repeats: int = 3) -> float:
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def measure_rate(device, dtype=torch.float32) -> dict:
+    """GMAC/s of a 2048² matmul and of a 256-channel 3x3 convolution (9 x 64²), channels_last."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(2048, 2048, generator=g).to(device, dtype)
+    b = torch.randn(2048, 2048, generator=g).to(device, dtype)
+
+    def mm():
+        a @ b
+        _sync(device)
+
+    x = torch.randn(9, 256, 64, 64, generator=g).to(device, dtype).contiguous(
+        memory_format=torch.channels_last)
+    conv = nn.Conv2d(256, 256, 3, padding=1, bias=False).to(device, dtype).to(
+        memory_format=torch.channels_last).requires_grad_(False)
+
+    def cv():
+        conv(x)
+        _sync(device)
+
+    mm_rate = 2048 ** 3 / _best_time(mm) / 1e9
+    conv_rate = 9 * 64 * 64 * 256 * 256 * 9 / _best_time(cv) / 1e9
+    return {"matmul_2048_gmac_s": round(mm_rate, 1), "conv3x3_256_gmac_s": round(conv_rate, 1),
+            "gmac_s": round(max(mm_rate, conv_rate), 1)}
+
+
+# ---- the authors' loop (reference sections 3.2 and 4) --------------------------------------
+
+class FullVGG19(nn.Module):
+    """torchvision's ``vgg19().features`` stack (all 37 layers, average pooling as the newer
+    code), random weights, with the four features taken after ReLUs 1, 3, 13 and 22."""
+
+    TAPS = (1, 3, 13, 22)
+
+    def __init__(self, seed: int = 0):
+        super().__init__()
+        g = torch.Generator().manual_seed(seed)
+        layers = []
+        for name, c_in, c_out in VGG19_CONVS:
+            conv = nn.Conv2d(c_in, c_out, 3, padding=1)
+            with torch.no_grad():
+                conv.weight.normal_(0, (2.0 / (c_in * 9)) ** 0.5, generator=g)
+                conv.bias.zero_()
+            layers += [conv, nn.ReLU()]
+            if name.endswith(("1_2", "2_2", "3_4", "4_4", "5_4")):
+                layers.append(nn.AvgPool2d(2))
+        self.features = nn.Sequential(*layers)
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).reshape(1, 3, 1, 1))
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.255]).reshape(1, 3, 1, 1))
+        self.requires_grad_(False)
+
+    def forward(self, x):
+        x = (x - self.mean) / self.std
+        out = []
+        for i, layer in enumerate(self.features):     # the whole stack runs, as theirs
+            x = layer(x)
+            if i in self.TAPS:
+                out.append(x)
+        return out
+
+
+def authors_loop(G, views: Views, iters: int, warmup: int) -> dict:
+    """The reference's loop: fp32 NCHW, full VGG stack, new Adam every iteration, 10 W+ / 10 noise,
+    loss 1 pix + 0.1 feat over the concatenated weighted features, targets computed once."""
+    device = views.images.device
+    vgg = FullVGG19().to(device)
+    with torch.no_grad():
+        targets = vgg(views.images)
+    code = mean_latent(G)
+    w = code.w_plus.to(device).clone().requires_grad_(True)
+    noise = [n.to(device).clone().requires_grad_(True) for n in code.noise]
+    weights = {"L": np.array([1, 1, 4, 8]) / 14, "N": np.array([8, 8, 2, 1]) / 19}
+    times = []
+    for it in range(warmup + iters):
+        t0 = time.perf_counter()
+        phase = "L" if it % 20 < 10 else "N"
+        opt = torch.optim.Adam([w] if phase == "L" else noise, lr=0.02, betas=(0.9, 0.999))
+        maps = clamp_maps(G.synthesis(w, noise, fused_modconv=True))
+        r = render_flash(maps, None, None, views.light_power, views.image_size,
+                         geometry=views.geometry(1))
+        pix = (r - views.images).square().mean()
+        fr = torch.cat([(k * f).flatten() for k, f in zip(weights[phase], vgg(r))])
+        ft = torch.cat([(k * f).flatten() for k, f in zip(weights[phase], targets)])
+        loss = pix + 0.1 * (fr - ft).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    t = times[warmup:]
+    return {"config": "authors", "precision": "fp32", "channels_last": False,
+            "seconds_per_iteration": float(statistics.median(t)),
+            "all": [round(x, 3) for x in t]}
+
+
+# ---- our loop ------------------------------------------------------------------------------
 
 def time_config(G, views, vgg, name, spec, iters, warmup) -> dict:
     spec = dict(spec)
@@ -88,17 +256,66 @@ def time_config(G, views, vgg, name, spec, iters, warmup) -> dict:
             "all": [round(float(t), 3) for t in times], "first_iteration_s": round(setup, 2)}
 
 
+def default_command(G, views, vgg, iters, warmup, device, total: int = 2000) -> dict:
+    """``mgan-fit`` with no flags: threads auto, precision auto (probe timed), two starts for
+    ``select_iterations`` iterations, then one; averaged over a ``total``-iteration fit."""
+    threads_before = torch.get_num_threads()
+    t0 = time.perf_counter()
+    threads = free_cores() if device.type == "cpu" else threads_before
+    torch.set_num_threads(threads)
+    probe = precision_probe(G, vgg, device, channels_last=True)
+    precision, why = choose_precision("auto", device, G.config.resolution, probe)
+    decide_s = time.perf_counter() - t0
+    n_sel = FitConfig().select_iterations
+    two = time_config(G, views, vgg, "default-warmup", dict(precision=precision, channels_last=True,
+                      starts=2, batch_starts=device.type == "cuda"), iters, warmup)
+    one = time_config(G, views, vgg, "default-steady", dict(precision=precision,
+                      channels_last=True), iters, warmup)
+    t2, t1 = two["seconds_per_iteration"], one["seconds_per_iteration"]
+    avg = (decide_s + n_sel * t2 + (total - n_sel) * t1) / total
+    torch.set_num_threads(threads_before)
+    return {"config": "default", "threads": threads, "precision": precision,
+            "precision_reason": why, "decision_seconds": round(decide_s, 2),
+            "warmup_seconds_per_iteration": t2, "steady_seconds_per_iteration": t1,
+            "seconds_per_iteration": t1,
+            "select_iterations": n_sel, f"seconds_per_iteration_{total}": avg,
+            "warmup_overhead": (n_sel * (t2 - t1) + decide_s) / (total * t1)}
+
+
+def gpu_fit(G, views, vgg, iterations: int) -> dict:
+    """One whole default fit on the device (the H100 target: 2000 iterations in <= 20 s)."""
+    device = views.images.device
+    precision, why = choose_precision("auto", device, G.config.resolution)
+    cfg = FitConfig(iterations=iterations, precision=precision)
+    from mgan_training.fit import initial_latents
+    starts = initial_latents(G, None, names=("mean", "low_roughness"))
+    _sync(device)
+    t0 = time.perf_counter()
+    res = fit_latent(G, views, cfg, vgg, starts)
+    _sync(device)
+    return {"iterations": iterations, "precision": precision, "precision_reason": why,
+            "seconds": time.perf_counter() - t0, "status": res.status}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--iters", type=int, default=3, help="timed iterations per configuration")
     p.add_argument("--warmup", type=int, default=1, help="untimed iterations per configuration")
-    p.add_argument("--configs", default="fp32,fp32-cl,bf16,bf16-cl",
-                   help=f"comma-separated, from {','.join(CONFIGS)}")
-    p.add_argument("--views", type=int, default=7)
+    p.add_argument("--configs", default="authors,fp32-cl,bf16-cl,bf16-cl-x2-rows,default",
+                   help=f"comma-separated, from {','.join(SPECIAL + tuple(CONFIGS))}")
+    p.add_argument("--views", type=int, default=9)
     p.add_argument("--resolution", type=int, default=256)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    p.add_argument("--no-floor", action="store_true", help="skip the MAC count and rate")
+    p.add_argument("--gpu-fit", type=int, default=0, metavar="N",
+                   help="also time one whole default fit of N iterations (for --device cuda)")
     args = p.parse_args(argv)
+    names = [c for c in args.configs.split(",") if c]
+    bad = [c for c in names if c not in CONFIGS and c not in SPECIAL]
+    if bad:
+        print(f"fit_speed: unknown config(s) {', '.join(bad)}", file=sys.stderr)
+        return 2
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -110,29 +327,59 @@ def main(argv=None) -> int:
     vgg = _vgg().to(device)
     views = _capture(G, device, args.views)
     load0 = os.getloadavg()
+    cpu = cpu_info()
+    print(json.dumps({"cpu": cpu, "threads": torch.get_num_threads()}), file=sys.stderr, flush=True)
+
+    floor = {}
+    if not args.no_floor:
+        floor = count_macs(G, vgg, views)
+        rate = measure_rate(device)
+        floor["fp32_rate"] = rate
+        floor["fp32_floor_seconds"] = floor["iteration_gmac"] / rate["gmac_s"]
+        if device.type == "cuda" or cpu_has_native_bf16():
+            r16 = measure_rate(device, torch.bfloat16)
+            floor["bf16_rate"] = r16
+            floor["bf16_floor_seconds"] = floor["iteration_gmac"] / r16["gmac_s"]
+        print(json.dumps({"floor": floor}), file=sys.stderr, flush=True)
+
     results = []
-    for name in args.configs.split(","):
-        if name not in CONFIGS:
-            print(f"unknown config {name!r}", file=sys.stderr)
-            return 2
-        results.append(time_config(G, views, vgg, name, CONFIGS[name], args.iters, args.warmup))
-        print(json.dumps(results[-1]), file=sys.stderr, flush=True)
+    for name in names:
+        if name == "authors":
+            r = authors_loop(G, views, args.iters, args.warmup)
+        elif name == "default":
+            r = default_command(G, views, vgg, args.iters, args.warmup, device)
+        else:
+            r = time_config(G, views, vgg, name, CONFIGS[name], args.iters, args.warmup)
+        if floor:
+            r["ratio_to_fp32_floor"] = r["seconds_per_iteration"] / floor["fp32_floor_seconds"]
+        results.append(r)
+        print(json.dumps(r), file=sys.stderr, flush=True)
+    by = {r["config"]: r for r in results}
+    ratios = {}
+    if "authors" in by:
+        a = by["authors"]["seconds_per_iteration"]
+        ratios = {f"authors/{k}": a / r["seconds_per_iteration"] for k, r in by.items()
+                  if k != "authors"}
+        if "default" in by:
+            ratios["authors/default_2000"] = a / by["default"]["seconds_per_iteration_2000"]
     out = {
         "benchmark": "fit_speed",
         "setup": {"generator": "full size (256², 14 W+ rows, 13 noise maps), random weights",
                   "views": args.views, "resolution": args.resolution,
                   "vgg": "VGG-19 to relu4_2 with RANDOM weights in the torchvision layout (the "
                          "real vgg19-dcbb9e9d.pth is not on this machine; the cost is the same)",
-                  "strategy": 3, "optimizer": "adam", "iters": args.iters, "warmup": args.warmup},
-        "machine": {"device": str(device), "cpu": platform.processor() or platform.machine(),
-                    "threads": torch.get_num_threads(), "torch": torch.__version__,
+                  "strategy": 3, "iters": args.iters, "warmup": args.warmup},
+        "machine": {"device": str(device), "cpu": cpu, "threads": torch.get_num_threads(),
+                    "torch": torch.__version__,
                     "cuda": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
                     "loadavg_before": [round(x, 2) for x in load0],
                     "loadavg_after": [round(x, 2) for x in os.getloadavg()]},
+        "floor": floor,
         "results": results,
-        "target": {"cpu_seconds_per_iteration": 3.0, "h100_seconds_for_2000_iterations": 20.0},
-        "reference": "authors' code: 14-28 s per iteration on this 2-core CPU (reference 9.3)",
+        "ratios": ratios,
     }
+    if args.gpu_fit:
+        out["gpu_fit"] = gpu_fit(G, views, vgg, args.gpu_fit)
     print(json.dumps(out, indent=2))
     return 0
 

@@ -103,8 +103,10 @@ def _capture_parser() -> argparse.ArgumentParser:
                    help="largest RMS reprojection error of a kept photo, px (2)")
     p.add_argument("--max-blur", type=float, default=2.5,
                    help="largest tag-edge width, in px of a 256 px crop (2.5)")
-    p.add_argument("--max-saturated", type=float, default=0.05,
-                   help="largest fraction of clipped crop pixels (0.05)")
+    p.add_argument("--max-saturated", type=float, default=0.5,
+                   help="leave out photos with more of the crop clipped (default 0.5: only "
+                   "gross over-exposure; photos with over 5%% clipped are kept with a warning, "
+                   "since the image model clamps highlights as the camera does)")
     p.add_argument("--overwrite", action="store_true",
                    help="write into a non-empty --out folder, replacing an earlier capture")
     p.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")

@@ -75,7 +75,8 @@ class RectifyConfig:
     min_coverage: float = 0.2         # smallest hull of the seen corners / frame square area
     max_reprojection_px: float = 2.0  # largest RMS reprojection error of a kept photo, px
     max_blur: float = 2.5             # largest tag-edge 10-90 % width, px of a 256 px crop
-    max_saturated: float = 0.05       # largest fraction of crop pixels with a clipped channel
+    max_saturated: float = 0.5        # photos with more of the crop clipped are left out
+    warn_saturated: float = 0.05      # kept photos with more clipped get a warning
     min_calibration_photos: int = 3   # photos needed to calibrate without --intrinsics
 
     def validate(self) -> "RectifyConfig":
@@ -100,9 +101,11 @@ class RectifyConfig:
         if not (isinstance(self.min_markers, int) and 4 <= self.min_markers <= MK.NUM_TAGS):
             bad("--min-markers", self.min_markers, "an integer in 4-16")
         if not (self.max_reprojection_px > 0 and self.max_blur > 0
-                and 0 < self.max_saturated <= 1 and 0 <= self.min_coverage <= 1):
+                and 0 < self.max_saturated <= 1 and 0 <= self.min_coverage <= 1
+                and 0 < self.warn_saturated <= 1):
             bad("the quality thresholds", (self.max_reprojection_px, self.max_blur,
-                                           self.max_saturated, self.min_coverage),
+                                           self.max_saturated, self.min_coverage,
+                                           self.warn_saturated),
                 "positive (fractions in (0, 1])")
         return self
 
@@ -933,10 +936,17 @@ def process_raw_photos(files: list[Path], config: RectifyConfig,
         if outside > 0:
             p.reason = (f"{100 * outside:.1f}% of the crop lies outside the photo")
         elif p.saturated > config.max_saturated:
-            p.reason = (f"saturated flash: {100 * p.saturated:.1f}% of the crop is clipped "
-                        f"(limit {100 * config.max_saturated:.0f}%)")
+            p.reason = (f"over-exposed: {100 * p.saturated:.1f}% of the crop is clipped "
+                        f"(saturated flash; limit {100 * config.max_saturated:.0f}%)")
         else:
             p.image = rect
+            if p.saturated > min(config.warn_saturated, config.max_saturated):
+                # a clipped highlight is data: the image model clamps at 1 as the camera does,
+                # and near-normal views of glossy samples carry the specular lobe
+                warnings.append(f"{p.path.name}: {100 * p.saturated:.1f}% of the crop is "
+                                f"clipped (kept: the fit models the clipping; leave it out "
+                                f"with --max-saturated {p.saturated * 0.99:.3g} if the "
+                                f"highlight looks blown out)")
         if progress:
             progress("rectify", k + 1, len(kept))
     used = [p for p in kept if not p.reason]

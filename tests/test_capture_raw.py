@@ -243,6 +243,11 @@ def test_pipeline_recovers_cameras_and_rectified_images(scene, tmp_path, capsys)
             ph = occlude(ph, poses[k], [0, 1, 2])                # a finger over three tags
         if k == 6:
             ph = occlude(ph, poses[k], [9, 10, 11, 12, 13])      # a shadow over five
+        if k == 4:                               # a clipped flash highlight: kept, warned
+            h, w = ph.shape[1:]
+            yy, xx = np.mgrid[:h, :w]
+            spot = (yy - h / 2) ** 2 + (xx - w / 2) ** 2 < (0.1 * min(h, w)) ** 2
+            ph = np.where(spot, np.clip(ph * 3, 0, 1), ph)
         (raw / f"IMG_{k:02d}.png").write_bytes(encode(ph))
     # no markers at all: a close-up of the material
     close_up = cv2.resize(scene["gt"][4].transpose(1, 2, 0), (W, H)).transpose(2, 0, 1)
@@ -261,7 +266,11 @@ def test_pipeline_recovers_cameras_and_rectified_images(scene, tmp_path, capsys)
     assert by_file["IMG_50.png"]["status"] == "left_out"
     assert "no markers" in by_file["IMG_50.png"]["reason"]
     assert "blurred" in by_file["IMG_51.png"]["reason"]
-    assert "saturated" in by_file["IMG_52.png"]["reason"]
+    assert "over-exposed" in by_file["IMG_52.png"]["reason"]
+    assert by_file["IMG_52.png"]["saturated"] > 0.5
+    assert 0.05 < by_file["IMG_04.png"]["saturated"] < 0.5
+    assert by_file["IMG_04.png"]["status"] == "used"
+    assert any(w.startswith("IMG_04.png:") and "clipped" in w for w in report["warnings"])
     for name in ("IMG_50", "IMG_51", "IMG_52"):
         assert f"{name}.png: left out" in stdout
     used = [p for p in report["photos"] if p["status"] == "used"]
@@ -286,7 +295,7 @@ def test_pipeline_recovers_cameras_and_rectified_images(scene, tmp_path, capsys)
     assert dist_err.max() < 0.02 and err.max() < 0.02            # the bound
     assert err.max() < 0.005                                     # measured: ~0.2 %
     # rectified photos against the renderer's ground truth for the true flash positions
-    errors = [rmse(cap.images[k], scene["gt"][k]) for k in range(NUM_VIEWS)]
+    errors = [rmse(cap.images[k], scene["gt"][k]) for k in range(NUM_VIEWS) if k != 4]
     assert max(errors) < 0.02, errors                            # measured: ~0.009-0.011
     for k in (0, 4, 8):
         shift, _ = cv2.phaseCorrelate(scene["gt"][k].mean(0), cap.images[k].mean(0))

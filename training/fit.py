@@ -77,6 +77,7 @@ from mgan_runtime.capture import Capture
 from mgan_runtime.errors import MganError, ModelError
 from mgan_runtime.fileio import resize
 from mgan_runtime.mapio import maps_to_images
+from mgan_runtime.sysinfo import NATIVE_BF16_FLAGS, cpu_flags, cpu_has_native_bf16
 
 from .render import FlashGeometry, clamp_maps, flash_geometry, normal_from_xy, render_flash
 from .vgg import DEFAULT_FEATURE_WEIGHTS
@@ -460,37 +461,86 @@ def resolve_device(device: str = "auto") -> torch.device:
 
 def cpu_has_fast_bf16() -> bool:
     """Whether this CPU has bf16 matrix units (AMX-BF16 or AVX512-BF16; Linux /proc/cpuinfo)."""
-    try:
-        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    return bool(flags & {"amx_bf16", "avx512_bf16"})
-    except OSError:
-        pass
-    return False
+    return cpu_has_native_bf16()
 
 
 BF16_MIN_RESOLUTION = 128   # below, bf16 was measured slower on the CPU (conversion overhead)
+BF16_MIN_SPEEDUP = 1.15     # "auto" takes bf16 only if the probe finds it at least this much faster
 
 
-def resolve_precision(precision: str, device: torch.device, resolution: int = 256) -> str:
-    """``"auto"`` -> "bf16" where it was measured to help, else "fp32"; other values pass.
+def precision_probe(G: nn.Module, extractor: nn.Module | None, device: torch.device, *,
+                    channels_last: bool = True, views: int = 2, repeats: int = 2):
+    """A function ``probe(precision) -> seconds`` that times what dominates a fit iteration: the
+    generator and the feature network, forward and backward to W+, at batch 1 and ``views``
+    images (best of ``repeats`` after one untimed call)."""
+    code = mean_latent(G)
+    noise = [n.to(device) for n in code.noise]
 
-    Measured (bench/fit_speed.py, 2-core Sapphire Rapids): at the paper's size bf16 is 2-3x
-    faster than fp32 (AMX); with a 32-px test generator it is ~5x slower. So "auto" is bf16 on
-    CUDA devices with bf16 and on CPUs with AMX-BF16 / AVX512-BF16, for working resolutions of
-    at least :data:`BF16_MIN_RESOLUTION`.
-    """
+    def probe(precision: str) -> float:
+        Gx = model_copy(G, precision, channels_last)
+        Ex = model_copy(extractor, precision, channels_last) if extractor is not None else None
+        best = math.inf
+        for k in range(repeats + 1):
+            t0 = time.perf_counter()
+            w = code.w_plus.to(device).requires_grad_(True)
+            img = (_synth(Gx, w, noise, False)[:, :3].clamp(-1, 1) + 1) * 0.5
+            img = img.repeat(views, 1, 1, 1)
+            if Ex is not None:
+                x = img.to(_dtype(precision))
+                if channels_last:
+                    x = x.contiguous(memory_format=torch.channels_last)
+                loss = sum(f.float().square().mean() for f in Ex(x))
+            else:
+                loss = img.square().mean()
+            loss.backward()
+            if device.type == "cuda":
+                torch.cuda.synchronize(device)
+            if k:
+                best = min(best, time.perf_counter() - t0)
+        return best
+
+    return probe
+
+
+def choose_precision(precision: str, device: torch.device, resolution: int = 256,
+                     probe=None) -> tuple[str, str]:
+    """``(precision, reason)``: "auto" becomes bf16 only where it is native and, given a
+    :func:`precision_probe`, measured at least :data:`BF16_MIN_SPEEDUP` times faster in this
+    process; fp32 everywhere else (emulated bf16 was measured 15x slower on an AVX2-only CPU)."""
+    if precision != "auto":
+        if precision not in PRECISIONS:
+            raise MganError(f"precision must be auto, fp32 or bf16, found {precision!r}")
+        return precision, "requested"
+    if resolution < BF16_MIN_RESOLUTION:
+        return "fp32", (f"working resolution {resolution} < {BF16_MIN_RESOLUTION}: bf16 "
+                        f"conversions cost more than they save")
+    if device.type == "cuda":
+        if not torch.cuda.is_bf16_supported():
+            return "fp32", "this CUDA device has no bf16"
+        native = f"{torch.cuda.get_device_name(device)} has bf16"
+    else:
+        flags = sorted(cpu_flags() & set(NATIVE_BF16_FLAGS))
+        if not flags:
+            return "fp32", "this CPU has no native bf16 (no amx_bf16 or avx512_bf16): bf16 " \
+                           "would be emulated, many times slower"
+        native = f"the CPU has {' and '.join(flags)}"
+    if probe is None:
+        return "bf16", f"{native} (not measured)"
+    t32, t16 = probe("fp32"), probe("bf16")
+    measured = f"generator + features, forward and backward: fp32 {t32:.3g} s, bf16 {t16:.3g} s"
+    if t16 * BF16_MIN_SPEEDUP <= t32:
+        return "bf16", f"{native}; measured {measured}"
+    return "fp32", f"{native}, but bf16 is not faster here; measured {measured}"
+
+
+def resolve_precision(precision: str, device: torch.device, resolution: int = 256,
+                      probe=None) -> str:
+    """``"auto"`` -> "bf16" or "fp32" by :func:`choose_precision` (the reason is logged);
+    "fp32" and "bf16" pass."""
+    chosen, reason = choose_precision(precision, device, resolution, probe)
     if precision == "auto":
-        if resolution < BF16_MIN_RESOLUTION:
-            return "fp32"
-        if device.type == "cuda":
-            return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
-        return "bf16" if cpu_has_fast_bf16() else "fp32"
-    if precision not in PRECISIONS:
-        raise MganError(f"precision must be auto, fp32 or bf16, found {precision!r}")
-    return precision
+        log.info("precision auto -> %s: %s", chosen, reason)
+    return chosen
 
 
 def _dtype(precision: str) -> torch.dtype:

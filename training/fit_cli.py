@@ -61,6 +61,7 @@ from mgan_runtime.fileio import atomic_write_bytes, read_json, write_image, writ
 from mgan_runtime.latent import Latent, save_latent
 from mgan_runtime.mapio import MAP_FILES, load_maps, maps_to_images, save_maps
 from mgan_runtime.render import render_flash as np_render
+from mgan_runtime.sysinfo import cpu_info
 
 log = logging.getLogger(__name__)
 
@@ -132,13 +133,15 @@ def _parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("run")
     g.add_argument("--device", default="auto", help="auto (default), cpu or cuda[:N]")
     g.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
-                   help="bf16 autocast of generator and VGG (auto: where measured faster)")
+                   help="bf16 copies of generator and VGG (auto: bf16 only on hardware with "
+                   "native bf16 and where a short measurement in this process finds it faster; "
+                   "the choice and its reason are logged and go into report.json)")
     g.add_argument("--no-channels-last", dest="channels_last", action="store_false",
                    help="NCHW networks instead of channels_last copies (slower on CPU)")
     g.add_argument("--threads", default="auto",
-                   help="CPU threads of torch; auto (default): the cores not already busy by the "
-                   "1-minute load average (on a shared CPU, threads waiting on each other were "
-                   "measured 3-5x slower than one thread)")
+                   help="CPU threads of torch; auto (default): the cores not busy now, measured "
+                   "over 0.3 s (on a shared CPU, threads waiting on each other were measured "
+                   "3-5x slower than one thread)")
     g.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     g.add_argument("--save-every", type=int, default=100,
                    help="save the best latent every N iterations (default 100)")
@@ -426,6 +429,7 @@ class _Context:
     abort: threading.Event = field(default_factory=threading.Event)
     quiet: bool = False
     rank: int = 0
+    precision_reason: str = ""
 
 
 def _progress(ctx: _Context, total: int, desc: str, initial: int = 0):
@@ -637,8 +641,9 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
         "iterations": iters,
         "wall_seconds": wall,
         "seconds_per_iteration": report["stages"][0]["seconds_per_iteration"],
-        "device": str(ctx.device), "precision": ctx.precision, "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
+        "device": str(ctx.device), "precision": ctx.precision,
+        "precision_reason": ctx.precision_reason, "torch": torch.__version__,
+        "threads": torch.get_num_threads(), "cpu": cpu_info(),
         "rank": ctx.rank,
     })
     write_json(out / "report.json", _jsonable(report))
@@ -789,16 +794,21 @@ def _run(args) -> int:
             raise MganError(f"--resolution {args.resolution}: the model makes "
                             f"{G.config.resolution}x{G.config.resolution} maps (use --out-res for more)")
     resolution = args.resolution or (G.config.resolution if G is not None else 256)
-    precision = F.resolve_precision(args.precision, device, resolution)
     if args.embed:
         load_maps(args.embed, G.config.resolution)          # readable maps, before any work
         _check_out(Path(args.out) / _maps_name(args.embed), args)
     jobs = [] if args.embed else _prepare_jobs(args, resolution)   # all validated before any work
     use_features = not (args.feature_weight == 0) and not args.embed
     extractor = load_feature_extractor(args.vgg, pool=args.vgg_pool) if use_features else None
+    # bf16 only where native and measured faster here, on this model and loss
+    probe = F.precision_probe(G, extractor, device, channels_last=args.channels_last) \
+        if G is not None and args.precision == "auto" else None
+    precision, why = F.choose_precision(args.precision, device, resolution, probe)
+    if args.precision == "auto":
+        log.info("precision auto -> %s: %s", precision, why)
     ctx = _Context(args=args, device=device, precision=precision, clamps=clamps, extractor=extractor,
                    G=G, ckpt_latents=ckpt_latents, model_path=model_path, model_sha256=sha,
-                   quiet=args.quiet, rank=rank)
+                   quiet=args.quiet, rank=rank, precision_reason=why)
     with _sigint_to(ctx.abort, quiet=args.quiet):
         if G is not None:
             names = ["mean"] if args.embed or args.init_maps or args.init == "mean" else \
@@ -831,19 +841,17 @@ def _run(args) -> int:
 
 
 def auto_threads() -> int:
-    """CPU cores not already busy: ``cpu_count - floor(load average over 1 minute)``, >= 1."""
-    n = os.cpu_count() or 1
-    try:
-        load = os.getloadavg()[0]
-    except (OSError, AttributeError):
-        return n
-    return max(1, min(n, n - int(load)))
+    """CPU cores not busy now, measured over 0.3 s from ``/proc/stat`` (not the load average,
+    which still counts a job that ended a minute ago), at least 1."""
+    from mgan_runtime.sysinfo import free_cores
+    return free_cores()
 
 
 def _threads(value: str) -> int:
     if value == "auto":
         n = auto_threads()
-        log.info("using %d CPU thread(s)", n)
+        log.info("using %d of %d CPU thread(s) (--threads auto: the cores not busy now)", n,
+                 os.cpu_count() or 1)
         return n
     try:
         n = int(value)

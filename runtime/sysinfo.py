@@ -1,0 +1,95 @@
+"""What this machine is and how busy it is now: CPU model, instruction-set features, busy cores.
+
+Used to choose threads and precision at run time (``mgan-fit --threads auto --precision
+auto``) and printed by every benchmark, so that a figure is never read as if it came from
+another CPU. Linux reads ``/proc``; elsewhere the functions fall back to what ``os`` and
+``platform`` know. No torch here (the runtime never imports it).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+
+# the features that decide kernels and precision on x86 (matrix units, vector width, fma)
+ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16",
+             "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8")
+NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+
+
+def _cpuinfo() -> dict:
+    info = {}
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("model name", "flags", "Features") and key not in info:
+                    info[key] = value.strip()
+                if "model name" in info and ("flags" in info or "Features" in info):
+                    break
+    except OSError:
+        pass
+    return info
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (``/proc/cpuinfo``), empty where they cannot be read."""
+    info = _cpuinfo()
+    return set((info.get("flags") or info.get("Features") or "").split())
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether the CPU computes bf16 in hardware (AMX-BF16 or AVX512-BF16). Without them, bf16
+    convolutions are emulated and were measured 15x slower than fp32 (AMD EPYC, AVX2)."""
+    return bool(cpu_flags() & set(NATIVE_BF16_FLAGS))
+
+
+def cpu_info() -> dict:
+    """``{"model", "machine", "cores", "isa"}``: the CPU model name, architecture, logical
+    cores and which of :data:`ISA_FLAGS` it has (for benchmark output and reports)."""
+    info = _cpuinfo()
+    flags = set((info.get("flags") or info.get("Features") or "").split())
+    return {"model": info.get("model name") or platform.processor() or platform.machine(),
+            "machine": platform.machine(), "cores": os.cpu_count() or 1,
+            "isa": [f for f in ISA_FLAGS if f in flags]}
+
+
+def _cpu_times() -> tuple[int, int] | None:
+    """``(busy, total)`` jiffies over all CPUs since boot, from ``/proc/stat``."""
+    try:
+        with open("/proc/stat", encoding="ascii") as f:
+            fields = f.readline().split()
+    except OSError:
+        return None
+    if not fields or fields[0] != "cpu":
+        return None
+    v = [int(x) for x in fields[1:]]
+    idle = v[3] + (v[4] if len(v) > 4 else 0)            # idle + iowait
+    total = sum(v[:8])                                   # guest time is counted in user
+    return total - idle, total
+
+
+def busy_cores(sample_seconds: float = 0.3) -> float | None:
+    """How many cores other processes keep busy now, measured over ``sample_seconds`` (this
+    process sleeps meanwhile). Unlike the load average, a job that has just ended no longer
+    counts. ``None`` where ``/proc/stat`` cannot be read."""
+    a = _cpu_times()
+    if a is None:
+        return None
+    time.sleep(sample_seconds)
+    b = _cpu_times()
+    if b is None or b[1] <= a[1]:
+        return None
+    return (b[0] - a[0]) / (b[1] - a[1]) * (os.cpu_count() or 1)
+
+
+def free_cores(sample_seconds: float = 0.3) -> int:
+    """Cores not busy now (:func:`busy_cores`, rounded), at least 1; all of them where the
+    usage cannot be measured."""
+    n = os.cpu_count() or 1
+    busy = busy_cores(sample_seconds)
+    if busy is None:
+        return n
+    return max(1, min(n, n - int(busy + 0.5)))

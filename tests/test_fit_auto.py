@@ -1,0 +1,86 @@
+"""``--precision auto`` and ``--threads auto``: decided from the CPU and a measurement, logged."""
+
+import os
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from mgan_runtime import sysinfo  # noqa: E402
+from mgan_training import fit as F  # noqa: E402
+from mgan_training import fit_cli  # noqa: E402
+from mgan_training.networks import toy_generator  # noqa: E402
+
+CPU = torch.device("cpu")
+
+
+def test_cpu_info_names_model_and_isa():
+    info = sysinfo.cpu_info()
+    assert info["cores"] >= 1 and isinstance(info["model"], str) and info["model"]
+    assert set(info["isa"]) <= set(sysinfo.ISA_FLAGS)
+    if os.path.exists("/proc/cpuinfo"):
+        assert set(info["isa"]) <= sysinfo.cpu_flags()
+
+
+def test_requested_precisions_pass_and_bad_ones_fail():
+    assert F.choose_precision("fp32", CPU) == ("fp32", "requested")
+    assert F.choose_precision("bf16", CPU)[0] == "bf16"
+    with pytest.raises(F.MganError, match="precision"):
+        F.choose_precision("fp16", CPU)
+
+
+def test_auto_is_fp32_without_native_bf16(monkeypatch):
+    monkeypatch.setattr(F, "cpu_flags", lambda: {"avx2", "fma"})
+    called = []
+    precision, why = F.choose_precision("auto", CPU, 256, lambda p: called.append(p) or 1.0)
+    assert precision == "fp32" and "no native bf16" in why
+    assert called == []                      # no measurement where bf16 is emulated
+
+
+def test_auto_measures_and_never_picks_the_slower_path(monkeypatch):
+    monkeypatch.setattr(F, "cpu_flags", lambda: {"avx2", "amx_bf16"})
+    slow_bf16 = {"fp32": 1.0, "bf16": 0.95}.get
+    precision, why = F.choose_precision("auto", CPU, 256, slow_bf16)
+    assert precision == "fp32" and "not faster" in why and "bf16 0.95 s" in why
+    precision, why = F.choose_precision("auto", CPU, 256, {"fp32": 1.0, "bf16": 0.4}.get)
+    assert precision == "bf16" and "amx_bf16" in why and "fp32 1 s" in why
+    assert F.choose_precision("auto", CPU, 64, slow_bf16)[0] == "fp32"   # small images
+
+
+def test_precision_probe_times_both_precisions():
+    G = toy_generator(seed=0)
+    probe = F.precision_probe(G, None, CPU, views=1, repeats=1)
+    for p in ("fp32", "bf16"):
+        t = probe(p)
+        assert 0 < t < 30
+
+
+def test_threads_auto_ignores_the_load_average(monkeypatch):
+    """A job that ended a moment ago still weighs on the 1-minute load average; auto must
+    decide from what runs now."""
+    monkeypatch.setattr(os, "getloadavg", lambda: (64.0, 64.0, 64.0))
+    monkeypatch.setattr(sysinfo, "busy_cores", lambda sample_seconds=0.3: 0.1)
+    assert fit_cli.auto_threads() == (os.cpu_count() or 1)
+    monkeypatch.setattr(sysinfo, "busy_cores", lambda sample_seconds=0.3: float(os.cpu_count()))
+    assert fit_cli.auto_threads() == 1
+
+
+def test_busy_cores_measures_a_busy_process():
+    if sysinfo.busy_cores(0.05) is None:
+        pytest.skip("no /proc/stat on this system")
+    import multiprocessing as mp
+    import time
+
+    def spin(seconds):
+        end = time.perf_counter() + seconds
+        while time.perf_counter() < end:
+            pass
+
+    p = mp.get_context("fork").Process(target=spin, args=(1.5,))
+    p.start()
+    try:
+        time.sleep(0.2)
+        busy = sysinfo.busy_cores(0.5)
+    finally:
+        p.join()
+    assert busy is not None and busy >= 0.7
