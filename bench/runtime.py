@@ -2,6 +2,7 @@
 
     python bench/runtime.py [--bundle DIR] [--batches 1,8] [--repeats 3] [--repeats-large 2]
                             [--install-size] [--render]
+    python bench/runtime.py --cli [--cli-repeats 7] [--cli-bundle models/default/bundle]
 
 The paper-size generator (256 px, 30M parameters) with random weights (seed 0) is exported
 with ``mgan_export.export_bundle`` (into ``--bundle`` when given, reused there on later runs if
@@ -20,6 +21,13 @@ graph here, so the exporter does not offer it).
 extras (no torch) and reports the size of its site-packages. ``--render`` times
 ``mgan-render LATENT.npz --model BUNDLE`` (maps and 9 views) with its peak memory, when that
 command takes a latent.
+
+``--cli`` (no torch, nothing exported) times the command line a user waits for:
+``mgan-render LATENT.npz --model BUNDLE --views grid3x3`` with the default bundle (its
+``mean`` latent; maps, 16-bit maps and 9 views written), against ``python -c pass`` (the
+interpreter's own start) and ``python -c "import mgan_runtime.cli"`` in the same run,
+interleaved, median and minimum of ``--cli-repeats`` runs, with the CPU model, its ISA flags
+and the load average.
 """
 
 import argparse
@@ -234,6 +242,61 @@ def render_end_to_end(bundle, man):
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def cpu_info():
+    """CPU model and the ISA flags that matter for numpy / onnxruntime kernels."""
+    model, flags = platform.processor() or None, []
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and model in (None, "", "x86_64"):
+                    model = value.strip()
+                elif key.strip() == "flags" and not flags:
+                    flags = value.split()
+    except OSError:
+        pass
+    wanted = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl",
+              "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8", "avx_vnni")
+    return {"model": model, "cores": os.cpu_count(),
+            "isa": [f for f in wanted if f in flags]}
+
+
+def cli_wall_times(bundle, repeats):
+    """Wall time of ``mgan-render LATENT.npz`` vs ``python -c pass`` (see the docstring)."""
+    exe = Path(sys.executable).parent / "mgan-render"
+    tmp = Path(tempfile.mkdtemp(prefix="mgan-cli-"))
+    try:
+        from mgan_runtime.latent import save_latent
+        from mgan_runtime.model import Model
+        save_latent(tmp / "latent.npz", Model.load(bundle).initial_latent("mean"))
+        render = [str(exe), str(tmp / "latent.npz"), "--model", str(bundle), "--out", None,
+                  "--views", "grid3x3", "-q"]
+        cmds = {"python_pass": [sys.executable, "-c", "pass"],
+                "import_mgan_runtime_cli": [sys.executable, "-c", "import mgan_runtime.cli"],
+                "mgan_render_latent": render}
+        ts = {k: [] for k in cmds}
+        env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "0"}
+        for i in range(repeats + 1):          # run 0 warms the page cache, not counted
+            for k, cmd in cmds.items():
+                cmd = [str(tmp / f"out{i}") if c is None else c for c in cmd]
+                t0 = time.perf_counter()
+                r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+                dt = time.perf_counter() - t0
+                if r.returncode != 0:
+                    raise SystemExit(f"{' '.join(cmd)} failed: {r.stderr.strip()}")
+                if i:
+                    ts[k].append(dt)
+        out = {k: {"median_s": round(float(np.median(v)), 3), "min_s": round(min(v), 3),
+                   "runs": len(v)} for k, v in ts.items()}
+        out["mgan_render_minus_python_s"] = round(
+            out["mgan_render_latent"]["median_s"] - out["python_pass"]["median_s"], 3)
+        out["command"] = " ".join(["mgan-render", "LATENT.npz", *render[2:4], "--out", "OUT",
+                                   *render[6:]])
+        return out
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bundle", default=None, help="export into / reuse this folder")
@@ -244,7 +307,20 @@ def main():
                     help="also time the experimental baked synthesis (styles folded; ~20 s more)")
     ap.add_argument("--install-size", action="store_true", help="measure the runtime install")
     ap.add_argument("--render", action="store_true", help="time mgan-render LATENT.npz")
+    ap.add_argument("--cli", action="store_true",
+                    help="only time mgan-render LATENT.npz with the default bundle against "
+                    "python -c pass (no torch)")
+    ap.add_argument("--cli-repeats", type=int, default=7, help="timed runs of --cli")
+    ap.add_argument("--cli-bundle", default=str(REPO / "models" / "default" / "bundle"),
+                    help="bundle of --cli (default: models/default/bundle)")
     args = ap.parse_args()
+    if args.cli:
+        res = {"machine": {"platform": platform.platform(), "cpu": cpu_info(),
+                           "python": platform.python_version(), "loadavg_start": loadavg()},
+               "cli": cli_wall_times(args.cli_bundle, args.cli_repeats)}
+        res["machine"]["loadavg_end"] = loadavg()
+        print(json.dumps(res, indent=2))
+        return
 
     import torch
     import onnxruntime as ort
