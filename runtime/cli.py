@@ -3,6 +3,7 @@
     mgan-render SOURCE --capture DIR --out OUT                  re-render at a capture's views
     mgan-render SOURCE --views grid3x3 [--save-capture] --out OUT    synthetic flash views
     mgan-render LATENT.npz --model BUNDLE --out OUT [--views orbit] [--video relight.mp4] [--gltf]
+    mgan-render SOURCE [--capture DIR | --views grid3x3] --html OUT     the viewer OUT/index.html
     mgan-render sample --model BUNDLE --seeds 0-7 [--truncation 0.7] --out OUT
     mgan-render morph A.npz B.npz --model BUNDLE --steps 9 --out OUT
     mgan-render vary LATENT.npz --model BUNDLE --seeds 0-7 --keep coarse|fine --out OUT
@@ -166,7 +167,11 @@ def _render_parser() -> argparse.ArgumentParser:
         " (mgan-render SUB --help).")
     p.add_argument("source", help="maps (folder, tex.png strip, 2x2 grid, Deschaintre 5-tile "
                    "PNG, PBR folder, .npy/.npz) or a latent.npz")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", help="output folder (required unless --html is given)")
+    p.add_argument("--html", metavar="OUT",
+                   help="write the viewer OUT/index.html (OUT ending in .html: that file): "
+                   "one self-contained page with live relighting (WebGL2), the maps, and the "
+                   "views with their photos, renders and metrics; alone, or beside --out")
     p.add_argument("--model", help="model bundle to decode a latent (default: MGAN_MODEL)")
     g = p.add_argument_group("views")
     g.add_argument("--capture", help="capture folder or its JSON file: render its views and "
@@ -218,11 +223,20 @@ def render_command(args: argparse.Namespace) -> int:
         raise MganError(f"--light-power must be > 0, found {args.light_power}")
     if args.num_views < 1 or args.frames < 2:
         raise MganError("--num-views must be >= 1 and --frames >= 2")
+    if not args.out:
+        if not args.html:
+            raise MganError("give --out OUT (renders, maps) and/or --html OUT (the viewer page)")
+        used = [f for f, v in (("--video", args.video), ("--gltf", args.gltf),
+                               ("--save-capture", args.save_capture)) if v]
+        if used:
+            raise MganError(f"{', '.join(used)} need{'s' if len(used) == 1 else ''} --out OUT "
+                            f"(the files go there)")
     t0 = time.perf_counter()
     source = Path(args.source)
     latent = None
     model = None
-    if args.capture and Path(args.capture).resolve() == Path(args.out).resolve():
+    if args.capture and args.out and \
+            Path(args.capture).resolve() == Path(args.out).resolve():
         raise MganError("--out must not be the --capture folder (its photos would be "
                         "overwritten)")
     if _is_latent_file(source):
@@ -261,6 +275,8 @@ def render_command(args: argparse.Namespace) -> int:
             orbit_views(args.num_views, args.distance, args.spacing)
         synthetic = Capture(np.zeros((len(pos), 3, 1, 1), np.float32), pos, pos, power, size,
                             source="--views")
+    if cap is None and synthetic is None and not args.out:   # --html alone, no views
+        return _html_only(args, maps, clamps, size, power, [], latent, model, t0)
     if cap is None and synthetic is None:
         raise MganError("give --capture DIR (render its views) or --views grid3x3|orbit"
                         + (" (this latent stores no capture geometry)" if latent else ""))
@@ -287,6 +303,12 @@ def render_command(args: argparse.Namespace) -> int:
         frames = np.concatenate([render_flash(maps, vpos[i:i + 12], vpos[i:i + 12], power,
                                               cap.image_size, clamps=clamps)
                                  for i in range(0, len(vpos), 12)])
+
+    if args.html:
+        html_views = _html_views(cap, renders, photos, metrics, synthetic, novel)
+        if not args.out:
+            return _html_only(args, maps, clamps, cap.image_size, cap.light_power, html_views,
+                              latent, model, t0, metrics)
 
     # everything is computed: only now is anything written
     out = Path(args.out)
@@ -323,6 +345,9 @@ def render_command(args: argparse.Namespace) -> int:
     if args.gltf:
         from .gltf import write_gltf
         written.append(str(write_gltf(out / "gltf", maps, cap.image_size, clamps=clamps)))
+    if args.html:
+        written.append(str(_write_html(args, maps, clamps, cap.image_size, cap.light_power,
+                                       html_views, latent, model, metrics)))
     if not args.quiet:
         extra = f"; also {', '.join(written)}" if written else ""
         print(f"{PROG}: {len(renders)} views at {res}x{res} -> {out} "
@@ -331,6 +356,54 @@ def render_command(args: argparse.Namespace) -> int:
             for v in metrics["views"]:
                 print(f"  view {v['view']}: RMSE {v['rmse']:.4f}  SSIM {v['ssim']:.4f}")
             print(f"  mean: RMSE {metrics['mean_rmse']:.4f}  SSIM {metrics['mean_ssim']:.4f}")
+    return 0
+
+
+def _html_views(cap, renders, photos, metrics, synthetic, novel) -> list:
+    """The views of the viewer page: the main views (with photos and metrics when there are
+    photos), then the novel views of ``--views``."""
+    from .viewer import ViewerView
+    views = []
+    for i, name in enumerate(cap.names):
+        m = metrics["views"][i] if metrics is not None else {}
+        views.append(ViewerView(name, cap.camera_pos[i], cap.light_pos[i],
+                                photos[i] if photos is not None else None, renders[i],
+                                "view", m.get("rmse"), m.get("ssim")))
+    if synthetic is not None:
+        for i in range(synthetic.num_views):
+            views.append(ViewerView(f"novel {i:02d}", synthetic.camera_pos[i],
+                                    synthetic.light_pos[i], None, novel[i], "view"))
+    return views
+
+
+def _write_html(args, maps, clamps, image_size, power, views, latent, model, metrics=None):
+    from .viewer import write_viewer
+    info = {"source": {"source": str(args.source), "capture": args.capture,
+                       "kind": "latent" if latent is not None else "maps",
+                       "clamps": clamps.to_dict()}}
+    if model is not None:
+        info["model"] = {"name": model.name, "sha256": model.model_sha256,
+                         "resolution": model.resolution, "bundle": str(model.bundle),
+                         "providers": model.providers}
+    elif latent is not None:
+        info["model"] = {"name": latent.model, "sha256": latent.model_sha256,
+                         "note": "decoded from the maps stored in the latent"}
+    info["settings"] = {k: v for k, v in vars(args).items() if v is not None and k != "source"}
+    if metrics is not None:
+        info["metrics"] = {"mean_rmse": metrics["mean_rmse"], "mean_ssim": metrics["mean_ssim"],
+                           "space": metrics["space"]}
+    title = Path(args.source).stem if Path(args.source).is_file() else \
+        Path(args.source).resolve().name
+    return write_viewer(args.html, maps, image_size=image_size, light_power=power,
+                        views=views, clamps=clamps, title=title, source=str(args.source),
+                        info=info)
+
+
+def _html_only(args, maps, clamps, image_size, power, views, latent, model, t0, metrics=None):
+    path = _write_html(args, maps, clamps, image_size, power, views, latent, model, metrics)
+    if not args.quiet:
+        print(f"{PROG}: viewer with {len(views)} views at {maps.shape[-1]}x{maps.shape[-2]} -> "
+              f"{path} ({time.perf_counter() - t0:.2f} s)")
     return 0
 
 

@@ -60,7 +60,7 @@ def log_ticks(lo: float, hi: float) -> list[float]:
         ticks = [t for t in ticks if lo * (1 - 1e-9) <= t <= hi * (1 + 1e-9)]
         if len(ticks) >= 2:
             return ticks[:: max(1, len(ticks) // 8)]
-    return [lo, hi] if hi > lo else [lo]
+    return [t for t in linear_ticks(lo, hi, 4) if t > 0]    # a narrow range: linear steps
 
 
 def tick_label(v: float) -> str:
@@ -108,19 +108,23 @@ def loss_plot(values: Sequence, size: tuple[int, int], title: str = "pixel loss"
     cv2 = _cv2()
     h, w = size
     img = np.full((h, w, 3), 255, np.uint8)
-    px = max(8.0, min(h, w) / 22.0)                       # text height in pixels
+    px = max(9.0, min(h, w) / 17.0)                       # text height in pixels
     it, v = finite_positive(values)
-    left, right = int(_text_width("1e-05", px) + px * 0.8), int(px * 0.8)
-    top, bottom = int(px * 2.0), int(px * 3.2)
-    x0, x1, y0, y1 = left, w - right, top, h - bottom      # plot box (y0 top)
-    _put(img, title, (x0, px * 1.3), px)
-    if len(v) >= 2 and x1 - x0 > 10 and y1 - y0 > 10:
+    yticks, lo, hi = [], 0.0, 1.0
+    if len(v) >= 2:
         lv = np.log10(v)
         lo, hi = float(lv.min()), float(lv.max())
         if hi - lo < 1e-6:
             lo, hi = lo - 0.05, hi + 0.05
         pad = 0.04 * (hi - lo)
         lo, hi = lo - pad, hi + pad
+        yticks = log_ticks(10 ** lo, 10 ** hi)
+    widest = max([_text_width(tick_label(t), px * 0.8) for t in yticks] + [px])
+    left, right = int(widest + px * 0.9), int(px * 0.8)
+    top, bottom = int(px * 2.0), int(px * 3.2)
+    x0, x1, y0, y1 = left, w - right, top, h - bottom      # plot box (y0 top)
+    _put(img, title, (x0, px * 1.3), px)
+    if len(v) >= 2 and x1 - x0 > 10 and y1 - y0 > 10:
         n_it = max(float(it[-1]), 1.0)
 
         def X(i):
@@ -130,7 +134,7 @@ def loss_plot(values: Sequence, size: tuple[int, int], title: str = "pixel loss"
             return y1 - (y1 - y0) * (lval - lo) / (hi - lo)
 
         grid = (225, 225, 225)
-        for t in log_ticks(10 ** lo, 10 ** hi):
+        for t in yticks:
             y = int(round(Y(math.log10(t))))
             cv2.line(img, (x0, y), (x1, y), grid, 1)
             cv2.line(img, (x0 - 4, y), (x0, y), (0, 0, 0), 1)

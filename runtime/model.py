@@ -138,12 +138,27 @@ def choose_providers(providers=None) -> list[str]:
     return list(providers)
 
 
+SMALL_GRAPH_BYTES = 16 * 2**20      # synthesis graphs up to this size get the small-model options
+
+
 @dataclass(frozen=True)
 class SessionOptions:
     """onnxruntime settings of a loaded model."""
 
     threads: int = 0                 # intra-op threads; 0 = onnxruntime's default (all cores)
     graph_optimization: str = "all"  # disable | basic | extended | all
+    spinning: bool = True            # idle intra-op threads spin-wait (onnxruntime's default)
+
+    @classmethod
+    def for_model(cls, synthesis_bytes: int) -> "SessionOptions":
+        """The measured choice (``bench/runtime.py --cli``, 2-core CPU): for a small graph
+        (the default bundle, 0.48 M parameters) one thread and basic optimization (session
+        creation plus one synthesis 33 ms vs 116 ms with the defaults under load); for larger
+        ones onnxruntime's thread count and full optimization; never spin-waiting (threads that
+        spin on a shared CPU were measured slower)."""
+        if synthesis_bytes <= SMALL_GRAPH_BYTES:
+            return cls(threads=1, graph_optimization="basic", spinning=False)
+        return cls(threads=0, graph_optimization="all", spinning=False)
 
 
 class Model:
@@ -161,13 +176,14 @@ class Model:
 
     @classmethod
     def load(cls, bundle: str | os.PathLike, providers=None,
-             options: SessionOptions = SessionOptions()) -> "Model":
-        """Load and validate a bundle.
+             options: SessionOptions | None = None) -> "Model":
+        """Load and validate a bundle: one onnxruntime session per graph.
 
         Args:
             bundle: the bundle folder.
             providers: onnxruntime execution providers (see :func:`choose_providers`).
-            options: threads and graph optimization level.
+            options: threads, graph optimization level, spinning (default:
+                :meth:`SessionOptions.for_model` of the synthesis graph's size).
 
         Raises:
             ModelError: missing or altered file, newer format, graph inputs that disagree with
@@ -178,9 +194,14 @@ class Model:
         man = read_manifest(bundle)
         verify_files(bundle, man)
         providers = choose_providers(providers)
+        if options is None:
+            syn = bundle / man["graphs"]["synthesis"]["file"]
+            options = SessionOptions.for_model(syn.stat().st_size)
         so = ort.SessionOptions()
         if options.threads:
             so.intra_op_num_threads = int(options.threads)
+        if not options.spinning:
+            so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         levels = {"disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
                   "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
                   "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,

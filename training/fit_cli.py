@@ -17,8 +17,10 @@ Each capture gets ``OUT/<capture>/``:
   held-out views;
 * ``report.json``: settings, model and feature-loss source, per-view RMSE and SSIM of the fitted
   and held-out views, loss per iteration, wall time, seconds per iteration;
-* ``summary.png``: the maps and the loss curve, then the photos and the renders of every view
-  (held-out renders framed in red).
+* ``summary.png``: the maps (named) and the loss curve (axes, ticks), then rows "photos" and
+  "renders" of every view, named, held-out renders tagged "held out" and framed in red;
+* ``index.html``: the self-contained viewer (``mgan_runtime.viewer``): live relighting of the
+  maps in the browser, maps, photos beside re-renders with per-view RMSE/SSIM, loss, settings.
 
 Views: ``--views`` (default: all views not held out) are fitted, ``--holdout`` views are only
 evaluated. Any number of views from 1 to 25 works; a held-out evaluation needs at least one
@@ -59,7 +61,7 @@ from mgan_runtime.cliutil import parse_index_list, progress_bar, run_cli, setup_
 from mgan_runtime.errors import CaptureError, MganError, ModelError
 from mgan_runtime.fileio import atomic_write_bytes, read_json, write_image, write_json
 from mgan_runtime.latent import Latent, save_latent
-from mgan_runtime.mapio import MAP_FILES, load_maps, maps_to_images, save_maps
+from mgan_runtime.mapio import load_maps, maps_to_images, save_maps
 from mgan_runtime.render import render_flash as np_render
 
 log = logging.getLogger(__name__)
@@ -342,50 +344,15 @@ def _save_state(path: Path, state) -> None:
 # Outputs
 
 
-def _loss_curve(values: Sequence[float], size: tuple[int, int], marks=()) -> np.ndarray:
-    """A log-scale curve drawn with OpenCV: float32 ``[3, H, W]`` in [0, 1]."""
-    import cv2
-    h, w = size
-    img = np.full((h, w, 3), 255, np.uint8)
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x) and x > 0], np.float64)
-    if len(v) >= 2:
-        lv = np.log10(v)
-        lo, hi = lv.min(), lv.max()
-        span = max(hi - lo, 1e-6)
-        m = max(4, h // 16)
-        xs = np.linspace(m, w - m, len(lv))
-        ys = h - m - (lv - lo) / span * (h - 2 * m)
-        pts = np.stack([xs, ys], 1).astype(np.int32)[:, None]
-        cv2.polylines(img, [pts], False, (40, 40, 200), max(1, h // 128), cv2.LINE_AA)
-        scale = max(h / 256, 0.3)
-        cv2.putText(img, f"{v[0]:.3g}", (m, m + int(12 * scale)), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.4 * scale, (0, 0, 0), 1, cv2.LINE_AA)
-        cv2.putText(img, f"{v[-1]:.3g}", (w // 2, h - m), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.4 * scale, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.rectangle(img, (0, 0), (w - 1, h - 1), (0, 0, 0), 1)
-    return np.transpose(img[:, :, ::-1], (2, 0, 1)).astype(np.float32) / 255.0
-
-
-def _framed(img: np.ndarray, color=(1.0, 0.0, 0.0), width: int = 2) -> np.ndarray:
-    out = img.copy()
-    c = np.asarray(color, np.float32)[:, None, None]
-    out[:, :width], out[:, -width:] = c, c
-    out[:, :, :width], out[:, :, -width:] = c, c
-    return out
-
-
 def summary_image(maps: np.ndarray, photos: np.ndarray, renders: np.ndarray, held: Sequence[bool],
-                  loss: Sequence[float], per_row: int = 9) -> np.ndarray:
-    """Maps and loss curve, then photos and renders of every view: float32 ``[3, H, W]``."""
-    imgs = maps_to_images(maps)
-    r = photos.shape[-1]
-    top = [imgs[k] for k in MAP_FILES] + [_loss_curve(loss, (r, r))]
-    rows = [top]
-    n = len(photos)
-    for i in range(0, n, per_row):
-        rows.append(list(photos[i:i + per_row]))
-        rows.append([_framed(x) if held[i + j] else x for j, x in enumerate(renders[i:i + per_row])])
-    return image_grid(rows)
+                  loss: Sequence[float], per_row: int = 9,
+                  names: Sequence[str] | None = None) -> np.ndarray:
+    """Named maps and the loss plot (axes, ticks), then rows "photos" / "renders" of every view
+    with view names; held-out renders tagged "held out" in the picture and framed:
+    float32 ``[3, H, W]`` (:func:`mgan_runtime.figures.fit_summary`)."""
+    from mgan_runtime.figures import fit_summary
+    return fit_summary(maps_to_images(maps), photos, renders, held, loss, names=names,
+                       per_row=per_row)
 
 
 def evaluate(maps: np.ndarray, capture: Capture, fit_idx, hold_idx, clamps) -> tuple[np.ndarray, dict]:
@@ -614,7 +581,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
     used = sorted(job.fit_idx + job.hold_idx)
     write_image(out / "summary.png", summary_image(
         maps, capture_final.images[used], renders[used], [held[i] for i in used],
-        history.get("pixel", [])))
+        history.get("pixel", []), names=[capture_final.names[i] for i in used]))
     wall = time.perf_counter() - t_start
     iters = sum(s.get("iterations", 0) for s in report["stages"][:1])
     report.update({
@@ -641,6 +608,9 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
         "rank": ctx.rank,
     })
     write_json(out / "report.json", _jsonable(report))
+    from mgan_runtime.viewer import write_fit_viewer     # OUT/<capture>/index.html
+    write_fit_viewer(out, maps, capture_final, renders, job.fit_idx, job.hold_idx,
+                     _jsonable(report), ctx.clamps, metrics=_jsonable(metrics))
     fit_m = metrics.get("fitted", {}).get("mean_rmse")
     hold_m = metrics.get("holdout", {}).get("mean_rmse")
     line = (f"{job.name}: {status}, {iters} iterations in {wall:.1f} s "
