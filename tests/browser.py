@@ -268,6 +268,30 @@ def offsite_requests(urls, folder: str | os.PathLike) -> list[str]:
     return bad
 
 
+def net_log_page_requests(path: str | os.PathLike) -> list[str]:
+    """URLs a web page asked the network stack for, from a Chromium net log
+    (``--log-net-log``): URL requests started with a page origin as initiator or with a
+    ``file://`` page as their network isolation key. The browser's own background requests
+    (initiator "not an origin": time, accounts, suggestions) are not the page's and are left
+    out; ``file://`` and ``data:`` loads of the page itself never reach the network stack."""
+    text = Path(path).read_text(errors="replace")
+    try:
+        log = json.loads(text)
+    except ValueError:                 # a log cut short: close its event list
+        log = json.loads(text.rstrip().rstrip(",") + "]}")
+    start = log["constants"]["logEventTypes"]["URL_REQUEST_START_JOB"]
+    out = []
+    for e in log.get("events", []):
+        p = e.get("params") or {}
+        if e.get("type") != start or "url" not in p:
+            continue
+        initiator = str(p.get("initiator", ""))
+        nik = str(p.get("network_isolation_key", ""))
+        if initiator != "not an origin" or nik.startswith("file://"):
+            out.append(p["url"])
+    return out
+
+
 def net_log_urls(path: str | os.PathLike) -> list[str]:
     """Every http(s)/ws(s)/ftp URL in a Chromium net log (``--log-net-log``)."""
     import re

@@ -49,11 +49,12 @@ def test_runtime_without_torch(runtime_venv, tmp_path):
     run(env, "mgan-render", "s/seed0001/maps", "--views", "grid3x3", "--save-capture",
         "--out", "cap", "-q", cwd=tmp_path)
     run(env, "mgan-render", "s/seed0000/latent.npz", "--model", bundle, "--capture", "cap",
-        "--gltf", "--out", "r", "-q", cwd=tmp_path)
+        "--gltf", "--html", "r", "--out", "r", "-q", cwd=tmp_path)
     run(env, "mgan-render", "refine", "s/seed0000/latent.npz", "--model", bundle, "--capture",
         "cap", "--holdout", "8", "--iters", "10", "--out", "ref", "-q", cwd=tmp_path)
     rep = json.loads((tmp_path / "ref" / "report.json").read_text())
     assert rep["fit_rmse"]["after"] < rep["fit_rmse"]["before"]
     assert json.loads((tmp_path / "r" / "metrics.json").read_text())["mean_rmse"] > 0
     assert (tmp_path / "m" / "strip.png").is_file()
+    assert "mgan-shader" in (tmp_path / "r" / "index.html").read_text()   # package data there
     assert sys.executable not in str(env)

@@ -420,8 +420,11 @@ def test_cli_outputs(gen, files, tmp_path, capsys):
     assert "held-out RMSE" in stdout
     for f in ("latent.npz", "fit_state.npz", "report.json", "summary.png", "maps/albedo.png",
               "maps/tex.png", "maps/16bit/normal.png", "maps_latent/albedo.png",
-              "renders/00.png", "renders/08_vs_photo.png"):
+              "renders/00.png", "renders/08_vs_photo.png", "index.html"):
         assert (d / f).is_file(), f
+    page = (d / "index.html").read_text()                # the viewer: views, metrics, report
+    assert page.count('<span class="tag-held">HELD OUT</span>') == 2
+    assert page.count('alt="photo ') == 9 and "fit configuration" in page
     lat = load_latent(d / "latent.npz")
     assert lat.model_sha256 == weights_digest(gen.state_dict())
     assert lat.w_plus.shape == (1, SMALL.num_ws, SMALL.w_dim) and len(lat.noise) == SMALL.num_layers
