@@ -392,8 +392,10 @@ def _write_html(args, maps, clamps, image_size, power, views, latent, model, met
     if metrics is not None:
         info["metrics"] = {"mean_rmse": metrics["mean_rmse"], "mean_ssim": metrics["mean_ssim"],
                            "space": metrics["space"]}
-    title = Path(args.source).stem if Path(args.source).is_file() else \
-        Path(args.source).resolve().name
+    src = Path(args.source).resolve()
+    title = src.stem if src.is_file() else src.name
+    if title in ("maps", "maps16", "16bit", "maps_latent", "latent") and src.parent.name:
+        title = f"{src.parent.name}/{title}"          # out/<capture>/maps: name the capture
     return write_viewer(args.html, maps, image_size=image_size, light_power=power,
                         views=views, clamps=clamps, title=title, source=str(args.source),
                         info=info)

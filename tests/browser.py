@@ -12,7 +12,7 @@ chunk. This needs nothing beyond the standard library (no websocket client, no c
 
 As a script (also how ``docs/viewer.png`` is made):
 
-    python tests/browser.py PAGE.html --hash view=3 --out shot.png [--element SELECTOR]
+    python tests/browser.py PAGE.html --hash view=3 --out shot.png [--element SELECTOR | --top PX]
 """
 
 from __future__ import annotations
@@ -306,6 +306,7 @@ def main(argv=None) -> int:
     ap.add_argument("--hash", default="", help="URL fragment, e.g. view=3")
     ap.add_argument("--out", required=True, help="PNG to write")
     ap.add_argument("--element", help="CSS selector to clip to (default: the whole page)")
+    ap.add_argument("--top", type=int, help="only the first TOP CSS pixels of the page")
     ap.add_argument("--width", type=int, default=1200)
     ap.add_argument("--height", type=int, default=900)
     args = ap.parse_args(argv)
@@ -313,8 +314,10 @@ def main(argv=None) -> int:
     with Browser(width=args.width, height=args.height) as b:
         page = b.open(url)
         page.evaluate("window.mgan ? mgan.ready : null", await_promise=True)
-        png = page.screenshot(clip=page.rect(args.element) if args.element else None,
-                              full_page=not args.element)
+        clip = page.rect(args.element) if args.element else \
+            ({"x": 0, "y": 0, "width": args.width, "height": args.top} if args.top else None)
+        page.evaluate("window.scrollTo(0, 0)")
+        png = page.screenshot(clip=clip, full_page=clip is None)
     Path(args.out).write_bytes(png)
     if page.console_errors:
         print("console errors:", *page.console_errors, sep="\n  ", file=sys.stderr)

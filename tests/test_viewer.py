@@ -169,6 +169,22 @@ def test_live_view_matches_render_flash_in_chromium(page, chromium, tmp_path):
         assert p.evaluate("!document.getElementById('live-photo').hidden")
         assert p.evaluate("document.querySelector('[data-view=\"2\"]').classList"
                           ".contains('active')")
+        # a click (pointer events) at 3/4 of the width, 1/4 of the height: flash at (2, 2) cm
+        box = p.evaluate("(() => { const r = document.getElementById('live-canvas')"
+                         ".getBoundingClientRect(); return [r.left, r.top, r.width]; })()")
+        x, y = box[0] + 0.75 * box[2], box[1] + 0.25 * box[2]
+        for kind in ("mousePressed", "mouseReleased"):
+            p.send("Input.dispatchMouseEvent", {"type": kind, "x": x, "y": y, "button": "left",
+                                                "clickCount": 1})
+        flash = p.evaluate("mgan.state().light")
+        np.testing.assert_allclose(flash, [2.0, 2.0, CAM[2][2]], atol=1e-6)
+        assert p.evaluate("document.getElementById('live-photo').hidden")  # not a capture view
+        p.evaluate("(() => { const e = document.getElementById('ctl-exposure'); e.value = '1';"
+                   " e.dispatchEvent(new Event('input')); })()")
+        assert p.evaluate("mgan.state().ev") == 1
+        got["dragged, +1 EV"] = gamma_rmse(_canvas(p), render_flash(
+            maps, np.asarray([flash]), np.asarray([flash]), 2 * POWER, IMAGE_SIZE,
+            clamps=M.FULL_RANGE)[0])
         requests, errors = p.requests, p.console_errors
     for where, err in got.items():
         assert err <= 0.01, f"{where}: gamma RMSE {err:.5f} between the canvas and render_flash"
