@@ -203,8 +203,10 @@ def _kv_table(title: str, d: dict) -> str:
             if len(text) > 400:
                 text = text[:400] + " \u2026"
             cell = f"<pre>{_esc(text)}</pre>"
+        elif v is None:
+            cell = "\u2013"
         else:
-            cell = _esc(_fmt(v) if isinstance(v, float) else v)
+            cell = _esc(f"{v:.6g}" if isinstance(v, float) else v)
         rows.append(f"<tr><th>{_esc(k)}</th><td>{cell}</td></tr>")
     return (f'<table><caption style="text-align:left;font-weight:600">{_esc(title)}</caption>'
             + "".join(rows) + "</table>")
