@@ -309,6 +309,8 @@ def load_capture(path: str | os.PathLike, resolution: int | None = 256) -> Captu
     path = Path(path)
     if resolution is not None and (int(resolution) != resolution or resolution < 8):
         raise CaptureError(f"resolution must be an integer >= 8, found {resolution}")
+    from .outputs import refuse_incomplete
+    refuse_incomplete(path, CaptureError)
     if path.is_file():
         if path.suffix.lower() != ".json":
             raise CaptureError(f"{path}: a capture is a folder or its JSON file")

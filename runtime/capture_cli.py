@@ -105,8 +105,9 @@ def _capture_parser() -> argparse.ArgumentParser:
                    help="largest tag-edge width, in px of a 256 px crop (2.5)")
     p.add_argument("--max-saturated", type=float, default=0.05,
                    help="largest fraction of clipped crop pixels (0.05)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="write into a non-empty --out folder, replacing an earlier capture")
+    p.add_argument("--force", "--overwrite", dest="overwrite", action="store_true",
+                   help="replace --out when it holds an earlier output of mgan-capture (only "
+                   "then: raw photos and other folders are never written into)")
     p.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
     return p
 
@@ -139,25 +140,11 @@ def _progress():
     return update, close
 
 
-def _check_out_dir(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise MarkerError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise MarkerError(f"{out}: folder is not empty; choose another --out or pass "
-                          f"--overwrite")
-
-
-def _remove_stale(out: Path, num_views: int, stems: set) -> None:
-    """With --overwrite: drop views and overlays of an earlier run that this one does not
-    rewrite (an extra ``NN.png`` would break the capture)."""
-    for p in out.glob("[0-9][0-9]*.png"):
-        if p.stem.isdigit() and int(p.stem) >= num_views:
-            p.unlink()
-    overlays = out / "overlays"
-    if overlays.is_dir():
-        for p in overlays.glob("*.jpg"):
-            if p.stem not in stems:
-                p.unlink()
+def _check_out_dir(out: Path, overwrite: bool, inputs=()) -> str:
+    """``check_target`` of mgan_runtime.outputs: a new folder, or an earlier capture of ours
+    with --force; never the raw photo folder."""
+    from .outputs import check_target
+    return check_target(out, PROG, force=overwrite, inputs=inputs, error=MarkerError)
 
 
 def capture_command(args) -> int:
@@ -169,7 +156,7 @@ def capture_command(args) -> int:
         max_reprojection_px=args.max_reprojection, max_blur=args.max_blur,
         max_saturated=args.max_saturated).validate()
     out = Path(args.out)
-    _check_out_dir(out, args.overwrite)
+    mode = _check_out_dir(out, args.overwrite, [args.raw_dir])
     intrinsics = RC.load_intrinsics(args.intrinsics) if args.intrinsics else None
     files = RC.list_photos(args.raw_dir)
     update, close = _progress()
@@ -180,9 +167,9 @@ def capture_command(args) -> int:
     finally:
         if close:
             close()
-    if args.overwrite and out.is_dir():
-        _remove_stale(out, result.capture.num_views, set(result.overlays))
-    RC.write_raw_capture(out, result)
+    from .outputs import staged_output
+    with staged_output(out, PROG, mode) as tmp:   # an earlier capture is replaced as a whole
+        RC.write_raw_capture(tmp, result)
 
     rep = result.report
     K = rep.intrinsics.K

@@ -34,6 +34,7 @@ from .fileio import resize, write_image, write_json
 from .latent import Latent, load_latent
 from .mapio import load_maps, maps_to_images, save_maps
 from .metrics import rmse, ssim
+from .outputs import check_new_file, check_target, staged_output
 from .render import render_flash
 
 log = logging.getLogger(__name__)
@@ -95,6 +96,8 @@ def relight_positions(num: int, distance: float, radius: float) -> np.ndarray:
 
 
 def _is_latent_file(path: Path) -> bool:
+    """An .npz that holds ``format``: a latent (an unreadable .npz is reported by the reader
+    that gets it, naming the file)."""
     if path.suffix.lower() != ".npz" or not path.is_file():
         return False
     try:
@@ -102,6 +105,34 @@ def _is_latent_file(path: Path) -> bool:
             return "format" in z.files and str(z["format"]) == "mgan-latent"
     except Exception:
         return False
+
+
+def video_target(out: Path, value: str, what: str = "--video") -> tuple[Path | None, Path | None]:
+    """Where a video goes, checked before anything is written: ``(path inside OUT relative to
+    it, None)`` for a relative name, which must stay inside OUT, or ``(None, absolute path)``
+    for an explicit absolute one outside OUT (its folder must exist; it must not)."""
+    from .video import VIDEO_EXTENSIONS
+    p = Path(value)
+    if p.suffix.lower() not in VIDEO_EXTENSIONS:
+        raise MganError(f"{what} {value}: expected a file name ending in "
+                        f"{', '.join(VIDEO_EXTENSIONS)}")
+    if p.is_absolute():
+        here = out.resolve()
+        target = Path(os.path.abspath(p))
+        if here in target.parents:
+            return target.relative_to(here), None
+        return None, check_new_file(target, what)
+    rel = Path(os.path.normpath(p))
+    if rel.parts[:1] == ("..",) or rel == Path("."):
+        raise MganError(f"{what} {value}: a relative name must stay inside OUT ({out}); give "
+                        f"an absolute path to write the video elsewhere")
+    return rel, None
+
+
+def add_force(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--force", action="store_true",
+                   help="replace OUT when it holds an earlier output of this same command "
+                   "(only then; files it did not write are never deleted)")
 
 
 def load_model(path: str | None, required: bool = True):
@@ -139,8 +170,8 @@ def latent_clamps(lat: Latent, model) -> M.Clamps:
     if model is not None:
         return model.clamps
     if "clamps" in lat.extra:
-        import json
-        return M.Clamps.from_dict(json.loads(str(lat.extra["clamps"])))
+        from .latent import stored_clamps
+        return stored_clamps(lat.extra)
     return M.PAPER_CLAMPS
 
 
@@ -166,7 +197,9 @@ def _render_parser() -> argparse.ArgumentParser:
         " (mgan-render SUB --help).")
     p.add_argument("source", help="maps (folder, tex.png strip, 2x2 grid, Deschaintre 5-tile "
                    "PNG, PBR folder, .npy/.npz) or a latent.npz")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, help="output folder: missing, empty, or an earlier "
+                   "mgan-render output with --force (built beside it, renamed when complete)")
+    add_force(p)
     p.add_argument("--model", help="model bundle to decode a latent (default: MGAN_MODEL)")
     g = p.add_argument_group("views")
     g.add_argument("--capture", help="capture folder or its JSON file: render its views and "
@@ -194,7 +227,8 @@ def _render_parser() -> argparse.ArgumentParser:
                    "as a capture folder (txt format) with the ground-truth maps (16-bit, "
                    "clamped) in OUT/maps; OUT must not hold another capture")
     p.add_argument("--video", metavar="FILE.mp4",
-                   help="relighting video: the flash moves over the sample (relative to OUT)")
+                   help="relighting video: the flash moves over the sample (a name inside OUT, "
+                   "or an absolute path to a new file elsewhere)")
     p.add_argument("--frames", type=int, default=72, help="frames of --video (default 72)")
     p.add_argument("--gltf", action="store_true",
                    help="also write a glTF 2.0 quad with the maps to OUT/gltf/")
@@ -225,6 +259,10 @@ def render_command(args: argparse.Namespace) -> int:
     if args.capture and Path(args.capture).resolve() == Path(args.out).resolve():
         raise MganError("--out must not be the --capture folder (its photos would be "
                         "overwritten)")
+    out = Path(args.out)
+    mode = check_target(out, PROG, force=args.force,
+                        inputs=[source, args.capture, args.model or os.environ.get("MGAN_MODEL")])
+    video_rel, video_abs = video_target(out, args.video) if args.video else (None, None)
     if _is_latent_file(source):
         latent = load_latent(source)
         single_material(latent, str(source))
@@ -284,13 +322,32 @@ def render_command(args: argparse.Namespace) -> int:
         dist = float(np.mean(cap.camera_pos[:, 2])) if photos is not None or latent else \
             args.distance
         vpos = relight_positions(args.frames, dist, 0.5 * cap.image_size)
-        frames = np.concatenate([render_flash(maps, vpos[i:i + 12], vpos[i:i + 12], power,
-                                              cap.image_size, clamps=clamps)
-                                 for i in range(0, len(vpos), 12)])
 
-    # everything is computed: only now is anything written
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+        def frames():   # rendered 12 at a time while the video is written
+            for i in range(0, len(vpos), 12):
+                yield from render_flash(maps, vpos[i:i + 12], vpos[i:i + 12], power,
+                                        cap.image_size, clamps=clamps)
+
+    # everything is checked: only now is anything written, into a sibling renamed at the end
+    with staged_output(out, PROG, mode) as tmp:
+        written = _write_render(tmp, args, maps, clamps, cap, photos, renders, metrics, novel,
+                                latent, res)
+        if frames is not None:
+            got = _write_video(tmp / video_rel if video_rel else video_abs, frames)
+            written.append(str(out / got.relative_to(tmp)) if video_rel else str(got))
+    if not args.quiet:
+        extra = f"; also {', '.join(written)}" if written else ""
+        print(f"{PROG}: {len(renders)} views at {res}x{res} -> {out} "
+              f"({time.perf_counter() - t0:.2f} s){extra}")
+        if metrics is not None:
+            for v in metrics["views"]:
+                print(f"  view {v['view']}: RMSE {v['rmse']:.4f}  SSIM {v['ssim']:.4f}")
+            print(f"  mean: RMSE {metrics['mean_rmse']:.4f}  SSIM {metrics['mean_ssim']:.4f}")
+    return 0
+
+
+def _write_render(out: Path, args, maps, clamps, cap, photos, renders, metrics, novel, latent,
+                  res) -> list[str]:
     written = []
     if args.save_capture:
         save_capture(out, Capture(renders, cap.camera_pos, cap.light_pos, cap.light_power,
@@ -318,23 +375,14 @@ def render_command(args: argparse.Namespace) -> int:
         write_image(out / "novel.png", image_grid([list(novel[i:i + 4])
                                                    for i in range(0, len(novel), 4)]))
         written.append("novel/")
-    if frames is not None:
-        written.append(str(_write_video(out / args.video, frames)))
     if args.gltf:
         from .gltf import write_gltf
-        written.append(str(write_gltf(out / "gltf", maps, cap.image_size, clamps=clamps)))
-    if not args.quiet:
-        extra = f"; also {', '.join(written)}" if written else ""
-        print(f"{PROG}: {len(renders)} views at {res}x{res} -> {out} "
-              f"({time.perf_counter() - t0:.2f} s){extra}")
-        if metrics is not None:
-            for v in metrics["views"]:
-                print(f"  view {v['view']}: RMSE {v['rmse']:.4f}  SSIM {v['ssim']:.4f}")
-            print(f"  mean: RMSE {metrics['mean_rmse']:.4f}  SSIM {metrics['mean_ssim']:.4f}")
-    return 0
+        write_gltf(out / "gltf", maps, cap.image_size, clamps=clamps)
+        written.append("gltf/")
+    return written
 
 
-def _write_video(path: Path, frames: np.ndarray) -> Path:
+def _write_video(path: Path, frames) -> Path:
     from .video import write_video
     got = write_video(path, frames)
     if got != path:

@@ -16,23 +16,28 @@ import numpy as np
 
 from . import maps as M
 from .capture import load_capture
-from .cli import (_write_video, clamps_extra, image_grid, latent_clamps, latent_maps, load_model,
-                  material_row, single_material, view_metrics)
+from .cli import (_write_video, add_force, clamps_extra, image_grid, latent_clamps, latent_maps,
+                  load_model, material_row, single_material, video_target, view_metrics)
 from .cliutil import parse_index_list, progress_bar
 from .errors import MganError
 from .fileio import write_image, write_json
 from .latent import Latent, load_latent, save_latent
 from .mapio import save_maps
+from .outputs import check_target, staged_output
 from .refine import RefineConfig, refine_maps
 from .render import render_flash
 
 log = logging.getLogger(__name__)
 
 SHEET_IMAGE_SIZE = 6.848      # cm: contact-sheet renders use the paper's synthetic layout
+SHEET_MAX_ROWS = 64           # materials shown on a contact sheet (the rest are only written)
 
 
 def _common(p: argparse.ArgumentParser, model_required: bool = True) -> None:
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, help="output folder: missing, empty, or an earlier "
+                   "output of this sub-command with --force (built beside it, renamed when "
+                   "complete)")
+    add_force(p)
     p.add_argument("--model", required=False,
                    help="model bundle made by mgan-export (default: MGAN_MODEL)"
                    + ("" if model_required else "; optional when the latent stores its maps"))
@@ -113,6 +118,13 @@ def _save_material(folder: Path, lat: Latent, maps: np.ndarray, clamps) -> None:
     save_maps(folder / "maps", maps, clamps=clamps)
 
 
+def _target(args, name: str, *inputs) -> str:
+    """Check ``--out`` for sub-command ``name`` before any work (see mgan_runtime.outputs)."""
+    import os
+    return check_target(args.out, f"mgan-render {name}", force=args.force,
+                        inputs=[*inputs, args.model or os.environ.get("MGAN_MODEL")])
+
+
 def _sample_z(model, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).standard_normal((1, model.z_dim)).astype(np.float32)
 
@@ -124,25 +136,26 @@ def sample_command(args) -> int:
     if not 0.0 <= args.truncation <= 2.0:
         raise MganError(f"--truncation must be in [0, 2], found {args.truncation}")
     out = Path(args.out)
+    mode = _target(args, "sample")
     rows = []
-    results = []
-    for seed in seeds:
-        z = _sample_z(model, seed)
-        w_plus = model.w_plus_from_z(z, args.truncation)
-        rng = np.random.default_rng([seed, 1])
-        noise = model.random_noise(rng) if args.noise == "random" else model.zero_noise()
-        maps = M.clamp(model.synthesis(w_plus, noise), model.clamps)
-        lat = _latent_for(model, w_plus, noise, maps=maps, seed=seed,
-                          extra={"z": z, "truncation": np.array(args.truncation)})
-        results.append((seed, lat, maps))
-        rows.append(material_row(maps, args.image_size, model.clamps))
-    for seed, lat, maps in results:
-        _save_material(out / f"seed{seed:04d}", lat, maps, model.clamps)
-    write_image(out / "sheet.png", image_grid(rows))
-    write_json(out / "sample.json", {"model": model.name, "seeds": seeds,
-                                     "truncation": args.truncation, "noise": args.noise,
-                                     "sheet_columns": ["albedo", "normal", "roughness",
-                                                       "specular", "flash render"]})
+    with staged_output(out, "mgan-render sample", mode) as tmp:
+        for seed in seeds:          # one material in memory at a time, written as it comes
+            z = _sample_z(model, seed)
+            w_plus = model.w_plus_from_z(z, args.truncation)
+            rng = np.random.default_rng([seed, 1])
+            noise = model.random_noise(rng) if args.noise == "random" else model.zero_noise()
+            maps = M.clamp(model.synthesis(w_plus, noise), model.clamps)
+            lat = _latent_for(model, w_plus, noise, maps=maps, seed=seed,
+                              extra={"z": z, "truncation": np.array(args.truncation)})
+            _save_material(tmp / f"seed{seed:04d}", lat, maps, model.clamps)
+            if len(rows) < SHEET_MAX_ROWS:
+                rows.append(material_row(maps, args.image_size, model.clamps))
+        write_image(tmp / "sheet.png", image_grid(rows))
+        write_json(tmp / "sample.json", {"model": model.name, "seeds": seeds,
+                                         "truncation": args.truncation, "noise": args.noise,
+                                         "sheet_seeds": seeds[:SHEET_MAX_ROWS],
+                                         "sheet_columns": ["albedo", "normal", "roughness",
+                                                           "specular", "flash render"]})
     if not args.quiet:
         print(f"mgan-render sample: {len(seeds)} materials -> {out} (sheet.png) "
               f"({time.perf_counter() - t0:.2f} s)")
@@ -167,6 +180,9 @@ def morph_command(args) -> int:
     if args.steps < 2:
         raise MganError(f"--steps must be >= 2, found {args.steps}")
     model = load_model(args.model)
+    mode = _target(args, "morph", args.a, args.b)
+    video_rel, video_abs = video_target(Path(args.out), args.video) if args.video else \
+        (None, None)
     a, b = load_latent(args.a), load_latent(args.b)
     model.check_latent(a, args.a)
     model.check_latent(b, args.b)
@@ -188,18 +204,24 @@ def morph_command(args) -> int:
         rows_naive.append(material_row(naive, args.image_size, model.clamps))
         frames.append(image_grid([row, rows_naive[-1]], pad=2))
     out = Path(args.out)
-    for i, f in enumerate(frames):
-        write_image(out / "frames" / f"{i:03d}.png", f)
-    # strip: renders of the latent path above renders of the naive per-pixel path
-    write_image(out / "strip.png", image_grid([[r[4] for r in rows_latent],
-                                               [r[4] for r in rows_naive]]))
-    written = ""
-    if args.video:
-        held = np.repeat(np.stack(frames), 3, axis=0)   # 3 video frames per step
-        written = f", {_write_video(out / args.video, held)}"
-    write_json(out / "morph.json", {"a": str(args.a), "b": str(args.b), "steps": args.steps,
-                                    "space": "z (slerp)" if use_z else "W+ and noise (lerp)",
-                                    "strip_rows": ["latent interpolation", "naive per-pixel"]})
+    with staged_output(out, "mgan-render morph", mode) as tmp:
+        for i, f in enumerate(frames):
+            write_image(tmp / "frames" / f"{i:03d}.png", f)
+        # strip: renders of the latent path above renders of the naive per-pixel path
+        write_image(tmp / "strip.png", image_grid([[r[4] for r in rows_latent],
+                                                   [r[4] for r in rows_naive]]))
+        written = ""
+        if args.video:
+            def held():                                  # 3 video frames per step
+                for f in frames:
+                    yield from (f, f, f)
+            got = _write_video(tmp / video_rel if video_rel else video_abs, held)
+            written = f", {out / got.relative_to(tmp) if video_rel else got}"
+        write_json(tmp / "morph.json", {"a": str(args.a), "b": str(args.b),
+                                        "steps": args.steps,
+                                        "space": "z (slerp)" if use_z else "W+ and noise (lerp)",
+                                        "strip_rows": ["latent interpolation",
+                                                       "naive per-pixel"]})
     if not args.quiet:
         print(f"mgan-render morph: {args.steps} steps in {'z' if use_z else 'W+'} -> {out} "
               f"(strip.png{written}) ({time.perf_counter() - t0:.2f} s)")
@@ -216,28 +238,31 @@ def vary_command(args) -> int:
     split = model.num_ws // 2 if args.split is None else args.split
     if not 0 < split < model.num_ws:
         raise MganError(f"--split must be in 1..{model.num_ws - 1}, found {split}")
+    mode = _target(args, "vary", args.latent)
     base_maps = model.decode_latent(lat)
     rows = [material_row(base_maps, args.image_size, model.clamps)]
     out = Path(args.out)
-    results = []
-    for seed in seeds:
-        w_plus = lat.w_plus.copy()
-        noise = [n.copy() for n in lat.noise]
-        if args.mode == "noise":
-            noise = model.random_noise(np.random.default_rng([seed, 1]))
-        else:
-            other = model.w_plus_from_z(_sample_z(model, seed))
-            rows_new = slice(split, None) if args.keep == "coarse" else slice(0, split)
-            w_plus[:, rows_new] = other[:, rows_new]
-        maps = M.clamp(model.synthesis(w_plus, noise), model.clamps)
-        results.append((seed, _latent_for(model, w_plus, noise, maps=maps, seed=seed), maps))
-        rows.append(material_row(maps, args.image_size, model.clamps))
-    for seed, v, maps in results:
-        _save_material(out / f"seed{seed:04d}", v, maps, model.clamps)
-    write_image(out / "sheet.png", image_grid(rows))
-    write_json(out / "vary.json", {"latent": str(args.latent), "seeds": seeds,
-                                   "mode": args.mode, "keep": args.keep, "split": split,
-                                   "sheet_rows": ["original"] + [f"seed {s}" for s in seeds]})
+    with staged_output(out, "mgan-render vary", mode) as tmp:
+        for seed in seeds:          # one material in memory at a time, written as it comes
+            w_plus = lat.w_plus.copy()
+            noise = [n.copy() for n in lat.noise]
+            if args.mode == "noise":
+                noise = model.random_noise(np.random.default_rng([seed, 1]))
+            else:
+                other = model.w_plus_from_z(_sample_z(model, seed))
+                rows_new = slice(split, None) if args.keep == "coarse" else slice(0, split)
+                w_plus[:, rows_new] = other[:, rows_new]
+            maps = M.clamp(model.synthesis(w_plus, noise), model.clamps)
+            _save_material(tmp / f"seed{seed:04d}",
+                           _latent_for(model, w_plus, noise, maps=maps, seed=seed), maps,
+                           model.clamps)
+            if len(rows) <= SHEET_MAX_ROWS:
+                rows.append(material_row(maps, args.image_size, model.clamps))
+        write_image(tmp / "sheet.png", image_grid(rows))
+        write_json(tmp / "vary.json", {"latent": str(args.latent), "seeds": seeds,
+                                       "mode": args.mode, "keep": args.keep, "split": split,
+                                       "sheet_rows": ["original"] + [
+                                           f"seed {s}" for s in seeds[:SHEET_MAX_ROWS]]})
     if not args.quiet:
         print(f"mgan-render vary: {len(seeds)} variations ({args.mode}, keep {args.keep}) -> "
               f"{out} (sheet.png) ({time.perf_counter() - t0:.2f} s)")
@@ -246,6 +271,12 @@ def vary_command(args) -> int:
 
 def refine_command(args) -> int:
     t0 = time.perf_counter()
+    cap_dir = Path(args.capture)
+    cap_dir = cap_dir.parent if cap_dir.is_file() else cap_dir
+    if cap_dir.resolve() == Path(args.out).resolve():
+        raise MganError("--out must not be the --capture folder (its photos would be "
+                        "overwritten)")
+    mode = _target(args, "refine", args.latent, cap_dir)
     lat = load_latent(args.latent)
     single_material(lat, args.latent)
     model = load_model(args.model, required=lat.maps is None)
@@ -278,6 +309,19 @@ def refine_command(args) -> int:
     finally:
         bar.close()
     out = Path(args.out)
+    with staged_output(out, "mgan-render refine", mode) as tmp:
+        _write_refined(tmp, args, lat, cap, result, clamps, fit_idx, hold_idx, hold)
+    if not args.quiet:
+        line = (f"mgan-render refine: {result.iterations} iterations, fitted-view RMSE "
+                f"{result.fit_rmse_before:.4f} -> {result.fit_rmse_after:.4f}")
+        if hold:
+            line += (f", held-out RMSE {result.holdout_rmse_before:.4f} -> "
+                     f"{result.holdout_rmse_after:.4f}")
+        print(f"{line} -> {out} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _write_refined(out: Path, args, lat, cap, result, clamps, fit_idx, hold_idx, hold) -> None:
     save_maps(out / "maps", result.maps, clamps=clamps)
     save_maps(out / "maps16", result.maps, bits=16, clamps=clamps)
     refined = Latent(lat.w_plus, lat.noise, model=lat.model, model_sha256=lat.model_sha256,
@@ -304,14 +348,6 @@ def refine_command(args) -> int:
         "after": view_metrics(cap.images, renders, cap.names),
     }
     write_json(out / "report.json", report)
-    if not args.quiet:
-        line = (f"mgan-render refine: {result.iterations} iterations, fitted-view RMSE "
-                f"{result.fit_rmse_before:.4f} -> {result.fit_rmse_after:.4f}")
-        if hold:
-            line += (f", held-out RMSE {result.holdout_rmse_before:.4f} -> "
-                     f"{result.holdout_rmse_after:.4f}")
-        print(f"{line} -> {out} ({time.perf_counter() - t0:.1f} s)")
-    return 0
 
 
 COMMANDS = {"sample": sample_command, "morph": morph_command, "vary": vary_command,

@@ -159,6 +159,35 @@ def _read_exr(path: Path, error) -> np.ndarray:
     raise error(f"{path}: EXR channels {sorted(ch)} are not RGB or Y")
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def png_problem(data: bytes) -> str | None:
+    """What is wrong with a PNG file's chunk structure (lengths, CRCs, IHDR first, IEND last),
+    or ``None`` when it is sound. Checked before decoding so that a damaged file gives one
+    line, without libpng's own messages on stderr."""
+    import struct
+    import zlib
+    if data[:8] != PNG_SIGNATURE:
+        return "no PNG signature"
+    pos, first = 8, True
+    while True:
+        if pos + 8 > len(data):
+            return "truncated (no IEND chunk)"
+        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        end = pos + 12 + length
+        if end > len(data):
+            return f"truncated inside a {kind.decode('latin-1')!r} chunk"
+        if first and kind != b"IHDR":
+            return "the first chunk is not IHDR"
+        crc = struct.unpack(">I", data[end - 4:end])[0]
+        if zlib.crc32(data[pos + 4:end - 4]) & 0xFFFFFFFF != crc:
+            return f"CRC error in a {kind.decode('latin-1')!r} chunk"
+        if kind == b"IEND":
+            return None
+        pos, first = end, False
+
+
 def read_image(path: str | os.PathLike, error=MganError, channels: int | None = 3) -> np.ndarray:
     """Read an image file as float32 ``[C, H, W]`` RGB.
 
@@ -183,6 +212,10 @@ def read_image(path: str | os.PathLike, error=MganError, channels: int | None = 
             chw = chw.mean(axis=0, keepdims=True)
         return chw
     buf = np.fromfile(str(path), dtype=np.uint8)
+    if buf[:8].tobytes() == PNG_SIGNATURE:
+        problem = png_problem(buf.tobytes())
+        if problem:   # refused here: libpng would print its own message on stderr first
+            raise error(f"{path}: not a readable image (corrupt PNG: {problem})")
     # ANYDEPTH keeps 16-bit and float data; ANYCOLOR keeps grey as grey; without
     # IMREAD_UNCHANGED OpenCV applies the EXIF orientation (and drops alpha).
     flags = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR

@@ -106,6 +106,8 @@ def validate(lat: Latent, where: str = "latent") -> None:
         if m.ndim != 4 or m.shape[1] != 9 or m.shape[0] != w.shape[0]:
             raise LatentError(f"{where}: maps must be [{w.shape[0]}, 9, H, W], "
                               f"found {list(m.shape)}")
+        if not np.all(np.isfinite(m)):
+            raise LatentError(f"{where}: maps contain NaN or infinite values")
 
 
 def check_compatible(lat: Latent, *, num_ws: int, w_dim: int, noise_shapes: list,
@@ -162,6 +164,25 @@ def save_latent(path: str | os.PathLike, lat: Latent) -> Path:
     return path
 
 
+def stored_clamps(extra: dict, where: str = "latent"):
+    """The :class:`~mgan_runtime.maps.Clamps` recorded in a latent's ``clamps`` entry (JSON).
+
+    Raises:
+        LatentError: not JSON, or ranges that are not ``-1 <= lo < hi <= 1``.
+    """
+    import json
+    from . import maps as M
+    from .errors import MapsError
+    try:
+        d = json.loads(str(extra["clamps"]))
+    except ValueError as e:
+        raise LatentError(f"{where}: clamps is not valid JSON ({e})") from None
+    try:
+        return M.Clamps.from_dict(d)
+    except MapsError as e:
+        raise LatentError(f"{where}: clamps: {e}") from None
+
+
 STANDARD_KEYS = {"format", "format_version", "model", "model_sha256", "w_plus", "maps", "loss",
                  "seed", "camera_pos", "light_pos", "light_power", "image_size"}
 
@@ -175,6 +196,8 @@ def load_latent(path: str | os.PathLike) -> Latent:
     path = Path(path)
     if not path.is_file():
         raise LatentError(f"{path}: file not found")
+    from .outputs import refuse_incomplete
+    refuse_incomplete(path, LatentError)
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
@@ -200,6 +223,8 @@ def load_latent(path: str | os.PathLike) -> Latent:
                           f"{[noise_name(i) for i in idx]}")
     noise = [data[noise_name(i)] for i in idx]
     extra = {k: v for k, v in data.items() if k not in STANDARD_KEYS and not NOISE_KEY.match(k)}
+    if "clamps" in extra:
+        stored_clamps(extra, str(path))      # a clamps record that cannot be used is refused
 
     def opt(key, conv):
         if key not in data:

@@ -199,17 +199,20 @@ def _looks_like_normal_map(tile: np.ndarray) -> bool:
 def _load_array_maps(path: Path) -> np.ndarray:
     try:
         data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise MapsError(f"{path}: not a readable numpy file ({e})") from None
-    if isinstance(data, np.lib.npyio.NpzFile):
-        with data:
-            keys = list(data.keys())
-            key = "maps" if "maps" in keys else (keys[0] if len(keys) == 1 else None)
-            if key is None:
-                raise MapsError(f"{path}: expected an array named 'maps', found {keys}")
-            arr = data[key]
-    else:
-        arr = data
+        if isinstance(data, np.lib.npyio.NpzFile):
+            with data:
+                keys = list(data.keys())
+                key = "maps" if "maps" in keys else (keys[0] if len(keys) == 1 else None)
+                if key is None:
+                    raise MapsError(f"{path}: expected an array named 'maps', found {keys}")
+                arr = data[key]
+        else:
+            arr = data
+    except MapsError:
+        raise
+    except Exception as e:  # truncated or zero-byte files: BadZipFile, EOFError, ValueError...
+        raise MapsError(f"{path}: not a readable numpy file ({type(e).__name__}: "
+                        f"{e or 'truncated or empty'})") from None
     if arr.ndim == 4 and arr.shape[0] == 1:
         arr = arr[0]
     arr = M.check_maps(arr, str(path))
@@ -333,6 +336,8 @@ def load_maps(path: str | os.PathLike, resolution: int | None = None, *,
         MapsError: missing or unreadable file, unknown layout, wrong tile count.
     """
     path = Path(path)
+    from .outputs import refuse_incomplete
+    refuse_incomplete(path, MapsError)
     if path.is_dir():
         if all((path / f"{n}.png").is_file() for n in MAP_FILES):
             a, n, r, s = (read_image(path / f"{k}.png", MapsError) for k in MAP_FILES)

@@ -57,12 +57,39 @@ class Clamps:
     roughness: tuple[float, float] = (-0.3, 1.0)  # roughness, channel 5: rho in [0.0993, 1]
     specular: tuple[float, float] = (-1.0, 1.0)   # specular albedo, channels 6-8
 
+    def __post_init__(self):
+        for name in ("albedo", "normal", "roughness", "specular"):
+            v = getattr(self, name)
+            try:
+                lo, hi = (float(x) for x in v)
+            except (TypeError, ValueError):
+                raise MapsError(f"clamps {name}: expected [lo, hi], found {v!r}") from None
+            if not (-1.0 <= lo < hi <= 1.0):
+                raise MapsError(f"clamps {name}: need -1 <= lo < hi <= 1, found [{lo}, {hi}]")
+
     def to_dict(self) -> dict:
         return {k: list(v) for k, v in self.__dict__.items()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Clamps":
-        return cls(**{k: tuple(float(x) for x in v) for k, v in d.items()})
+        """Clamps from ``{"albedo": [lo, hi], ...}`` (all four ranges).
+
+        Raises:
+            MapsError: another key set, ranges that are not two numbers with
+                ``-1 <= lo < hi <= 1``.
+        """
+        keys = ("albedo", "normal", "roughness", "specular")
+        if not isinstance(d, dict) or sorted(d) != sorted(keys):
+            raise MapsError(f"clamps: expected the ranges {list(keys)}, found "
+                            f"{sorted(d) if isinstance(d, dict) else d!r}")
+        vals = {}
+        for k in keys:
+            v = d[k]
+            if not (isinstance(v, (list, tuple)) and len(v) == 2 and all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+                raise MapsError(f"clamps {k}: expected [lo, hi], found {v!r}")
+            vals[k] = (float(v[0]), float(v[1]))
+        return cls(**vals)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-channel lower and upper bounds, each float32 ``[9]``."""

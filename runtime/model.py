@@ -90,9 +90,9 @@ def _check_manifest_values(path: Path, man: dict) -> None:
              f"{[n['name'] for n in noise]}")
     try:
         M.Clamps.from_dict(man["clamps"])
-    except (TypeError, ValueError, AttributeError):
-        fail(f"clamps must map albedo/normal/roughness/specular to [lo, hi], found "
-             f"{man['clamps']!r}")
+    except M.MapsError as e:
+        fail(f"{e} (clamps must map albedo/normal/roughness/specular to [lo, hi] with "
+             f"-1 <= lo < hi <= 1)")
     graphs = man["graphs"]
     for key in ("mapping", "synthesis"):
         g = graphs.get(key) if isinstance(graphs, dict) else None

@@ -440,8 +440,8 @@ def test_cli_errors_write_nothing(png_dir, tmp_path, capsys):
         assert len(errors) == 1 and stderr.strip().splitlines()[-1] == errors[0], stderr
         assert needle in errors[0] and "Traceback" not in stderr
         assert not out.exists()
-    # a non-empty output folder is not overwritten without --overwrite
+    # the raw photo folder is never written into
     rc, _, stderr = run_cli([png_dir, "--size", SIZE, "--depth", 0, "--out", png_dir], capsys)
-    assert rc == 2 and "not empty" in stderr
+    assert rc == 2 and "is the input" in stderr
     rc, _, stderr = run_cli(["frame", "--size", 30, "--out", tmp_path / "f.png"], capsys)
     assert rc == 2 and "does not fit" in stderr and not (tmp_path / "f.png").exists()
