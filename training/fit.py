@@ -109,6 +109,16 @@ def _check_common(cfg, name):
                         f"{cfg.clamps.to_dict()}")
 
 
+def _check_loss_weights(where: str, pixel: float, feature: float | None) -> None:
+    """Finite, >= 0, and not both zero (nothing would be optimized)."""
+    for name, v in (("pixel_weight", pixel), ("feature_weight", feature)):
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise MganError(f"{where}.{name} must be a finite number >= 0, found {v!r}")
+    if pixel == 0 and feature == 0:
+        raise MganError(f"{where}: pixel_weight and feature_weight are both 0: nothing to "
+                        f"optimize")
+
+
 def _check_layer_weights(name, w):
     if len(w) != 4 or not all(math.isfinite(float(x)) and float(x) >= 0 for x in w):
         raise MganError(f"{name} must be 4 non-negative numbers, found {list(w)}")
@@ -160,8 +170,7 @@ class FitConfig:
             raise MganError(f"FitConfig.optimizer must be one of {OPTIMIZERS}, found {self.optimizer!r}")
         if self.init not in INITS:
             raise MganError(f"FitConfig.init must be one of {INITS}, found {self.init!r}")
-        if self.pixel_weight < 0 or (self.feature_weight is not None and self.feature_weight < 0):
-            raise MganError("FitConfig: loss weights must be >= 0")
+        _check_loss_weights("FitConfig", self.pixel_weight, self.feature_weight)
         for name in ("latent_layer_weights", "noise_layer_weights", "joint_layer_weights"):
             _check_layer_weights(f"FitConfig.{name}", getattr(self, name))
         _check_common(self, "FitConfig")
@@ -225,6 +234,7 @@ class PixelFitConfig:
             raise MganError(f"PixelFitConfig.lr must be > 0, found {self.lr!r}")
         if self.init not in ("random", "const"):
             raise MganError(f"PixelFitConfig.init must be 'random' or 'const', found {self.init!r}")
+        _check_loss_weights("PixelFitConfig", self.pixel_weight, self.feature_weight)
         _check_layer_weights("PixelFitConfig.layer_weights", self.layer_weights)
         _check_common(self, "PixelFitConfig")
 

@@ -60,6 +60,7 @@ from mgan_runtime.errors import CaptureError, MganError, ModelError
 from mgan_runtime.fileio import atomic_write_bytes, read_json, write_image, write_json
 from mgan_runtime.latent import Latent, save_latent
 from mgan_runtime.mapio import MAP_FILES, load_maps, maps_to_images, save_maps
+from mgan_runtime.outputs import begin_incomplete, check_target, files_under, finish_incomplete
 from mgan_runtime.render import render_flash as np_render
 
 log = logging.getLogger(__name__)
@@ -142,8 +143,10 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     g.add_argument("--save-every", type=int, default=100,
                    help="save the best latent every N iterations (default 100)")
-    g.add_argument("--resume", action="store_true", help="continue the fits found in OUT")
-    g.add_argument("--force", action="store_true", help="overwrite results found in OUT")
+    g.add_argument("--resume", action="store_true", help="continue the fits found in OUT (refused "
+                   "when they were made with another model, views or loss settings)")
+    g.add_argument("--force", action="store_true", help="replace earlier mgan-fit results found "
+                   "in OUT (never a capture or a folder mgan-fit did not write)")
     g.add_argument("-q", "--quiet", action="store_true", help="only errors")
     g.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     return p
@@ -163,6 +166,9 @@ class _Job:
     out: Path
     resume: dict | None = None   # loaded fit_state.npz
     skip: str = ""               # reason to skip (resume of a finished fit)
+    mode: str = "new"            # what outputs.check_target said: new, replace or resume
+    init_maps: np.ndarray | None = None   # --init-maps, read before any work
+    provenance: dict | None = None        # what the saved state was made with (--resume)
 
 
 def _is_capture(path: Path) -> bool:
@@ -290,6 +296,12 @@ def _check_args(args) -> None:
         raise MganError(f"--lr must be > 0, found {args.lr}")
     if args.resume and args.force:
         raise MganError("give --resume or --force, not both")
+    for name in ("pixel_weight", "feature_weight"):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise MganError(f"--{name.replace('_', '-')} must be a finite number >= 0, found {v}")
+    if args.pixel_weight == 0 and args.feature_weight == 0:
+        raise MganError("--pixel-weight 0 and --feature-weight 0 leave nothing to optimize")
     if args.embed and args.captures:
         raise MganError("--embed takes maps, not captures: leave the captures out")
     if not args.embed and not args.captures:
@@ -320,8 +332,18 @@ def _load_state(path: Path) -> dict:
                         f"start over with --force") from None
 
 
-def _save_state(path: Path, state) -> None:
+def _state_provenance(path: Path) -> dict | None:
+    """The ``provenance`` record of a saved fit state (None in states of older versions)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return json.loads(str(z["meta"])).get("provenance")
+    except Exception:
+        return None
+
+
+def _save_state(path: Path, state, provenance: dict | None = None) -> None:
     meta = {"iteration": state.iteration, "stage": state.stage, "rows": state.rows,
+            "provenance": provenance,
             "best_loss": [x if math.isfinite(x) else None for x in state.best_loss],
             "best_iteration": state.best_iteration, "history": state.history,
             "selection": state.selection, "config": state.config,
@@ -426,6 +448,7 @@ class _Context:
     abort: threading.Event = field(default_factory=threading.Event)
     quiet: bool = False
     rank: int = 0
+    embed_mode: str = "new"
 
 
 def _progress(ctx: _Context, total: int, desc: str, initial: int = 0):
@@ -477,7 +500,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
 
     args = ctx.args
     out = job.out
-    out.mkdir(parents=True, exist_ok=True)
+    begin_incomplete(out, PROG, job.mode)   # removed when every output is written
     t_start = time.perf_counter()
     fit_cap = job.capture.select(job.fit_idx)
     views = F.Views.from_capture(fit_cap, ctx.device)
@@ -494,7 +517,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
         starts = ctx.starts
         if args.init_maps and job.resume is None:   # a resumed fit continues its own latent
             init_path = args.init_maps.replace("{capture}", job.name)
-            init = load_maps(init_path, G.config.resolution)
+            init = job.init_maps
             bar = _progress(ctx, args.embed_iters * 3, f"{job.name} embed")
             res = F.embed_maps(G, init, F.EmbedConfig(iterations=args.embed_iters, clamps=ctx.clamps,
                                                       precision=ctx.precision, seed=args.seed),
@@ -515,7 +538,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
             save_latent(out / "latent.npz", _latent_record(
                 ctx, job, code, maps, state.best_loss[k],
                 {"fit_iterations": state.iteration, "best_iteration": state.best_iteration[k]}))
-            _save_state(out / STATE_FILE, state)
+            _save_state(out / STATE_FILE, state, _provenance(ctx, job))
 
         def callback(it, info):
             bar.update(1)
@@ -552,9 +575,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
                                pixel_weight=args.pixel_weight, feature_weight=args.feature_weight,
                                clamps=ctx.clamps, precision=ctx.precision,
                                channels_last=args.channels_last, seed=args.seed)
-        init = None
-        if args.init_maps:
-            init = load_maps(args.init_maps.replace("{capture}", job.name), views.resolution)
+        init = job.init_maps
         bar = _progress(ctx, cfg.iterations, f"{job.name} per-pixel")
         result = F.fit_pixels(views, cfg, ctx.extractor, init, abort=ctx.abort,
                               callback=_ticker(bar))
@@ -641,6 +662,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
         "rank": ctx.rank,
     })
     write_json(out / "report.json", _jsonable(report))
+    finish_incomplete(out, PROG)
     fit_m = metrics.get("fitted", {}).get("mean_rmse")
     hold_m = metrics.get("holdout", {}).get("mean_rmse")
     line = (f"{job.name}: {status}, {iters} iterations in {wall:.1f} s "
@@ -700,7 +722,7 @@ def _embed_only(ctx: _Context) -> int:
                        start=ctx.starts["mean"], callback=_ticker(bar),
                        abort=ctx.abort)
     bar.close()
-    out.mkdir(parents=True, exist_ok=True)
+    begin_incomplete(out, PROG, ctx.embed_mode)
     rows = [list(maps_to_images(target).values())]
     for r in res:
         _write_maps(out / f"maps_{r.space.replace('+', 'plus')}", r.maps, both=False)
@@ -715,6 +737,7 @@ def _embed_only(ctx: _Context) -> int:
               "loss": {r.space: r.loss for r in res},
               "seconds": {r.space: r.seconds for r in res}}
     write_json(out / "embed.json", _jsonable(report))
+    finish_incomplete(out, PROG)
     if not ctx.quiet:
         print(f"{PROG}: embedded {args.embed} -> {out}")
         print("  space  albedo  normal  rough   spec    mean   (map RMSE)")
@@ -725,16 +748,82 @@ def _embed_only(ctx: _Context) -> int:
     return 2 if ctx.abort.is_set() else 0
 
 
-def _check_out(out: Path, args) -> None:
-    if out.exists() and not out.is_dir():
-        raise MganError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (args.force or args.resume):
+def _legacy_fit(out: Path) -> list[str] | None:
+    """A fit folder written before owner files existed: its report or fit state says so."""
+    rep = out / "report.json"
+    try:
+        ours = rep.is_file() and json.loads(rep.read_text(encoding="utf-8")).get(
+            "format") in (REPORT_FORMAT, "mgan-embed-report")
+    except (OSError, ValueError, AttributeError):
+        ours = False
+    return files_under(out) if ours or (out / STATE_FILE).is_file() else None
+
+
+def _check_out(out: Path, args, inputs=()) -> str:
+    """May mgan-fit write ``out`` (a capture's result folder)? See mgan_runtime.outputs."""
+    try:
+        return check_target(out, PROG, force=args.force, resume=args.resume, inputs=inputs,
+                            legacy=_legacy_fit)
+    except MganError as e:
+        if args.resume or args.force or "pass --force" not in str(e):
+            raise
         raise MganError(f"{out}: holds results already: pass --resume to continue them or "
-                        f"--force to overwrite them")
+                        f"--force to overwrite them") from None
+
+
+def _provenance(ctx: "_Context", job: _Job) -> dict:
+    """What a fit depends on: a resumed fit must have been made with the same."""
+    a = ctx.args
+    return {"model_sha256": ctx.model_sha256, "model": str(ctx.model_path or ""),
+            "prior": a.prior, "resolution": int(job.capture.resolution),
+            "views": [job.capture.names[i] for i in job.fit_idx],
+            "holdout": [job.capture.names[i] for i in job.hold_idx],
+            "pixel_weight": a.pixel_weight, "feature_weight": _feature_weight(ctx),
+            "features": getattr(ctx.extractor, "kind", "none"),
+            "clamps": ctx.clamps.to_dict(), "strategy": a.strategy, "optimizer": a.optimizer,
+            "lr": a.lr}
+
+
+def _check_provenance(ctx: "_Context", job: _Job) -> None:
+    """Refuse ``--resume`` of a state made by another model, views or loss settings."""
+    if job.resume is None:
+        return
+    mine = _provenance(ctx, job)
+    saved = job.provenance
+    if saved is None:   # a state of an older version: the latent names its model
+        try:
+            from mgan_runtime.latent import load_latent
+            lat = load_latent(job.out / "latent.npz")
+            saved = {"model_sha256": lat.model_sha256}
+        except MganError:
+            return
+    labels = {"model_sha256": "model weights", "views": "--views", "holdout": "--holdout",
+              "resolution": "--resolution", "prior": "--prior", "features": "feature loss",
+              "pixel_weight": "--pixel-weight", "feature_weight": "--feature-weight",
+              "clamps": "--clamps", "strategy": "--strategy", "optimizer": "--optimizer",
+              "lr": "--lr"}
+    diffs = []
+    for key, label in labels.items():
+        if key in saved and saved[key] != mine[key]:
+            old, new = saved[key], mine[key]
+            if key == "model_sha256":
+                old = f"{str(old)[:12]} ({saved.get('model') or '?'})"
+                new = f"{str(new)[:12]} ({mine['model']})"
+            diffs.append(f"{label} {old} then, {new} now")
+    if diffs:
+        raise MganError(f"{job.out}: cannot --resume: the saved fit was made with other "
+                        f"settings: {'; '.join(diffs)} (use the same ones, or --force to start "
+                        f"over)")
 
 
 def _prepare_jobs(args, resolution: int) -> list[_Job]:
     paths = expand_captures(args.captures)
+    here = Path(args.out).resolve()
+    for p in paths:
+        folder = (p.parent if p.is_file() else p).resolve()
+        if folder == here:
+            raise MganError(f"--out {args.out} is the capture {p}: its files would be "
+                            f"overwritten; choose another --out")
     jobs, names = [], {}
     for p in paths:
         name = _capture_name(p)
@@ -745,12 +834,15 @@ def _prepare_jobs(args, resolution: int) -> list[_Job]:
         cap = load_capture(p, resolution)
         fit_idx, hold_idx = select_views(cap.num_views, args.views, args.holdout, str(p))
         out = Path(args.out) / name
-        _check_out(out, args)
-        job = _Job(name, p, cap, fit_idx, hold_idx, out)
+        mode = _check_out(out, args, [q.parent if q.is_file() else q for q in paths])
+        job = _Job(name, p, cap, fit_idx, hold_idx, out, mode=mode)
+        if args.init_maps:      # read now: a missing file must not leave an empty OUT/<name>/
+            job.init_maps = load_maps(args.init_maps.replace("{capture}", name), resolution)
         if args.resume:
             state_file = out / STATE_FILE
             if args.prior == "gan" and state_file.is_file():
                 job.resume = _load_state(state_file)
+                job.provenance = _state_provenance(state_file)
                 rep = out / "report.json"
                 if rep.is_file():
                     prev = read_json(rep, MganError)
@@ -789,15 +881,19 @@ def _run(args) -> int:
                             f"{G.config.resolution}x{G.config.resolution} maps (use --out-res for more)")
     resolution = args.resolution or (G.config.resolution if G is not None else 256)
     precision = F.resolve_precision(args.precision, device, resolution)
+    embed_mode = "new"
     if args.embed:
         load_maps(args.embed, G.config.resolution)          # readable maps, before any work
-        _check_out(Path(args.out) / _maps_name(args.embed), args)
+        embed_mode = _check_out(Path(args.out) / _maps_name(args.embed), args, [args.embed])
     jobs = [] if args.embed else _prepare_jobs(args, resolution)   # all validated before any work
     use_features = not (args.feature_weight == 0) and not args.embed
     extractor = load_feature_extractor(args.vgg, pool=args.vgg_pool) if use_features else None
     ctx = _Context(args=args, device=device, precision=precision, clamps=clamps, extractor=extractor,
                    G=G, ckpt_latents=ckpt_latents, model_path=model_path, model_sha256=sha,
                    quiet=args.quiet, rank=rank)
+    ctx.embed_mode = embed_mode
+    for job in jobs:
+        _check_provenance(ctx, job)
     with _sigint_to(ctx.abort, quiet=args.quiet):
         if G is not None:
             names = ["mean"] if args.embed or args.init_maps or args.init == "mean" else \
