@@ -40,8 +40,6 @@ import json
 import logging
 import os
 import re
-import secrets
-import shutil
 import subprocess
 import tempfile
 import time
@@ -57,7 +55,9 @@ from torch import nn
 from mgan_runtime import maps as M
 from mgan_runtime.errors import CheckpointError, ModelError
 from mgan_runtime.latent import noise_name
-from mgan_runtime.model import BUNDLE_FORMAT, BUNDLE_VERSION, MANIFEST, sha256_file
+from mgan_runtime.model import (BUNDLE_FORMAT, BUNDLE_VERSION, MANIFEST, graph_digest,
+                                manifest_digest, sha256_file)
+from mgan_runtime.outputs import check_target, owner, staged_output
 from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint, validate_latents
 from mgan_training.digest import weights_digest
 from mgan_training.networks import Generator, GeneratorConfig
@@ -374,44 +374,35 @@ def _save_onnx(model, path: Path) -> None:
     onnx.save_model(model, str(path))
 
 
-def _prepare_out(out_dir: Path, force: bool) -> None:
+PROG = "mgan-export"
+
+
+def bundle_files(folder: Path) -> list[str] | None:
+    """The files mgan-export wrote in a bundle folder (the manifest and those it lists), or
+    None when the folder is not a bundle. Bundles carry no owner file: the manifest is one."""
+    try:
+        man = json.loads((folder / MANIFEST).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not (isinstance(man, dict) and man.get("format") == BUNDLE_FORMAT
+            and isinstance(man.get("files"), dict)):
+        return None
+    return [MANIFEST, *[str(f) for f in man["files"]]]
+
+
+def _prepare_out(out_dir: Path, force: bool, inputs=()) -> str:
     if out_dir.exists() or out_dir.is_symlink():
         if not force:
             raise ModelError(f"{out_dir}: already exists (pass force=True / --force to "
                              "replace it)")
-        if not out_dir.is_dir() or (any(out_dir.iterdir())
-                                    and not (out_dir / MANIFEST).is_file()):
+        if not out_dir.is_dir() or (any(out_dir.iterdir()) and bundle_files(out_dir) is None
+                                    and owner(out_dir) is None):
             raise ModelError(f"{out_dir}: exists and is not a model bundle; not replacing it")
     if not out_dir.parent.is_dir():
         raise ModelError(f"{out_dir.parent}: output folder's parent does not exist")
-
-
-def _make_dir(parent: Path, prefix: str) -> Path:
-    # not mkdtemp: its 0700 mode would survive the rename; os.mkdir honours the umask
-    for _ in range(100):
-        p = parent / f"{prefix}{os.getpid()}-{secrets.token_hex(4)}"
-        try:
-            os.mkdir(p)
-            return p
-        except FileExistsError:
-            continue
-    raise ModelError(f"{parent}: cannot create a temporary folder")
-
-
-def _move_into_place(tmp: Path, out_dir: Path, force: bool) -> None:
-    _prepare_out(out_dir, force)
-    old = None
-    if out_dir.exists():
-        old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}-{secrets.token_hex(4)}"
-        os.replace(out_dir, old)
-    try:
-        os.replace(tmp, out_dir)
-    except BaseException:
-        if old is not None:
-            os.replace(old, out_dir)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    # a bundle with files mgan-export did not write is refused, naming them
+    return check_target(out_dir, PROG, force=force, inputs=inputs, error=ModelError,
+                        legacy=bundle_files)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -459,7 +450,9 @@ def export_bundle(
     opts = ExportOptions(opset=opset, tolerance=float(tolerance), seed=int(seed),
                          clamps=clamps, force=force)
     out_dir = Path(out_dir)
-    _prepare_out(out_dir, opts.force)
+    source = ckpt_path_or_generator if isinstance(ckpt_path_or_generator, (str, os.PathLike)) \
+        else None
+    mode = _prepare_out(out_dir, opts.force, [source])
     t0 = time.perf_counter()
     G, ckpt_latents, source_record = _resolve_generator(ckpt_path_or_generator)
     cfg = G.config
@@ -540,24 +533,26 @@ def export_bundle(
         "created": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
     }
 
-    tmp = _make_dir(out_dir.parent, f".{out_dir.name}.tmp-")
-    try:
+    with staged_output(out_dir, PROG, mode, owner_file=False) as tmp:
         for key, model in (("mapping", mapping), ("synthesis", synthesis)):
-            _set_metadata(model, _metadata(manifest, key))
-            _save_onnx(model, tmp / graphs[key]["file"])
+            path = tmp / graphs[key]["file"]
+            meta = _metadata(manifest, key)
+            _set_metadata(model, meta)
+            _save_onnx(model, path)
+            # the digest leaves the metadata out: it can be written into the metadata itself
+            graphs[key]["sha256"] = meta["graph_sha256"] = graph_digest(path)
+            _set_metadata(model, meta)
+            _save_onnx(model, path)
         buf = io.BytesIO()
         np.savez(buf, **w_arrays)
         (tmp / W_STATS_FILE).write_bytes(buf.getvalue())
         manifest["files"] = {f: sha256_file(tmp / f)
                              for f in (MAPPING_FILE, SYNTHESIS_FILE, W_STATS_FILE)}
+        manifest["manifest_sha256"] = manifest_digest(manifest)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n",
                                     encoding="utf-8")
         from mgan_runtime.model import Model
         Model.load(tmp, providers=["CPUExecutionProvider"])  # the runtime accepts what we wrote
-        _move_into_place(tmp, out_dir, opts.force)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     log.info("wrote bundle %s (%s, parity %.2e) in %.1f s", out_dir, name, max_err,
              time.perf_counter() - t0)
     return manifest

@@ -15,10 +15,19 @@ with the batch axis as -1), ``channel_layout``, ``clamps``, ``graphs`` (``{"mapp
 "inputs", "outputs"}, "synthesis": {...}}``, shapes with -1 for dynamic axes), ``w_stats``
 (``{"file", "latents"}``), ``files`` (``{file: sha256}``), ``opset``, ``producer``
 (versions), ``parity`` (``{"max_abs_error", "tolerance", "batches"}``), ``created``.
+
+Provenance: ``manifest_sha256`` is the digest of the manifest itself (:func:`manifest_digest`:
+canonical JSON without that key), so an edited manifest is refused. Each graph entry carries
+``sha256``, the digest of the graph without its metadata (:func:`graph_digest`), recomputed at
+load; the exporter writes the same digest and ``model_sha256`` into each graph's
+``metadata_props``, so that a graph altered and re-hashed in ``files`` is refused, and so is a
+graph taken from another bundle. File names are plain names inside the bundle folder.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import os
 from dataclasses import dataclass
@@ -38,7 +47,71 @@ BUNDLE_VERSION = 1
 MANIFEST = "manifest.json"
 REQUIRED_KEYS = ("format", "format_version", "name", "model_sha256", "resolution",
                  "img_channels", "z_dim", "w_dim", "num_ws", "noise", "clamps", "graphs",
-                 "w_stats", "files")
+                 "w_stats", "files", "manifest_sha256")
+ONNX_METADATA_FIELD = 14        # ModelProto.metadata_props: left out of graph_digest
+
+
+def manifest_digest(man: dict) -> str:
+    """SHA-256 of a manifest as canonical JSON (sorted keys, no spaces), without its own
+    ``manifest_sha256`` entry."""
+    body = {k: v for k, v in man.items() if k != "manifest_sha256"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _varint(data: bytes, pos: int) -> tuple[int, int]:
+    value, shift = 0, 0
+    while True:
+        if pos >= len(data) or shift > 63:
+            raise ValueError("truncated varint")
+        b = data[pos]
+        pos += 1
+        value |= (b & 0x7F) << shift
+        if b < 0x80:
+            return value, pos
+        shift += 7
+
+
+def graph_digest(path: str | os.PathLike) -> str:
+    """SHA-256 of an ONNX file's top-level protobuf fields except ``metadata_props``: the graph,
+    its weights and opsets, unchanged when only the metadata is rewritten.
+
+    Raises:
+        ModelError: not a protobuf message (truncated or another kind of file).
+    """
+    data = Path(path).read_bytes()
+    h = hashlib.sha256()
+    pos = 0
+    try:
+        while pos < len(data):
+            start = pos
+            key, pos = _varint(data, pos)
+            field, wire = key >> 3, key & 7
+            if wire == 0:
+                _, pos = _varint(data, pos)
+            elif wire == 1:
+                pos += 8
+            elif wire == 2:
+                n, pos = _varint(data, pos)
+                pos += n
+            elif wire == 5:
+                pos += 4
+            else:
+                raise ValueError(f"wire type {wire}")
+            if pos > len(data):
+                raise ValueError("truncated field")
+            if field != ONNX_METADATA_FIELD:
+                h.update(data[start:pos])
+    except ValueError as e:
+        raise ModelError(f"{path}: not an ONNX graph ({e})") from None
+    return h.hexdigest()
+
+
+def _plain_name(name) -> bool:
+    """A file name that stays inside the bundle folder (no folders, no '..')."""
+    return (isinstance(name, str) and name not in ("", ".", "..") and "/" not in name
+            and "\\" not in name and "\0" not in name and not os.path.isabs(name)
+            and ":" not in name)
 
 
 def read_manifest(bundle: str | os.PathLike) -> dict:
@@ -60,8 +133,15 @@ def read_manifest(bundle: str | os.PathLike) -> dict:
         raise ModelError(f"{path}: bundle format version {version} is newer than this toolkit "
                          f"reads ({BUNDLE_VERSION}); upgrade the toolkit")
     missing = [k for k in REQUIRED_KEYS if k not in man]
+    if missing == ["manifest_sha256"]:
+        raise ModelError(f"{path}: has no manifest_sha256 (written by an older mgan-export, or "
+                         f"edited): export the bundle again")
     if missing:
         raise ModelError(f"{path}: manifest lacks {missing}")
+    got = manifest_digest(man)
+    if man["manifest_sha256"] != got:
+        raise ModelError(f"{path}: manifest.json was edited after export (digest {got[:12]}..., "
+                         f"manifest_sha256 says {str(man['manifest_sha256'])[:12]}...)")
     _check_manifest_values(path, man)
     return man
 
@@ -106,6 +186,31 @@ def _check_manifest_values(path: Path, man: dict) -> None:
     needed = [graphs["mapping"]["file"], graphs["synthesis"]["file"], ws["file"]]
     if not isinstance(files, dict) or any(f not in files for f in needed):
         fail(f"files must list the sha256 of {needed}")
+    bad = [f for f in [*needed, *files] if not _plain_name(f)]
+    if bad:
+        fail(f"file names must be plain names inside the bundle, found {bad[0]!r}")
+    for key in ("mapping", "synthesis"):
+        if not (isinstance(graphs[key].get("sha256"), str) and len(graphs[key]["sha256"]) == 64):
+            fail(f"graphs.{key} must give the sha256 of the graph (graph_digest)")
+    # the graphs' declared shapes follow from the sizes (resolution included)
+    n_ws, w_dim, res = man["num_ws"], man["w_dim"], man["resolution"]
+    want = {
+        ("mapping", "inputs"): {"z": [-1, man["z_dim"]]},
+        ("mapping", "outputs"): {"w": [-1, w_dim]},
+        ("synthesis", "inputs"): {"w_plus": [-1, n_ws, w_dim],
+                                  **{n["name"]: n["shape"] for n in noise}},
+        ("synthesis", "outputs"): {"maps": [-1, man["img_channels"], res, res]},
+    }
+    for (key, side), shapes in want.items():
+        if graphs[key][side] != shapes:
+            fail(f"graphs.{key}.{side} {graphs[key][side]} do not follow from the manifest's "
+                 f"sizes (resolution {res}, num_ws {n_ws}, w_dim {w_dim}, noise): expected "
+                 f"{shapes}")
+    for n in noise:
+        r = n["shape"][-1]
+        if n["shape"][:2] != [-1, 1] or n["shape"][2] != r or not 1 <= r <= res:
+            fail(f"{n['name']}: shape must be [-1, 1, r, r] with r <= resolution {res}, found "
+                 f"{n['shape']}")
 
 
 def verify_files(bundle: Path, man: dict) -> None:
@@ -118,6 +223,23 @@ def verify_files(bundle: Path, man: dict) -> None:
         if got != digest:
             raise ModelError(f"{bundle}: {name} was altered (sha256 {got[:12]}..., manifest "
                              f"says {digest[:12]}...)")
+    for key in ("mapping", "synthesis"):
+        g = man["graphs"][key]
+        got = graph_digest(bundle / g["file"])
+        if got != g["sha256"]:
+            raise ModelError(f"{bundle}: {g['file']} is not the graph the manifest describes "
+                             f"(graph digest {got[:12]}..., manifest says {g['sha256'][:12]}...)")
+
+
+def _check_graph_metadata(path: Path, sess, man: dict, key: str) -> None:
+    """The exporter's ``metadata_props`` tie a graph to its bundle: its own digest and the
+    weights digest (``model_sha256``) must be the manifest's."""
+    meta = sess.get_modelmeta().custom_metadata_map
+    for field, want in (("graph_sha256", man["graphs"][key]["sha256"]),
+                        ("model_sha256", man["model_sha256"])):
+        if field in meta and meta[field] != want:
+            raise ModelError(f"{path}: its metadata says {field} {meta[field][:12]}..., the "
+                             f"manifest {want[:12]}...: a graph of another bundle or model")
 
 
 def choose_providers(providers=None) -> list[str]:
@@ -199,6 +321,7 @@ class Model:
             except Exception as e:  # onnxruntime raises its own exception types
                 raise ModelError(f"{path}: onnxruntime cannot load it ({e})") from None
             _check_graph_io(path, sess, g)
+            _check_graph_metadata(path, sess, man, key)
             sessions[key] = sess
         w_path = bundle / man["w_stats"]["file"]
         try:

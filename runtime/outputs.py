@@ -206,17 +206,21 @@ def _pid_alive(pid) -> bool:
 
 
 def remove_stale_siblings(out: str | os.PathLike) -> list[Path]:
-    """Remove the temporary siblings of ``out`` left by killed runs (ours: they hold an owner
-    file, and their process is gone). Returns the folders removed."""
+    """Remove the temporary siblings of ``out`` (``.<name>.mgan-tmp-<pid>-<hex>`` and
+    ``.<name>.mgan-old-...``) left by killed runs: those whose process is gone. Returns the
+    folders removed."""
     out = Path(out)
     gone = []
     if not out.parent.is_dir():
         return gone
     for tag in (TMP_TAG, OLD_TAG):
-        for p in out.parent.glob(f".{out.name}{tag}*"):
-            rec = owner(p) if p.is_dir() else None
-            if rec is None or _pid_alive(rec.get("pid")) and rec.get("pid") != os.getpid():
+        prefix = f".{out.name}{tag}"
+        for p in out.parent.glob(f"{prefix}*"):
+            pid = p.name[len(prefix):].split("-")[0]
+            if not p.is_dir() or p.is_symlink() or not pid.isdigit():
                 continue
+            if int(pid) != os.getpid() and _pid_alive(pid):
+                continue      # another run, still going
             shutil.rmtree(p, ignore_errors=True)
             gone.append(p)
     return gone
@@ -246,13 +250,16 @@ def _replace_folder(tmp: Path, out: Path) -> None:
 
 
 @contextlib.contextmanager
-def staged_output(out: str | os.PathLike, command: str, mode: str = "new", **info):
+def staged_output(out: str | os.PathLike, command: str, mode: str = "new", *,
+                  owner_file: bool = True, **info):
     """Build an output folder in a temporary sibling; rename it to ``out`` on success.
 
     Args:
         out: the final folder (checked with :func:`check_target` first).
         command: the owner recorded in ``.mgan-output.json``.
         mode: what :func:`check_target` returned; ``"replace"`` swaps the old folder out.
+        owner_file: keep the owner file in the result (``False`` for outputs that identify
+            themselves, as bundles do by their manifest: it is removed before the rename).
         **info: extra JSON-able entries of the owner file.
 
     Yields:
@@ -266,7 +273,10 @@ def staged_output(out: str | os.PathLike, command: str, mode: str = "new", **inf
     try:
         _write_marker(tmp / OWNER_FILE, _record(command, False, **info))
         yield tmp
-        _write_marker(tmp / OWNER_FILE, _record(command, True, files_under(tmp), **info))
+        if owner_file:
+            _write_marker(tmp / OWNER_FILE, _record(command, True, files_under(tmp), **info))
+        else:
+            (tmp / OWNER_FILE).unlink()
         if out.exists() and mode != "replace" and any(out.iterdir()):
             raise MganError(f"{out}: was created by someone else while {command} ran; "
                             f"the result is not moved there")

@@ -17,7 +17,7 @@ from mgan_export.onnx_export import export_bundle  # noqa: E402
 from mgan_runtime import maps as M  # noqa: E402
 from mgan_runtime.errors import LatentError, ModelError  # noqa: E402
 from mgan_runtime.latent import Latent, load_latent, noise_name, save_latent  # noqa: E402
-from mgan_runtime.model import Model, sha256_file  # noqa: E402
+from mgan_runtime.model import Model, graph_digest, manifest_digest, sha256_file  # noqa: E402
 from mgan_training.checkpoint import load_checkpoint, load_generator  # noqa: E402
 from mgan_training.digest import weights_digest  # noqa: E402
 
@@ -46,10 +46,14 @@ def bundle_copy(exported, tmp_path):
     return dst
 
 
-def edit_manifest(bundle, fn):
+def edit_manifest(bundle, fn, redigest=True):
+    """Edit a bundle's manifest; ``redigest`` re-hashes it as a careful editor would."""
+    from mgan_runtime.model import manifest_digest
     p = bundle / "manifest.json"
     man = json.loads(p.read_text())
     fn(man)
+    if redigest:
+        man["manifest_sha256"] = manifest_digest(man)
     p.write_text(json.dumps(man))
 
 
@@ -94,7 +98,9 @@ def test_manifest(exported, model, G):
     assert list(syn["inputs"]) == ["w_plus"] + model.noise_names
     assert syn["outputs"] == {"maps": [-1, 9, 32, 32]}
     assert man["graphs"]["mapping"] == {"file": "mapping.onnx", "inputs": {"z": [-1, 32]},
-                                        "outputs": {"w": [-1, 32]}}
+                                        "outputs": {"w": [-1, 32]},
+                                        "sha256": graph_digest(bundle / "mapping.onnx")}
+    assert man["manifest_sha256"] == manifest_digest(man)
     assert man["opset"] == 17 and man["producer"]["dynamo"] is False
     assert man["producer"]["torch"] == torch.__version__
     assert man["source_checkpoint"]["sha256"] == sha256_file(ckpt)
@@ -199,7 +205,10 @@ def test_graph_inputs_differ_from_manifest(bundle_copy):
         node.input[:] = ["noise_x" if i == "noise_00" else i for i in node.input]
     next(i for i in m.graph.input if i.name == "noise_00").name = "noise_x"
     onnx.save(m, str(p))
-    edit_manifest(bundle_copy, lambda man: man["files"].update({"synthesis.onnx": sha256_file(p)}))
+    def rehash(man):
+        man["files"].update({"synthesis.onnx": sha256_file(p)})
+        man["graphs"]["synthesis"]["sha256"] = graph_digest(p)
+    edit_manifest(bundle_copy, rehash)
     with pytest.raises(ModelError, match="differ from the manifest"):
         Model.load(bundle_copy)
 
@@ -208,7 +217,7 @@ def test_graph_shape_differs_from_manifest(bundle_copy):
     def wider(man):
         man["graphs"]["synthesis"]["inputs"]["w_plus"][2] += 1
     edit_manifest(bundle_copy, wider)
-    with pytest.raises(ModelError, match="input w_plus has shape"):
+    with pytest.raises(ModelError, match="do not follow from the manifest's sizes"):
         Model.load(bundle_copy)
 
 

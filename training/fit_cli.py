@@ -253,9 +253,11 @@ def resolve_model_path(arg: str | None) -> Path:
     for name in ("model.pt", "checkpoint.pt", "latest.pt"):
         if (path / name).is_file():
             return path / name
-    snaps = sorted(path.glob("network-snapshot-*.pt"))
+    from .train import snapshot_kimg
+    snaps = sorted((k, p.name, p) for p in path.glob("network-snapshot-*.pt")
+                   if (k := snapshot_kimg(p)) is not None)   # by kimg, not by name
     if snaps:
-        return snaps[-1]
+        return snaps[-1][2]
     files = sorted(f for f in list(path.glob("*.pt")) + list(path.glob("*.pth")) if f.name != TRAINING_STATE)
     if len(files) == 1:
         return files[0]

@@ -28,7 +28,8 @@ all-reduced batch means so that the ranks stay identical. Only rank 0 writes fil
 
 Outputs in the run folder: ``training_options.json``, ``stats.jsonl`` (one JSON line per
 tick), ``reals.png`` and ``samples-{kimg:06d}.png`` (maps and flash renders of fixed latents),
-``network-snapshot-{kimg:06d}.pt`` and ``latest.pt`` (written atomically). At the end the
+``network-snapshot-{kimg:06d}.pt`` (``{kimg:06d}.{rest:03d}`` between whole kimg: see
+:func:`kimg_tag`) and ``latest.pt`` (written atomically). At the end the
 checkpoint also holds the two initial latents of the paper (:func:`compute_initial_latents`).
 """
 
@@ -1129,7 +1130,7 @@ class Trainer:
             snap = _crossed(prev_nimg, self.cur_nimg, cfg.snapshot_kimg) or done
             if _crossed(prev_nimg, self.cur_nimg, cfg.sample_kimg) or done:
                 if out is not None:
-                    _write_sheet(out / f"samples-{self.cur_nimg // 1000:06d}.png", self.samples(sample_lat))
+                    _write_sheet(out / f"samples-{kimg_tag(self.cur_nimg)}.png", self.samples(sample_lat))
             if snap:
                 check_consistency({"G": self.G, "D": self.D, "G_ema": self.G_ema}, self.dist, self.device)
                 latents = None
@@ -1181,7 +1182,7 @@ class Trainer:
 
     def _write_snapshot(self, out: Path, opts: Mapping, latents: Mapping | None) -> Path:
         ck = self.checkpoint(opts, latents)
-        path = out / f"network-snapshot-{self.cur_nimg // 1000:06d}.pt"
+        path = out / f"network-snapshot-{kimg_tag(self.cur_nimg)}.pt"
         ckpt_io.write_checkpoint(path, ck)
         latest = out / "latest.pt"
         tmp = out / f".latest.pt.{os.getpid()}.tmp"
@@ -1205,6 +1206,24 @@ def make_noise_cpu(config: GeneratorConfig, n: int, generator: torch.Generator) 
 def _arch(cfg: GeneratorConfig) -> str:
     return (f"{cfg.resolution}², w_dim {cfg.w_dim}, z_dim {cfg.z_dim}, {cfg.mapping_layers} mapping layers, "
             f"fmaps {cfg.fmaps_base}/{cfg.fmaps_max}")
+
+
+def kimg_tag(cur_nimg: int) -> str:
+    """The kimg in snapshot and sample file names: ``000012`` at whole kimg, ``000000.080`` in
+    between (images are counted one by one, so three decimals are exact and names unique)."""
+    whole, rest = divmod(int(cur_nimg), 1000)
+    return f"{whole:06d}" if rest == 0 else f"{whole:06d}.{rest:03d}"
+
+
+def snapshot_kimg(path: str | os.PathLike) -> float | None:
+    """The kimg of a ``network-snapshot-<tag>.pt`` name (:func:`kimg_tag`), else None."""
+    name = Path(path).name
+    if not (name.startswith("network-snapshot-") and name.endswith(".pt")):
+        return None
+    try:
+        return float(name[len("network-snapshot-"):-3])
+    except ValueError:
+        return None
 
 
 def _crossed(prev_nimg: int, cur_nimg: int, every_kimg: float) -> bool:

@@ -7,7 +7,9 @@ Examples::
     mgan-train --outdir runs --resume auto            # continue the newest run under runs/
     torchrun --nproc_per_node 8 -m mgan_training.train_cli --data procedural --config paper ...
 
-A fresh run writes to ``OUTDIR/NNNNN-CONFIG-DATA/``. ``--resume PATH`` continues in the run
+A fresh run writes to ``OUTDIR/NNNNN-CONFIG-DATA/``, marked ``.incomplete`` (see
+:mod:`mgan_runtime.outputs`) until it stops cleanly (done, or SIGINT / SIGTERM with
+``latest.pt`` written); a killed run keeps the mark and ``--resume`` continues it. ``--resume PATH`` continues in the run
 folder that holds PATH (or, for a checkpoint outside a run folder, starts a new run from its
 weights and counters); ``--resume auto`` takes ``OUTDIR/latest.pt`` or the newest run under
 OUTDIR with a ``latest.pt``, and starts afresh when there is none (for requeued cluster jobs).
@@ -220,10 +222,14 @@ def _train(argv: Sequence[str] | None) -> int:
     if ck is not None:
         trainer.load_checkpoint(ck, str(ckpt_path))
 
+    from mgan_runtime.outputs import begin_incomplete, check_target, files_under, finish_incomplete
     if ck is not None and _is_run_dir(ckpt_path.resolve().parent):
         run_dir = ckpt_path.resolve().parent
+        run_mode = check_target(run_dir, PROG, resume=True, what="run folder",
+                                legacy=lambda d: files_under(d) if _is_run_dir(d) else None)
     else:
         run_dir = next_run_dir(outdir, f"{config_name}-{dataset_name(data_spec)}")
+        run_mode = check_target(run_dir, PROG, what="run folder")
     options = {
         "config": config_name,
         "G_config": G_cfg.to_dict(),
@@ -245,7 +251,7 @@ def _train(argv: Sequence[str] | None) -> int:
             print(json.dumps(options, indent=2))
         return 0
     if info.is_main:
-        run_dir.mkdir(parents=True, exist_ok=True)
+        begin_incomplete(run_dir, PROG, run_mode)   # .incomplete until training stops cleanly
         write_json(run_dir / "training_options.json", options)
         log.info("run folder %s", run_dir)
 
@@ -291,6 +297,8 @@ def _train(argv: Sequence[str] | None) -> int:
             import torch.distributed as dist
             if dist.is_initialized():
                 dist.destroy_process_group()
+    if info.is_main:
+        finish_incomplete(run_dir, PROG)   # latest.pt holds where it stopped
     if info.is_main and not args.quiet:
         what = "stopped" if result.aborted else "done"
         print(f"{PROG}: {what} at kimg {result.kimg:.3f} in {run_dir}"
