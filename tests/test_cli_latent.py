@@ -164,6 +164,8 @@ def test_manifest_with_bad_graphs_is_one_error(bundle, tmp_path):
     shutil.copytree(bundle[0], b)
     man = json.loads((b / "manifest.json").read_text())
     man["graphs"] = {}
+    from mgan_runtime.model import manifest_digest
+    man["manifest_sha256"] = manifest_digest(man)      # edited with care: the values are wrong
     (b / "manifest.json").write_text(json.dumps(man))
     with pytest.raises(ModelError, match="graphs.mapping must give"):
         Model.load(b)

@@ -836,7 +836,14 @@ def _prepare_jobs(args, resolution: int) -> list[_Job]:
         cap = load_capture(p, resolution)
         fit_idx, hold_idx = select_views(cap.num_views, args.views, args.holdout, str(p))
         out = Path(args.out) / name
-        mode = _check_out(out, args, [q.parent if q.is_file() else q for q in paths])
+        folders = [q.parent if q.is_file() else q for q in paths]
+        for q in folders:
+            if q.resolve() == out.resolve() or out.resolve() in q.resolve().parents:
+                raise MganError(f"--out {args.out}: the results of {name} would go to {out}, "
+                                f"which {'is' if q.resolve() == out.resolve() else 'holds'} "
+                                f"the capture folder {q}; its files are never overwritten: "
+                                f"choose another --out")
+        mode = _check_out(out, args, folders)
         job = _Job(name, p, cap, fit_idx, hold_idx, out, mode=mode)
         if args.init_maps:      # read now: a missing file must not leave an empty OUT/<name>/
             job.init_maps = load_maps(args.init_maps.replace("{capture}", name), resolution)
