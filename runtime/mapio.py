@@ -362,6 +362,7 @@ def load_maps(path: str | os.PathLike, resolution: int | None = None, *,
                             f".npy or .npz, or a folder)")
     else:
         raise MapsError(f"{path}: no such file or folder")
+    M.check_maps(t, str(path))     # NaN from an EXR file: named here, not later as "maps"
     if t.shape[1] != t.shape[2]:
         s = min(t.shape[1:])
         y0, x0 = (t.shape[1] - s) // 2, (t.shape[2] - s) // 2

@@ -576,3 +576,13 @@ def test_check_target_rules(tmp_path):
     (run / "x.bin").write_bytes(b"1")
     O.finish_incomplete(run, "cmd")
     assert O.state_of(run) == "complete" and O.owner(run)["files"] == ["x.bin"]
+
+
+def test_5_import_force_replaces_only_a_checkpoint(tmp_path, capsys):
+    pytest.importorskip("torch")
+    from mgan_training.cli import import_main
+    out = tmp_path / "photo.png"
+    out.write_bytes(b"not a checkpoint")
+    assert import_main([str(tmp_path / "nope.pth"), "--out", str(out), "--force"]) == 2
+    assert "not a checkpoint" in one_error(capsys.readouterr().err, "mgan-import")
+    assert out.read_bytes() == b"not a checkpoint"

@@ -30,6 +30,17 @@ def _fail(prog: str, message: str) -> int:
     return 2
 
 
+def _is_torch_file(path: Path) -> bool:
+    """A file ``torch.save`` wrote (a zip archive holding ``data.pkl``): what --force may
+    replace."""
+    import zipfile
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any(n.endswith("/data.pkl") or n == "data.pkl" for n in z.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
 def _import_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="mgan-import",
@@ -47,7 +58,8 @@ def _import_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-const", metavar="PT",
                    help="latent_const_N_256.pt, the noise of 'low_roughness'")
     p.add_argument("--out", metavar="CKPT", required=True, help="checkpoint to write")
-    p.add_argument("--force", action="store_true", help="overwrite CKPT if it exists")
+    p.add_argument("--force", action="store_true", help="replace CKPT if it exists and is a "
+                   "checkpoint (another kind of file is never replaced)")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing on success")
     return p
 
@@ -78,6 +90,9 @@ def import_main(argv: Sequence[str] | None = None) -> int:
         return _fail(prog, f"output folder {out.parent} does not exist")
     if any(out.resolve() == p.resolve() for p in inputs):
         return _fail(prog, f"--out {out} is one of the input files")
+    if out.exists() and not _is_torch_file(out):
+        return _fail(prog, f"{out} exists and is not a checkpoint: it is not replaced, "
+                           f"--force or not; choose another --out")
 
     try:
         from .checkpoint import write_checkpoint

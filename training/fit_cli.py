@@ -26,6 +26,12 @@ held-out view, and a holdout that leaves no view to fit, overlapping lists or in
 range are errors. A capture with one image is fitted with that image (there is nothing left to
 hold out, so ``--holdout`` is refused for it).
 
+Output safety (``mgan_runtime.outputs``): ``OUT/<capture>/`` must be new, or an earlier mgan-fit
+result with ``--resume`` / ``--force`` (never a capture folder, never a folder with files
+mgan-fit did not write when replacing it); it holds ``.incomplete`` until every output is
+written, and readers refuse it meanwhile. ``--resume`` refuses a state made with other model
+weights, views, resolution or loss settings, naming the difference.
+
 Ranks: under ``torchrun`` (``WORLD_SIZE`` > 1) rank r fits the captures whose index i (in the
 sorted list) has ``i % WORLD_SIZE == r``, on ``cuda:LOCAL_RANK`` when CUDA is used; no process
 group is needed. Bad input (captures, model, VGG file, options) is checked for every capture
