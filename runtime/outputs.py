@@ -8,7 +8,8 @@ Every command that writes a folder (``mgan-render`` and its sub-commands, ``mgan
   and, once complete, the list of files it wrote). A capture, a raw photo folder, a bundle or a
   fit that the command did not make is refused, ``--force`` or not. ``--force`` replaces the
   command's own earlier output, and only when every file in it is one the owner file lists
-  (files added by hand are never deleted: the command refuses and names them).
+  (files added by hand are never deleted: the command refuses and names them). A folder still
+  marked ``.incomplete`` holds only what the interrupted run was writing, and is replaced whole.
 * **Atomic.** Short commands build the whole result in a temporary sibling
   (``.<name>.mgan-tmp-<pid>-<hex>``) and rename it into place when complete
   (:func:`staged_output`): after a crash ``OUT`` is absent or complete; the stale sibling is

@@ -2,7 +2,9 @@
 
 For mgan-fit, mgan-train and ``mgan-render --video`` on tiny inputs: the command is started,
 killed with SIGKILL after a delay drawn (seeded numpy Generator) uniformly between 0 and 1.1x
-the length of an uninterrupted run (so every phase is hit: start-up, work, writing, the end),
+the length of an uninterrupted run (so every phase is hit: start-up, work, writing, the end; a
+run that ends before its kill is checked too, and another delay is drawn until the count of
+kills is reached),
 then the output is classified with :func:`mgan_runtime.outputs.state_of` and must be absent,
 complete or marked incomplete (never a folder that looks complete and is not). A rerun (plain
 when absent, ``--resume`` / ``--resume auto`` / ``--force`` otherwise) must exit 0 and leave a
@@ -64,9 +66,10 @@ def _train_cmd(inp, out):
 
 
 def _render_cmd(inp, out):
-    return [PY, "-m", "mgan_runtime.cli", str(REPO / "examples" / "metalplates006" / "maps"),
-            "--views", "grid3x3", "--resolution", "128", "--video", "relight.mp4", "--frames",
-            "400", "--out", str(out), "-q"]
+    example = REPO / "examples" / "metalplates006"
+    return [PY, "-m", "mgan_runtime.cli", str(example / "maps"), "--capture", str(example),
+            "--views", "orbit", "--num-views", "48", "--video", "relight.mp4", "--frames", "300",
+            "--out", str(out), "-q"]
 
 
 def _fit_result(out):
@@ -108,23 +111,30 @@ def kill_and_rerun(name, inp, root: Path, kills: int, seed: int) -> dict:
     assert r.returncode == 0, r.stderr[-2000:]
     assert O.state_of(result_of(calib)) == "complete"
     rng = np.random.default_rng(seed)
-    counts = {"kills": 0, "finished_before_kill": 0, "absent": 0, "incomplete": 0,
-              "complete": 0, "rerun_ok": 0, "run_seconds": round(duration, 2)}
-    for i in range(kills):
+    counts = {"kills": 0, "after_kill": {"absent": 0, "incomplete": 0, "complete": 0},
+              "finished_before_kill": 0, "rerun_ok": 0, "run_seconds": round(duration, 2)}
+    for i in range(3 * kills):          # runs that end before their kill are drawn again
+        if counts["kills"] == kills:
+            break
         out = root / f"{name}-{i:02d}"
         delay = float(rng.uniform(0.0, 1.1 * duration))
         proc = subprocess.Popen(cmd(inp, out), env=ENV, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE)
         try:
             proc.wait(timeout=delay)
-            counts["finished_before_kill"] += 1
+            killed = False
         except subprocess.TimeoutExpired:
             proc.send_signal(signal.SIGKILL)
             proc.wait(timeout=60)
-            counts["kills"] += 1
+            killed = True
         proc.stderr.close()
         state = _check_after_kill(name, result_of(out))
-        counts[state] += 1
+        if killed:
+            counts["kills"] += 1
+            counts["after_kill"][state] += 1
+        else:
+            assert proc.returncode == 0 and state == "complete", (name, proc.returncode, state)
+            counts["finished_before_kill"] += 1
         r = subprocess.run(cmd(inp, out) + rerun[state], env=ENV, capture_output=True,
                            text=True, timeout=300)
         assert r.returncode == 0, f"{name} rerun after {state} (kill at {delay:.2f} s): " \
@@ -134,13 +144,15 @@ def kill_and_rerun(name, inp, root: Path, kills: int, seed: int) -> dict:
         assert not [p for p in final.parent.iterdir() if ".mgan-tmp-" in p.name
                     or ".mgan-old-" in p.name], "temporary sibling left behind"
         counts["rerun_ok"] += 1
+    assert counts["kills"] == kills, counts
     return counts
 
 
 @pytest.mark.parametrize("name", sorted(COMMANDS))
 def test_kill_at_random_moments_short(inputs, tmp_path, name):
     counts = kill_and_rerun(name, inputs, tmp_path, kills=3, seed=14)
-    assert counts["rerun_ok"] == 3
+    assert counts["kills"] == 3 and counts["rerun_ok"] == counts["kills"] + \
+        counts["finished_before_kill"]
 
 
 @pytest.mark.slow
@@ -148,7 +160,6 @@ def test_kill_at_random_moments_20_each(inputs, tmp_path):
     report = {}
     for k, name in enumerate(sorted(COMMANDS)):
         report[name] = kill_and_rerun(name, inputs, tmp_path, kills=20, seed=1400 + k)
-        assert report[name]["rerun_ok"] == 20
     print("\nfault test (SIGKILL at random moments; state after the kill, then rerun):")
     for name, c in report.items():
         print(f"  {name:<7} {c}")
