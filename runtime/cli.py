@@ -377,8 +377,8 @@ def _write_render(out: Path, args, maps, clamps, cap, photos, renders, metrics, 
         written.append("novel/")
     if args.gltf:
         from .gltf import write_gltf
-        write_gltf(out / "gltf", maps, cap.image_size, clamps=clamps)
-        written.append("gltf/")
+        got = write_gltf(out / "gltf", maps, cap.image_size, clamps=clamps)
+        written.append(got.relative_to(out).as_posix())
     return written
 
 
