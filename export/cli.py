@@ -35,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="map value ranges recorded for the runtime (paper: roughness "
                          "[-0.3, 1]; new: [-0.5, 0.5]; full: none)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the parity inputs")
-    ap.add_argument("--force", action="store_true", help="replace an existing bundle at --out")
+    ap.add_argument("--force", action="store_true", help="replace an existing bundle at --out "
+                    "(only a bundle holding nothing but its own files; other folders never)")
     ap.add_argument("-q", "--quiet", action="store_true", help="only errors")
     ap.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     return ap
