@@ -256,6 +256,14 @@ def test_mgan_render_html(tmp_path, capsys):
     assert main([str(example / "maps"), "--views", "grid3x3", "--resolution", "32",
                  "--out", str(tmp_path / "o"), "--html", str(tmp_path / "o"), "-q"]) == 0
     assert (tmp_path / "o" / "index.html").is_file() and (tmp_path / "o" / "04.png").is_file()
+    # the page inside OUT is part of that output: staged with it, replaced with it on --force
+    assert (tmp_path / "o" / ".mgan-output.json").is_file()
+    assert main([str(example / "maps"), "--views", "grid3x3", "--resolution", "32",
+                 "--out", str(tmp_path / "o"), "--html", str(tmp_path / "o"), "-q"]) == 2
+    assert main([str(example / "maps"), "--views", "grid3x3", "--resolution", "32",
+                 "--out", str(tmp_path / "o"), "--html", str(tmp_path / "o"), "--force",
+                 "-q"]) == 0
+    assert (tmp_path / "o" / "index.html").is_file()
     assert main([str(example / "maps"), "--resolution", "32", "--html",
                  str(tmp_path / "m.html")]) == 0                      # no views: maps only
     assert "viewer with 0 views" in capsys.readouterr().out
