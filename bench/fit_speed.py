@@ -277,6 +277,7 @@ def default_command(G, views, vgg, iters, warmup, device, total: int = 2000) -> 
     return {"config": "default", "threads": threads, "precision": precision,
             "precision_reason": why, "decision_seconds": round(decide_s, 2),
             "warmup_seconds_per_iteration": t2, "steady_seconds_per_iteration": t1,
+            "warmup_all": two["all"], "steady_all": one["all"],
             "seconds_per_iteration": t1,
             "select_iterations": n_sel, f"seconds_per_iteration_{total}": avg,
             "warmup_overhead": (n_sel * (t2 - t1) + decide_s) / (total * t1)}
@@ -344,6 +345,14 @@ def main(argv=None) -> int:
 
     results = []
     for name in names:
+        if floor and name == names[-1]:      # the rate again, late: keep the better reading
+            again = measure_rate(device)
+            if again["gmac_s"] > floor["fp32_rate"]["gmac_s"]:
+                floor["fp32_rate"] = again
+                floor["fp32_floor_seconds"] = floor["iteration_gmac"] / again["gmac_s"]
+                for r in results:
+                    r["ratio_to_fp32_floor"] = r["seconds_per_iteration"] / \
+                        floor["fp32_floor_seconds"]
         if name == "authors":
             r = authors_loop(G, views, args.iters, args.warmup)
         elif name == "default":
