@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from mgan_runtime.sysinfo import cpu_info
 
 
 def _material(rng: np.random.Generator, res: int) -> np.ndarray:
@@ -108,6 +109,7 @@ def main(argv=None) -> int:
         "max_camera_position_error_percent": round(100 * float(np.max(errors)), 3),
         "cpu_count": os.cpu_count(),
         "machine": platform.machine(),
+        "cpu": cpu_info(),
         "python": sys.version.split()[0],
     }
     print(json.dumps(out, indent=2))

@@ -25,14 +25,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
+from fit_quality import LIBRARY, heldout_library  # noqa: E402  (bench/ is on sys.path)
 from mgan_runtime import maps as M
 from mgan_runtime.errors import MganError
 from mgan_runtime.fileio import resize, write_image
 from mgan_runtime.mapio import load_maps
+from mgan_runtime.sysinfo import cpu_info
 from mgan_training import fit as F
-
-from fit_quality import LIBRARY, heldout_library  # noqa: E402  (bench/ is on sys.path)
 
 
 def main(argv=None) -> int:
@@ -77,7 +76,7 @@ def main(argv=None) -> int:
     spaces = [r.space for r in results] if targets else []
     mean = {s: {k: float(np.mean([row[s][k] for row in rows]))
                 for k in ("albedo", "normal", "roughness", "specular", "mean")} for s in spaces}
-    out = {"benchmark": "embed_heldout", "model": {"path": str(model_path),
+    out = {"benchmark": "embed_heldout", "cpu": cpu_info(), "model": {"path": str(model_path),
                                                     "kimg": float(ckpt.get("kimg", 0.0)),
                                                     "config": G.config.to_dict()},
            "iterations_per_space": args.iters, "clamps": cfg.clamps.to_dict(),

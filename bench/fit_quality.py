@@ -44,7 +44,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture, grid_views, load_capture
 from mgan_runtime.errors import MganError
@@ -52,6 +51,7 @@ from mgan_runtime.fileio import write_image
 from mgan_runtime.mapio import load_maps
 from mgan_runtime.metrics import rmse
 from mgan_runtime.render import render_flash as np_render
+from mgan_runtime.sysinfo import cpu_info
 from mgan_training import fit as F
 from mgan_training.vgg import PyramidFeatures, load_feature_extractor
 
@@ -344,6 +344,7 @@ def main(argv=None) -> int:
         print(f"fit_quality: error: {e}", file=sys.stderr)
         return 2
     out["loadavg"] = [round(x, 2) for x in os.getloadavg()]
+    out["cpu"] = cpu_info()
     text = json.dumps(out, indent=2, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
     print(text)
     if args.json:

@@ -19,6 +19,7 @@ import time
 
 import cv2
 import numpy as np
+from mgan_runtime.sysinfo import cpu_info
 
 
 def main():
@@ -79,7 +80,7 @@ def main():
                        "median_cpu_ms": round(float(np.median(cpu)), 2)}
     print(json.dumps({"sheet": str(args.out), "size": args.size,
                       "panels": ["albedo", "normal", "roughness", "specular", "flash render"],
-                      "machine": platform.processor() or platform.machine(),
+                      "machine": platform.processor() or platform.machine(), "cpu": cpu_info(),
                       "load_average_1min": round(os.getloadavg()[0], 2),
                       "ms_per_material": timing}, indent=2))
 

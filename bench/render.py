@@ -10,10 +10,10 @@ vector-Jacobian product beside torch forward + backward.
 
 import argparse
 import json
-import platform
 import time
 
 import numpy as np
+from mgan_runtime.sysinfo import cpu_info
 
 
 def timeit(fn, repeats):
@@ -96,7 +96,7 @@ def main():
                             "components_over_linalg": t_comp / t_lin}
     res["setup"] = {"views": n, "resolution": r, "repeats": args.repeats,
                     "torch_threads": torch.get_num_threads(), "torch": torch.__version__,
-                    "numpy": np.__version__, "cpu": platform.processor() or platform.machine()}
+                    "numpy": np.__version__, "cpu": cpu_info()}
     res["target"] = {"numpy_ms_per_view_max": 8.0,
                      "met": res["collocated"]["numpy_ms_per_view"] <= 8.0
                      and res["collocated"]["torch_over_numpy"] >= 1.0}

@@ -43,6 +43,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mgan_runtime.sysinfo import cpu_info
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -242,25 +244,6 @@ def render_end_to_end(bundle, man):
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def cpu_info():
-    """CPU model and the ISA flags that matter for numpy / onnxruntime kernels."""
-    model, flags = platform.processor() or None, []
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key.strip() == "model name" and model in (None, "", "x86_64"):
-                    model = value.strip()
-                elif key.strip() == "flags" and not flags:
-                    flags = value.split()
-    except OSError:
-        pass
-    wanted = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx512bw", "avx512vl",
-              "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16", "amx_int8", "avx_vnni")
-    return {"model": model, "cores": os.cpu_count(),
-            "isa": [f for f in wanted if f in flags]}
-
-
 def cli_wall_times(bundle, repeats):
     """Wall time of ``mgan-render LATENT.npz`` vs ``python -c pass`` (see the docstring)."""
     exe = Path(sys.executable).parent / "mgan-render"
@@ -328,7 +311,7 @@ def main():
     from mgan_runtime.latent import noise_name
     from mgan_training.networks import Generator, GeneratorConfig, count_parameters
 
-    res = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+    res = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "cpu": cpu_info(),
                        "torch_threads": torch.get_num_threads(),
                        "loadavg_start": loadavg()},
            "versions": {"torch": torch.__version__, "onnxruntime": ort.__version__,

@@ -21,6 +21,7 @@ import platform
 import time
 
 import numpy as np
+from mgan_runtime.sysinfo import cpu_info
 
 
 def _sync(device):
@@ -132,6 +133,7 @@ def main():
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor() or None,
+            "cpu": cpu_info(),
             "cpu_count": os.cpu_count(),
             "torch": str(torch.__version__),
             "torch_threads": torch.get_num_threads(),

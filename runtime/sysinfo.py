@@ -13,8 +13,9 @@ import platform
 import time
 
 # the features that decide kernels and precision on x86 (matrix units, vector width, fma)
-ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16",
-             "avx512_fp16", "amx_tile", "amx_bf16", "amx_int8")
+ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx_vnni", "avx512f", "avx512bw",
+             "avx512vl", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16",
+             "amx_int8", "neon", "asimd", "sve")
 NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
