@@ -1,7 +1,7 @@
 #version 300 es
 // The image model of mgan_runtime.render (render_flash), per pixel, term for term:
-// decode ((t+1)/2)^2.2, alpha = rho^2, normal (x, y, sqrt(1 - clamp(x^2+y^2, 0, 1-1e-6)))
-// normalized; GGX D = a^2 / (pi ((n.h)^2 (a^2-1) + 1)^2 + 1e-6) with 1 - (n.h)^2 = |n x h|^2;
+// decode ((t+1)/2)^2.2, alpha = rho^2, normal (x, y, sqrt(max(1 - x^2 - y^2, 1e-6)))
+// normalized (mgan_runtime.maps.normal_z2); GGX D = a^2 / (pi ((n.h)^2 (a^2-1) + 1)^2 + 1e-6) with 1 - (n.h)^2 = |n x h|^2;
 // Schlick F in spherical-Gaussian form; Smith-Schlick G with k = alpha/2 + 1e-6; specular
 // D F G / (4 n.v n.l + 1e-6); diffuse albedo/pi (1 - F0); L = I f n.l / d^2;
 // output clamp(L, 1e-6, 1)^(1/2.2). Maps arrive as uint16 (t = v / 65535 * 2 - 1), one texel
@@ -27,7 +27,7 @@ out vec4 outColor;
 const float EPS = 1e-6;
 const float PI = 3.14159265358979;
 const float GAMMA = 2.2;
-const float NORMAL_XY2_MAX = 0.999999;
+const float NORMAL_Z2_MIN = 1e-6;   // z^2 = max(1 - x^2 - y^2, 1e-6)
 const float FRESNEL_A = -5.55473;
 const float FRESNEL_B = -6.98316;
 
@@ -65,9 +65,8 @@ void main() {
   vec3 n = vec3(0.0, 0.0, 1.0);
   if (uNormalMap != 0) {
     float r2 = tn.x * tn.x + tn.y * tn.y;
-    float r2c = clamp(r2, 0.0, NORMAL_XY2_MAX);
-    float uz = sqrt(1.0 - r2c);
-    n = vec3(tn.x, tn.y, uz) * (1.0 / sqrt(r2 - r2c + 1.0));
+    float uz2 = max(1.0 - r2, NORMAL_Z2_MIN);
+    n = vec3(tn.x, tn.y, sqrt(uz2)) * inversesqrt(r2 + uz2);
   }
   if (uMode == 3) {
     outColor = vec4(clamp((n + 1.0) * 0.5, 0.0, 1.0), 1.0);

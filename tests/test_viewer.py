@@ -35,6 +35,11 @@ LIGHT[3] = [2.5, 3.0, 12.5]                      # view 3: light beside the came
 def tiny_material(rng):
     m = random_maps(rng, 1, SIZE)[0]
     m[5] = rng.uniform(-0.6, 0.8, (SIZE, SIZE))    # glossy to rough
+    # grazing normals (x^2 + y^2 >= 1, where z comes from the 1e-6 clamp) in the top rows
+    k = SIZE // 4
+    angle = rng.uniform(0, 2 * np.pi, (k, SIZE))
+    radius = rng.uniform(1.0, 1.4, (k, SIZE))
+    m[3, :k], m[4, :k] = np.clip(radius * np.cos(angle), -1, 1), np.clip(radius * np.sin(angle), -1, 1)
     return m
 
 
@@ -187,6 +192,8 @@ def test_live_view_matches_render_flash_in_chromium(page, chromium, tmp_path):
         requests, errors = p.requests, p.console_errors
     for where, err in got.items():
         assert err <= 0.01, f"{where}: gamma RMSE {err:.5f} between the canvas and render_flash"
+        # measured: 0.001, the 8-bit rounding of the screenshot; a formula slip shows above
+        assert err <= 0.003, f"{where}: gamma RMSE {err:.5f} (expected about 0.001)"
     assert offsite_requests(requests, path.parent) == [], requests
     assert net_log_page_requests(net_log) == []
     assert errors == []
@@ -231,7 +238,9 @@ def test_summary_is_labelled(rng):
                       [0.1, 0.05, None, 0.02], names=["a", "b", "c", "d"])
     assert img.dtype == np.float32 and img.shape[0] == 3
     assert img.shape[2] > 5 * 32 and img.shape[1] > 3 * 32     # label column, caption lines
-    plain = fit_summary(maps_to_images(maps), r, r, [False] * 4, [0.1, 0.05])
+    plain = fit_summary(maps_to_images(maps), r, r, [False] * 4, [0.1, 0.05, None, 0.02],
+                        names=["a", "b", "c", "d"])
+    assert plain.shape == img.shape
     assert not np.array_equal(img, plain)                      # the held-out tag is drawn
     tagged = tag(r[2], "held out")
     assert np.abs(tagged - r[2]).max() > 0.3                   # text box and frame
