@@ -47,14 +47,31 @@ def cpu_has_native_bf16() -> bool:
     return bool(cpu_flags() & set(NATIVE_BF16_FLAGS))
 
 
+def usable_cores() -> int:
+    """Cores this process may use: its CPU affinity, and a cgroup CPU quota (containers) where
+    one is set; at least 1."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    try:
+        with open("/sys/fs/cgroup/cpu.max", encoding="ascii") as f:
+            quota, period = f.read().split()[:2]
+        if quota != "max" and int(period) > 0:
+            n = min(n, max(1, int(int(quota) / int(period))))
+    except (OSError, ValueError):
+        pass
+    return max(1, n)
+
+
 def cpu_info() -> dict:
-    """``{"model", "machine", "cores", "isa"}``: the CPU model name, architecture, logical
-    cores and which of :data:`ISA_FLAGS` it has (for benchmark output and reports)."""
-    info = _cpuinfo()
-    flags = set((info.get("flags") or info.get("Features") or "").split())
-    return {"model": info.get("model name") or platform.processor() or platform.machine(),
-            "machine": platform.machine(), "cores": os.cpu_count() or 1,
-            "isa": [f for f in ISA_FLAGS if f in flags]}
+    """``{"model", "machine", "cores", "usable_cores", "isa"}``: the CPU model name,
+    architecture, logical cores, the cores this process may use (:func:`usable_cores`) and
+    which of :data:`ISA_FLAGS` it has (for benchmark output and reports)."""
+    model = _cpuinfo().get("model name") or platform.processor() or platform.machine()
+    flags = cpu_flags()
+    return {"model": model, "machine": platform.machine(), "cores": os.cpu_count() or 1,
+            "usable_cores": usable_cores(), "isa": [f for f in ISA_FLAGS if f in flags]}
 
 
 def _cpu_times() -> tuple[int, int] | None:
@@ -86,11 +103,12 @@ def busy_cores(sample_seconds: float = 0.3) -> float | None:
     return (b[0] - a[0]) / (b[1] - a[1]) * (os.cpu_count() or 1)
 
 
-def free_cores(sample_seconds: float = 0.3) -> int:
-    """Cores not busy now (:func:`busy_cores`, rounded), at least 1; all of them where the
-    usage cannot be measured."""
-    n = os.cpu_count() or 1
+def free_cores(sample_seconds: float = 0.3, processes: int = 1) -> int:
+    """Cores not busy now (:func:`busy_cores`, rounded) among the :func:`usable_cores`, shared
+    by ``processes`` that decide at the same moment (ranks of one job); at least 1. All usable
+    cores where the usage cannot be measured."""
+    usable = usable_cores()
     busy = busy_cores(sample_seconds)
-    if busy is None:
-        return n
-    return max(1, min(n, n - int(busy + 0.5)))
+    free = usable if busy is None else \
+        min(usable, (os.cpu_count() or 1) - int(busy + 0.5))
+    return max(1, free // max(1, processes))

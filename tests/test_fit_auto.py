@@ -84,3 +84,14 @@ def test_busy_cores_measures_a_busy_process():
     finally:
         p.join()
     assert busy is not None and busy >= 0.7
+
+
+def test_free_cores_respects_affinity_and_ranks(monkeypatch):
+    monkeypatch.setattr(sysinfo, "busy_cores", lambda sample_seconds=0.3: 0.0)
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    assert sysinfo.usable_cores() <= 2                  # a 2-CPU slot of a 64-core host
+    assert sysinfo.free_cores() <= 2
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(64)), raising=False)
+    n = sysinfo.usable_cores()
+    assert sysinfo.free_cores(processes=4) == max(1, n // 4)   # ranks share the free cores
