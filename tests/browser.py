@@ -151,10 +151,19 @@ class Browser:
                          f"--window-size={self.size[0]},{self.size[1]}"] + self.extra_flags
         if self.net_log:
             flags.append(f"--log-net-log={self.net_log}")
-        self.proc = subprocess.Popen([self.executable, *flags, "about:blank"],
-                                     stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                     stderr=subprocess.PIPE, preexec_fn=fds,
-                                     close_fds=False)
+        # stderr to a file: a pipe read only at the end would fill and block Chromium
+        self._stderr = tempfile.TemporaryFile()
+        try:
+            self.proc = subprocess.Popen([self.executable, *flags, "about:blank"],
+                                         stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                         stderr=self._stderr, preexec_fn=fds,
+                                         close_fds=False)
+        except OSError:
+            for fd in (to_child_r, to_child_w, from_child_r, from_child_w):
+                os.close(fd)
+            self._stderr.close()
+            shutil.rmtree(self.profile, ignore_errors=True)
+            raise
         os.close(to_child_r)
         os.close(from_child_w)
         self._w, self._r = to_child_w, from_child_r
@@ -181,7 +190,9 @@ class Browser:
                 os.close(fd)
             except OSError:
                 pass
-        self.stderr = self.proc.stderr.read().decode(errors="replace") if self.proc.stderr else ""
+        self._stderr.seek(0)
+        self.stderr = self._stderr.read().decode(errors="replace")
+        self._stderr.close()
         self.proc = None
         shutil.rmtree(self.profile, ignore_errors=True)
 
