@@ -178,6 +178,25 @@
   // URL parameters (after # or ?): view=N, cam=x,y,z (flash and camera together),
   // light=x,y,z (the light alone), exposure=EV, mode=full|diffuse|specular|normals,
   // normalmap=0|1, compare=0..1, zoom=N (CSS pixels per map pixel)
+  var MODES = ["full", "diffuse", "specular", "normals"];
+
+  function setOptions(opts) {        // exposure, mode, normal map, compare; bad values ignored
+    if ("ev" in opts) {
+      var ev = Number(opts.ev);
+      if (isFinite(ev)) state.ev = Math.min(8, Math.max(-8, ev));
+      else console.warn("mgan viewer: exposure " + opts.ev + " is not a number, ignored");
+    }
+    if ("mode" in opts) {
+      if (MODES.indexOf(String(opts.mode)) >= 0) state.mode = String(opts.mode);
+      else console.warn("mgan viewer: mode " + opts.mode + " is not one of " + MODES.join(", "));
+    }
+    if ("normalMap" in opts) state.normalMap = !!opts.normalMap && opts.normalMap !== "0";
+    if ("compare" in opts) {
+      var c = Number(opts.compare);
+      if (isFinite(c)) state.compare = Math.min(1, Math.max(0, c));
+    }
+  }
+
   function applyParams() {
     var text = (location.search.slice(1) + "&" + location.hash.slice(1));
     var q = new URLSearchParams(text);
@@ -185,11 +204,15 @@
       var z = Number(q.get("zoom"));
       if (z > 0) { state.zoom = z; layout(); }
     }
-    if (q.has("exposure")) state.ev = Number(q.get("exposure")) || 0;
-    if (q.has("mode")) state.mode = q.get("mode");
-    if (q.has("normalmap")) state.normalMap = q.get("normalmap") !== "0";
-    if (q.has("compare")) state.compare = Math.min(1, Math.max(0, Number(q.get("compare"))));
-    if (q.has("view")) { setView(q.get("view")); }
+    var opts = {};
+    if (q.has("exposure")) opts.ev = q.get("exposure");
+    if (q.has("mode")) opts.mode = q.get("mode");
+    if (q.has("normalmap")) opts.normalMap = q.get("normalmap");
+    if (q.has("compare")) opts.compare = q.get("compare");
+    setOptions(opts);
+    if (q.has("view")) {
+      try { setView(q.get("view")); } catch (e) { console.warn("mgan viewer: " + e.message); }
+    }
     var c = q.has("cam") ? vec3(q.get("cam")) : null;
     if (c) { state.cam = c; state.light = c.slice(); state.view = null; }
     var l = q.has("light") ? vec3(q.get("light")) : null;
@@ -319,9 +342,7 @@
     setView: function (i) { setView(i); if (gl) gl.finish(); },
     setFlash: function (x, y, z) { setFlash(x, y, z); if (gl) gl.finish(); },
     set: function (opts) {
-      ["ev", "mode", "normalMap", "compare"].forEach(function (k) {
-        if (opts && k in opts) state[k] = opts[k];
-      });
+      setOptions(opts || {});
       refresh();
       if (gl) gl.finish();
     },

@@ -199,6 +199,22 @@ def test_live_view_matches_render_flash_in_chromium(page, chromium, tmp_path):
     assert errors == []
 
 
+def test_bad_url_parameters_are_ignored_not_fatal(page, chromium):
+    with Browser(chromium) as b:
+        p = b.open(page["path"].as_uri() + "#view=99&exposure=abc&mode=sepia&zoom=1")
+        info = p.evaluate("mgan.ready", await_promise=True)
+        assert info["webgl2"] is True, info                  # the live view still runs
+        state = p.evaluate("mgan.state()")
+        assert state["ev"] == 0 and state["mode"] == "full" and state["view"] == 0
+        p.evaluate("mgan.set({ev: '1'})")
+        assert p.evaluate("mgan.state().ev") == 1
+        p.evaluate("location.hash = 'view=77'")
+        p.evaluate("new Promise(r => setTimeout(r, 50))", await_promise=True)
+        assert p.evaluate("mgan.state().view") == 0
+        errors = p.console_errors
+    assert errors == []
+
+
 def test_without_webgl2_a_message_and_the_static_part(page, chromium):
     with Browser(chromium, extra_flags=["--disable-webgl", "--disable-3d-apis"]) as b:
         p = b.open(page["path"].as_uri())
