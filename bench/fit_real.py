@@ -42,7 +42,7 @@ def run_fit(capture: Path, method: str, out: Path, args, extra) -> dict:
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     if out.exists():
-        cmd += ["--resume"]
+        cmd += ["--force"]          # a fresh fit: never an old report of other settings
     cmd += list(extra)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True)
