@@ -81,7 +81,9 @@ def is_incomplete(folder: str | os.PathLike) -> bool:
 
 
 def files_under(folder: str | os.PathLike) -> list[str]:
-    """Relative POSIX paths of the files under ``folder`` (the markers left out), sorted."""
+    """Relative POSIX paths of the files under ``folder`` (the markers left out), sorted; empty
+    folders and links to folders are listed too, with a trailing ``/``, so that ``--force``
+    never deletes one it did not make without saying so."""
     folder = Path(folder)
     out = []
     for root, dirs, files in os.walk(folder):
@@ -89,6 +91,10 @@ def files_under(folder: str | os.PathLike) -> list[str]:
             rel = (Path(root) / f).relative_to(folder).as_posix()
             if rel not in _MARKERS:
                 out.append(rel)
+        for d in dirs:
+            p = Path(root) / d
+            if p.is_symlink() or not any(p.iterdir()):
+                out.append(p.relative_to(folder).as_posix() + "/")
     return sorted(out)
 
 

@@ -92,6 +92,17 @@ def test_1_render_never_writes_into_a_folder_it_did_not_make(capture_copy, tmp_p
     assert "notes.txt" in one_error(capsys.readouterr().err, "mgan-render")
     assert (out / "notes.txt").read_text() == "mine" and (out / "00.png").is_file()
     assert no_siblings(out)
+    # nor an empty folder of the user's, nor a link to one
+    (out / "notes.txt").unlink()
+    (out / "keep").mkdir()
+    assert render_main(args + ["--force"]) == 2
+    assert "keep/" in one_error(capsys.readouterr().err, "mgan-render")
+    (out / "keep").rmdir()
+    (tmp_path / "elsewhere").mkdir()
+    (out / "link").symlink_to(tmp_path / "elsewhere", target_is_directory=True)
+    assert render_main(args + ["--force"]) == 2
+    assert "link/" in one_error(capsys.readouterr().err, "mgan-render")
+    assert (out / "link").is_symlink()
 
 
 def test_2_save_capture_never_replaces_a_capture(capture_copy, capsys):
