@@ -157,8 +157,8 @@ def latent_maps(lat: Latent, model, where: str) -> np.ndarray:
     if lat.maps is not None and bool(lat.extra.get("refined", False)):
         log.info("%s: refined latent, using its stored maps", where)
         return lat.maps.astype(np.float32)
-    if model is not None:
-        return model.decode_latent(lat)
+    if model is not None:                 # clamped once, as the latent was fitted
+        return model.decode_latent(lat, latent_clamps(lat, model))
     if lat.maps is not None:
         log.info("%s: no --model given, using the maps stored in the latent", where)
         return lat.maps.astype(np.float32)

@@ -434,10 +434,12 @@ class Model:
             feeds[name] = np.ascontiguousarray(np.broadcast_to(arr, (n,) + shape))
         return self._sessions["synthesis"].run(None, feeds)[0]
 
-    def decode_latent(self, lat: Latent) -> np.ndarray:
-        """Maps ``[N, 9, R, R]`` of a latent, clamped with the model's clamps."""
+    def decode_latent(self, lat: Latent, clamps: M.Clamps | None = None) -> np.ndarray:
+        """Maps ``[N, 9, R, R]`` of a latent, clamped once: with ``clamps`` (those the latent
+        was fitted with, say), else the model's."""
         self.check_latent(lat)
-        return M.clamp(self.synthesis(lat.w_plus, lat.noise), self.clamps)
+        return M.clamp(self.synthesis(lat.w_plus, lat.noise),
+                       self.clamps if clamps is None else clamps)
 
     def check_latent(self, lat: Latent, where: str = "latent") -> None:
         check_compatible(lat, num_ws=self.num_ws, w_dim=self.w_dim,
