@@ -275,11 +275,14 @@ def render_command(args: argparse.Namespace) -> int:
         raise MganError("--out must not be the --capture folder (its photos would be "
                         "overwritten)")
     out, mode, video_rel, video_abs = None, None, None, None
+    inputs = [source, args.capture, args.model or os.environ.get("MGAN_MODEL")]
     if args.out:
         out = Path(args.out)
-        mode = check_target(out, PROG, force=args.force, inputs=[
-            source, args.capture, args.model or os.environ.get("MGAN_MODEL")])
+        mode = check_target(out, PROG, force=args.force, inputs=inputs)
         video_rel, video_abs = video_target(out, args.video) if args.video else (None, None)
+    # the viewer page: inside OUT (staged with it), a new .html file, or a folder of its own
+    # under the same rule as OUT; all checked before any work
+    html = _html_target(Path(args.html), out, args.force, inputs) if args.html else None
     if _is_latent_file(source):
         latent = load_latent(source)
         single_material(latent, str(source))
@@ -317,7 +320,7 @@ def render_command(args: argparse.Namespace) -> int:
         synthetic = Capture(np.zeros((len(pos), 3, 1, 1), np.float32), pos, pos, power, size,
                             source="--views")
     if cap is None and synthetic is None and not args.out:   # --html alone, no views
-        return _html_only(args, maps, clamps, size, power, [], latent, model, t0)
+        return _html_only(args, html, maps, clamps, size, power, [], latent, model, t0)
     if cap is None and synthetic is None:
         raise MganError("give --capture DIR (render its views) or --views grid3x3|orbit"
                         + (" (this latent stores no capture geometry)" if latent else ""))
@@ -351,9 +354,9 @@ def render_command(args: argparse.Namespace) -> int:
     if args.html:
         html_views = _html_views(cap, renders, photos, metrics, synthetic, novel)
         if not args.out:
-            return _html_only(args, maps, clamps, cap.image_size, cap.light_power, html_views,
-                              latent, model, t0, metrics)
-    html_in_out = args.html and _is_within(Path(args.html), out)
+            return _html_only(args, html, maps, clamps, cap.image_size, cap.light_power,
+                              html_views, latent, model, t0, metrics)
+    html_in_out = html is not None and html[0] == "in_out"
 
     # everything is checked: only now is anything written, into a sibling renamed at the end
     with staged_output(out, PROG, mode) as tmp:
@@ -363,13 +366,12 @@ def render_command(args: argparse.Namespace) -> int:
             got = _write_video(tmp / video_rel if video_rel else video_abs, frames)
             written.append(str(out / got.relative_to(tmp)) if video_rel else str(got))
         if html_in_out:          # the page is part of OUT: staged with it
-            rel = Path(args.html).resolve().relative_to(out.resolve())
             got = _write_html(args, maps, clamps, cap.image_size, cap.light_power, html_views,
-                              latent, model, metrics, target=tmp / rel)
+                              latent, model, metrics, target=tmp / html[1])
             written.append(str(out / got.relative_to(tmp)))
-    if args.html and not html_in_out:
-        written.append(str(_write_html(args, maps, clamps, cap.image_size, cap.light_power,
-                                       html_views, latent, model, metrics)))
+    if html is not None and not html_in_out:
+        written.append(str(_emit_html(html, args, maps, clamps, cap.image_size,
+                                      cap.light_power, html_views, latent, model, metrics)))
     if not args.quiet:
         extra = f"; also {', '.join(written)}" if written else ""
         print(f"{PROG}: {len(renders)} views at {res}x{res} -> {out} "
@@ -468,8 +470,54 @@ def _write_html(args, maps, clamps, image_size, power, views, latent, model, met
                         info=info)
 
 
-def _html_only(args, maps, clamps, image_size, power, views, latent, model, t0, metrics=None):
-    path = _write_html(args, maps, clamps, image_size, power, views, latent, model, metrics)
+def _html_target(path: Path, out: Path | None, force: bool, inputs) -> tuple:
+    """Where ``--html`` goes, checked: ``("in_out", relative path inside OUT)``, ``("file",
+    path)`` for a new ``.html`` file (with ``--force`` an earlier viewer page may be replaced)
+    or ``("dir", folder, mode)`` for a folder under the rule of :func:`check_target`."""
+    if out is not None and _is_within(path, out):
+        rel = path.resolve().relative_to(out.resolve())
+        if rel == Path("."):
+            rel = Path("index.html")
+        elif rel.suffix.lower() not in (".html", ".htm"):
+            rel = rel / "index.html"
+        return ("in_out", rel)
+    if path.suffix.lower() in (".html", ".htm"):
+        for p in inputs:
+            if p and _is_within(path, Path(p)):
+                raise MganError(f"--html {path}: lies inside the input {p}")
+        if force and path.is_file() and _is_viewer_page(path):
+            return ("file", path)
+        if path.is_file() and _is_viewer_page(path):
+            raise MganError(f"--html {path}: exists (an earlier viewer page): pass --force to "
+                            f"replace it or choose another name")
+        return ("file", check_new_file(path, "--html"))
+    return ("dir", path, check_target(path, PROG, force=force, inputs=inputs, what="--html"))
+
+
+def _is_viewer_page(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            return b'<meta name="generator" content="mgan_runtime.viewer">' in f.read(4096)
+    except OSError:
+        return False
+
+
+def _emit_html(html: tuple, args, maps, clamps, image_size, power, views, latent, model,
+               metrics=None) -> Path:
+    """Write the page to a target of :func:`_html_target` (not one inside OUT)."""
+    if html[0] == "file":
+        return _write_html(args, maps, clamps, image_size, power, views, latent, model,
+                           metrics, target=html[1])
+    with staged_output(html[1], PROG, html[2]) as tmp:
+        _write_html(args, maps, clamps, image_size, power, views, latent, model, metrics,
+                    target=tmp / "index.html")
+    return html[1] / "index.html"
+
+
+def _html_only(args, html, maps, clamps, image_size, power, views, latent, model, t0,
+               metrics=None):
+    path = _emit_html(html, args, maps, clamps, image_size, power, views, latent, model,
+                      metrics)
     if not args.quiet:
         print(f"{PROG}: viewer with {len(views)} views at {maps.shape[-1]}x{maps.shape[-2]} -> "
               f"{path} ({time.perf_counter() - t0:.2f} s)")

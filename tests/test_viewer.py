@@ -11,6 +11,7 @@ import base64
 import json
 import os
 import re
+import shutil
 import zlib
 
 import numpy as np
@@ -296,3 +297,37 @@ def test_mgan_render_html(tmp_path, capsys):
     assert "--html OUT" in capsys.readouterr().err
     assert main([str(example / "maps"), "--html", str(tmp_path / "x"), "--gltf"]) == 2
     assert "--gltf needs --out" in capsys.readouterr().err
+
+
+def test_html_follows_the_output_rule(tmp_path, capsys):
+    """--html never replaces a file or folder it did not write, nor writes into an input, and
+    a bad --html path is refused before anything (--out included) is written."""
+    from mgan_runtime.cli import main
+    from helpers import REPO
+    example = REPO / "examples" / "metalplates006"
+    base = [str(example / "maps"), "--resolution", "32", "-q"]
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "index.html").write_text("my own page")
+    assert main(base + ["--html", str(site)]) == 2
+    assert main(base + ["--html", str(site), "--force"]) == 2        # --force or not
+    assert (site / "index.html").read_text() == "my own page"
+    mine = tmp_path / "mine.html"
+    mine.write_text("my notes")
+    assert main(base + ["--html", str(mine)]) == 2
+    assert main(base + ["--html", str(mine), "--force"]) == 2
+    assert mine.read_text() == "my notes"
+    page = tmp_path / "page.html"
+    assert main(base + ["--html", str(page)]) == 0
+    assert main(base + ["--html", str(page)]) == 2                   # its own page: --force
+    assert "--force" in capsys.readouterr().err
+    assert main(base + ["--html", str(page), "--force"]) == 0
+    capture = tmp_path / "cap"
+    shutil.copytree(example, capture)
+    before = sorted(p.name for p in capture.iterdir())
+    assert main(base + ["--capture", str(capture), "--html", str(capture)]) == 2
+    assert sorted(p.name for p in capture.iterdir()) == before
+    out = tmp_path / "o"
+    assert main(base + ["--views", "grid3x3", "--out", str(out), "--html",
+                        str(tmp_path / "no" / "such" / "x.html")]) == 2
+    assert "--html" in capsys.readouterr().err and not out.exists()
