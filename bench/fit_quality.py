@@ -145,8 +145,10 @@ def benchmark(args) -> dict:
     ckpt = load_checkpoint(model_path)
     G = generator_from_checkpoint(ckpt, source=str(model_path)).to(device).eval().requires_grad_(False)
     res = G.config.resolution
-    precision = F.resolve_precision(args.precision, device, res)
     extractor = load_feature_extractor(args.vgg)
+    # as mgan-fit: bf16 only where native and measured faster on this model and loss
+    probe = F.precision_probe(G, extractor, device) if args.precision == "auto" else None
+    precision = F.resolve_precision(args.precision, device, res, probe)
     starts = F.initial_latents(G, ckpt.get("latents"), seed=0)
     ctx = {"device": device, "G": G, "extractor": extractor, "starts": starts,
            "fit_cfg": F.FitConfig(iterations=args.iters, precision=precision,

@@ -597,3 +597,19 @@ def test_5_import_force_replaces_only_a_checkpoint(tmp_path, capsys):
     assert import_main([str(tmp_path / "nope.pth"), "--out", str(out), "--force"]) == 2
     assert "not a checkpoint" in one_error(capsys.readouterr().err, "mgan-import")
     assert out.read_bytes() == b"not a checkpoint"
+
+
+def test_5_force_on_an_old_fit_folder_keeps_the_users_files(tmp_path):
+    """A fit folder from before owner files (fit_state.npz, no .mgan-output.json): --force
+    replaces mgan-fit's files only; a file of the user's is reported, not deleted."""
+    from mgan_training.fit_cli import _legacy_fit
+    old = tmp_path / "fit"
+    (old / "maps").mkdir(parents=True)
+    (old / "fit_state.npz").write_bytes(b"x")
+    (old / "maps" / "albedo.png").write_bytes(b"x")
+    assert _legacy_fit(old) == ["fit_state.npz", "maps/albedo.png"]
+    assert O.check_target(old, "mgan-fit", force=True, legacy=_legacy_fit) == "replace"
+    (old / "my_notes.txt").write_text("mine")
+    with pytest.raises(Exception, match="my_notes.txt"):
+        O.check_target(old, "mgan-fit", force=True, legacy=_legacy_fit)
+    assert (old / "my_notes.txt").read_text() == "mine"

@@ -732,15 +732,25 @@ def _embed_only(ctx: _Context) -> int:
     return 2 if ctx.abort.is_set() else 0
 
 
+# what a fit folder written before owner files existed can hold: only these count as ours
+LEGACY_FIT_FILES = ("latent.npz", STATE_FILE, "report.json", "summary.png", "index.html",
+                    "embed.json", "embedding.png")
+LEGACY_FIT_FOLDERS = ("maps", "maps_latent", "renders", "maps16")
+
+
 def _legacy_fit(out: Path) -> list[str] | None:
-    """A fit folder written before owner files existed: its report or fit state says so."""
+    """A fit folder written before owner files existed (its report or fit state says so):
+    the files mgan-fit writes there. Anything else in it counts as the user's."""
     rep = out / "report.json"
     try:
         ours = rep.is_file() and json.loads(rep.read_text(encoding="utf-8")).get(
             "format") in (REPORT_FORMAT, "mgan-embed-report")
     except (OSError, ValueError, AttributeError):
         ours = False
-    return files_under(out) if ours or (out / STATE_FILE).is_file() else None
+    if not (ours or (out / STATE_FILE).is_file()):
+        return None
+    return [f for f in files_under(out)
+            if f in LEGACY_FIT_FILES or f.split("/", 1)[0] in LEGACY_FIT_FOLDERS]
 
 
 def _check_out(out: Path, args, inputs=()) -> str:
@@ -878,18 +888,19 @@ def _run(args) -> int:
     jobs = [] if args.embed else _prepare_jobs(args, resolution)   # all validated before any work
     use_features = not (args.feature_weight == 0) and not args.embed
     extractor = load_feature_extractor(args.vgg, pool=args.vgg_pool) if use_features else None
+    ctx = _Context(args=args, device=device, precision=args.precision, clamps=clamps,
+                   extractor=extractor, G=G, ckpt_latents=ckpt_latents, model_path=model_path,
+                   model_sha256=sha, quiet=args.quiet, rank=rank)
+    ctx.embed_mode = embed_mode
+    for job in jobs:                  # a refused --resume fails before the precision probe
+        _check_provenance(ctx, job)
     # bf16 only where native and measured faster here, on this model and loss
     probe = F.precision_probe(G, extractor, device, channels_last=args.channels_last) \
         if G is not None and args.precision == "auto" else None
-    precision, why = F.choose_precision(args.precision, device, resolution, probe)
+    ctx.precision, ctx.precision_reason = F.choose_precision(args.precision, device, resolution,
+                                                             probe)
     if args.precision == "auto":
-        log.info("precision auto -> %s: %s", precision, why)
-    ctx = _Context(args=args, device=device, precision=precision, clamps=clamps, extractor=extractor,
-                   G=G, ckpt_latents=ckpt_latents, model_path=model_path, model_sha256=sha,
-                   quiet=args.quiet, rank=rank, precision_reason=why)
-    ctx.embed_mode = embed_mode
-    for job in jobs:
-        _check_provenance(ctx, job)
+        log.info("precision auto -> %s: %s", ctx.precision, ctx.precision_reason)
     with _sigint_to(ctx.abort, quiet=args.quiet):
         if G is not None:
             names = ["mean"] if args.embed or args.init_maps or args.init == "mean" else \
@@ -925,7 +936,8 @@ def auto_threads() -> int:
     """CPU cores not busy now, measured over 0.3 s from ``/proc/stat`` (not the load average,
     which still counts a job that ended a minute ago), at least 1."""
     from mgan_runtime.sysinfo import free_cores
-    return free_cores()
+    # ranks of one torchrun job on this host decide at the same moment: share the free cores
+    return free_cores(processes=int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1))
 
 
 def _threads(value: str) -> int:
