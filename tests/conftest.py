@@ -1,7 +1,10 @@
-"""Pytest configuration: the gpu marker skips without CUDA; a seeded rng fixture."""
+"""Pytest configuration: the gpu marker skips without CUDA, the needs_shared marker without
+../shared; a seeded rng fixture."""
 
 import numpy as np
 import pytest
+
+from helpers import require_shared
 
 
 def pytest_collection_modifyitems(config, items):
@@ -14,6 +17,11 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "gpu" in item.keywords and not has_cuda:
             item.add_marker(skip)
+
+
+def pytest_runtest_setup(item):
+    for mark in item.iter_markers("needs_shared"):
+        require_shared(*mark.args)
 
 
 @pytest.fixture

@@ -1,14 +1,39 @@
 """Test helpers shared by several test files (importable: tests/ is on pytest's pythonpath)."""
 
+import os
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+# vendored with the tests: a few CC0 materials of the shared library, downscaled to 128 px
+# (tests/data/README.md says where they come from)
+MATERIALS = REPO / "tests" / "data" / "materials"
+# beside the repository on the project's machines and in CI, absent from a plain clone
 SHARED = REPO.parent / "shared" / "data"
 YELLOW_BOX = SHARED / "captures" / "yellow_box"
-MATERIALS = SHARED / "materials"
+SHARED_MATERIALS = SHARED / "materials"
 FORMATS = SHARED / "formats"
+
+
+def require_shared(*paths):
+    """Skip the calling test with one line naming the first missing path of ``../shared``.
+
+    Under ``MGAN_REQUIRE_SHARED=1`` (set by ``.ci/run``, which has ``../shared``) a missing
+    path fails the test instead, so that CI never skips a test that is meant to run there.
+    """
+    for p in map(Path, paths):
+        if not p.exists():
+            message = f"needs {os.path.relpath(p, REPO)} (the shared data beside the repository)"
+            if os.environ.get("MGAN_REQUIRE_SHARED") == "1":
+                pytest.fail(message + ", required here (MGAN_REQUIRE_SHARED=1)", pytrace=False)
+            pytest.skip(message)
+
+
+def needs_shared(*paths):
+    """Marker: the test runs only where every path exists (see :func:`require_shared`)."""
+    return pytest.mark.needs_shared(*paths)
 
 
 def random_maps(rng, n=1, size=32, dtype=np.float32):
@@ -21,6 +46,7 @@ def random_maps(rng, n=1, size=32, dtype=np.float32):
 
 def yellow_box_geometry():
     import json
+    require_shared(YELLOW_BOX / "optim_latent_256.json")
     d = json.loads((YELLOW_BOX / "optim_latent_256.json").read_text())
     return (np.array(d["camera_pos"]), np.array(d["light_pos"]),
             np.array(d["light_pow"], float), float(d["im_size"]))

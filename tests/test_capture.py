@@ -6,12 +6,13 @@ import shutil
 import numpy as np
 import pytest
 
-from helpers import YELLOW_BOX, yellow_box_geometry
+from helpers import YELLOW_BOX, needs_shared, yellow_box_geometry
 from mgan_runtime.capture import Capture, grid_views, load_capture, save_capture
 from mgan_runtime.errors import CaptureError
 from mgan_runtime.fileio import write_image
 
 
+@needs_shared(YELLOW_BOX)
 def test_yellow_box_json_capture():
     cap = load_capture(YELLOW_BOX, 256)
     cam, light, power, size = yellow_box_geometry()
@@ -87,6 +88,7 @@ def test_bad_txt_captures(tmp_path, rng, damage, message):
         load_capture(tmp_path, 16)
 
 
+@needs_shared(YELLOW_BOX)
 def test_bad_json_captures(tmp_path):
     shutil.copytree(YELLOW_BOX, tmp_path / "yb", ignore=shutil.ignore_patterns("0[2-8].png"))
     with pytest.raises(CaptureError, match="image 02.png not found"):
@@ -122,6 +124,7 @@ def test_views_are_in_numeric_order(tmp_path, rng):
         load_capture(tmp_path / "c", None)
 
 
+@needs_shared(YELLOW_BOX)
 @pytest.mark.parametrize("patch,message", [
     ({"idx": 5}, "idx must be a list"),
     ({"idx": [0, 12]}, "idx 12 has no camera_pos row"),

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from helpers import REPO, YELLOW_BOX
+from helpers import MATERIALS, REPO, YELLOW_BOX, needs_shared
 from mgan_runtime.capture import load_capture
 from mgan_runtime.cli import main
 from mgan_runtime import maps as M
@@ -32,7 +32,7 @@ def test_rerender_the_bundled_example(tmp_path, capsys):
 
 def test_synthetic_grid_capture_round_trip(tmp_path):
     out = tmp_path / "syn"
-    src = REPO.parent / "shared/data/materials/ambientcg/Metal012"
+    src = MATERIALS / "ambientcg/Metal012"
     assert main([str(src), "--resolution", "64", "--views", "grid3x3", "--image-size",
                  "6.848", "--distance", "16", "--out", str(out), "--save-capture", "-q"]) == 0
     cap = load_capture(out, 64)
@@ -57,6 +57,7 @@ def test_synthetic_grid_capture_round_trip(tmp_path):
     assert json.loads((again / "metrics.json").read_text())["mean_rmse"] < 0.003
 
 
+@needs_shared(YELLOW_BOX)
 def test_real_capture_metrics_are_reported(tmp_path):
     """A grey flat material against yellow_box: a large, finite error per view."""
     maps = np.zeros((9, 32, 32), np.float32)

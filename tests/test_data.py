@@ -12,7 +12,7 @@ from mgan_runtime.mapio import load_maps
 from mgan_runtime.render import render_flash
 from mgan_training import data as D
 from mgan_training import procedural as P
-from helpers import FORMATS, MATERIALS
+from helpers import FORMATS, MATERIALS, SHARED_MATERIALS, needs_shared
 
 CAM = np.array([[0.0, 0.0, 16.0]])
 DESCHAINTRE = FORMATS / "deschaintre2018-single-5maps"
@@ -238,14 +238,16 @@ def test_shared_library_handful():
 
 
 @pytest.mark.slow
+@needs_shared(SHARED_MATERIALS)
 def test_shared_library_all():
-    ds = D.MapFolderDataset(MATERIALS, 128, seed=0)
+    ds = D.MapFolderDataset(SHARED_MATERIALS, 128, seed=0)
     assert ds.num_materials == 70, ds.failures
     for i in range(70):
         x = ds[i]
         assert x.shape == (9, 128, 128) and x.min() >= -1 and x.max() <= 1
 
 
+@needs_shared(DESCHAINTRE)
 def test_deschaintre_dataset():
     ds = D.DeschaintreDataset(DESCHAINTRE, 256, seed=0, augment=D.NO_AUGMENT)
     assert len(ds) == 15 and ds.tile_size == 256

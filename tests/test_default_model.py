@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import MATERIALS, REPO
+from helpers import REPO, SHARED_MATERIALS, needs_shared
 
 from mgan_runtime.model import Model
 from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint
@@ -52,6 +52,7 @@ def test_bundle_matches_checkpoint(model):
     np.testing.assert_allclose(w, w_t, atol=1e-4)
 
 
+@needs_shared(SHARED_MATERIALS / "index.csv")
 def test_heldout_list_names_shared_materials(model):
     """HELDOUT.csv (what scripts/train_default.sh leaves out of the training library) names real
     materials of the shared library: 8 for the model card's embedding, the rest for the fit
@@ -59,7 +60,7 @@ def test_heldout_list_names_shared_materials(model):
     held = list(csv.DictReader(open(DEFAULT / "HELDOUT.csv", newline="")))
     assert sum("model card embedding" in r["use"] for r in held) == 8
     assert sum("fit quality" in r["use"] for r in held) >= 8
-    index = {(r["source"], r["material"]) for r in csv.DictReader(open(MATERIALS / "index.csv", newline=""))}
+    index = {(r["source"], r["material"]) for r in csv.DictReader(open(SHARED_MATERIALS / "index.csv", newline=""))}
     for r in held:
         assert (r["source"], r["material"]) in index, r
     opts = model[1]["training_options"]

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from helpers import FORMATS, MATERIALS, random_maps
+from helpers import FORMATS, MATERIALS, needs_shared, random_maps
 from mgan_runtime import maps as M
 from mgan_runtime.errors import MapsError
 from mgan_runtime.fileio import read_image, write_image
@@ -81,6 +81,7 @@ def test_numpy_files(tmp_path, rng):
         load_maps(tmp_path / "two.npz")
 
 
+@needs_shared(FORMATS / "deschaintre2018-single-5maps")
 def test_deschaintre_tiles_match_their_own_render():
     """Tile 0 of a Deschaintre-2018 image is a flash render of the other four: our decoding
     (OpenGL normals, linear roughness) explains it better than the alternatives."""

@@ -9,7 +9,7 @@ specular lobes at the lowest roughness of both clamp presets.
 import numpy as np
 import pytest
 
-from helpers import YELLOW_BOX
+from helpers import YELLOW_BOX, require_shared
 from mgan_runtime import maps as M
 from mgan_runtime.render import render_flash, render_flash_vjp
 
@@ -144,8 +144,7 @@ def test_strong_specular_golden_pixels(backend, t_rough):
 
 
 def yellow_box_views():
-    if not YELLOW_BOX.is_dir():
-        pytest.skip(f"needs {YELLOW_BOX} (the shared data folder beside the repository)")
+    require_shared(YELLOW_BOX)
     from mgan_runtime.capture import load_capture
     cap = load_capture(YELLOW_BOX, 32)
     return cap.camera_pos, cap.image_size
