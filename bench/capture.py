@@ -37,6 +37,7 @@ def _material(rng: np.random.Generator, res: int) -> np.ndarray:
 
 def main(argv=None) -> int:
     import cv2
+
     from mgan_runtime import rectify as RC
     from mgan_runtime.render import render_flash
 

@@ -25,14 +25,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from fit_quality import LIBRARY, heldout_library  # noqa: E402  (bench/ is on sys.path)
 
 from mgan_runtime import maps as M
 from mgan_runtime.errors import MganError
 from mgan_runtime.fileio import resize, write_image
 from mgan_runtime.mapio import load_maps
 from mgan_training import fit as F
-
-from fit_quality import LIBRARY, heldout_library  # noqa: E402  (bench/ is on sys.path)
 
 
 def main(argv=None) -> int:

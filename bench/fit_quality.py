@@ -312,7 +312,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", help="checkpoint (default models/default/)")
     p.add_argument("--iters", type=int, default=2000)
-    p.add_argument("--procedural", type=int, default=11, help="procedural materials (default: one per family)")
+    p.add_argument("--procedural", type=int, default=11,
+                   help="procedural materials (default: one per family)")
     p.add_argument("--library", help="comma-separated source/material of the shared library "
                    "(default: the fit-quality rows of models/default/HELDOUT.csv)")
     p.add_argument("--vgg", help="VGG-19 weights (else MGAN_VGG, hub cache, or the fallback)")

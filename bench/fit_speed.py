@@ -50,8 +50,14 @@ from torch import nn
 
 from mgan_runtime.capture import Capture, grid_views
 from mgan_runtime.sysinfo import cpu_has_native_bf16, cpu_info, free_cores
-from mgan_training.fit import (FitConfig, Views, choose_precision, fit_latent, mean_latent,
-                               precision_probe)
+from mgan_training.fit import (
+    FitConfig,
+    Views,
+    choose_precision,
+    fit_latent,
+    mean_latent,
+    precision_probe,
+)
 from mgan_training.networks import Generator, GeneratorConfig
 from mgan_training.render import clamp_maps, render_flash
 from mgan_training.vgg import VGG19_CONVS, VGGFeatures, load_vgg_state, random_vgg_state

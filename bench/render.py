@@ -34,6 +34,7 @@ def main():
     args = ap.parse_args()
 
     import torch
+
     from mgan_runtime.render import render_flash, render_flash_vjp
     from mgan_training import render as TR
 
@@ -49,9 +50,9 @@ def main():
     n = len(cam)
     res = {}
     for name, light in (("collocated", cam), ("separate_light", light_sep)):
-        np_ms = timeit(lambda: render_flash(maps, cam, light, 1500, 10.88), args.repeats)
+        np_ms = timeit(lambda light=light: render_flash(maps, cam, light, 1500, 10.88), args.repeats)
         with torch.no_grad():
-            t_ms = timeit(lambda: TR.render_flash(maps_t, cam, light, 1500, 10.88),
+            t_ms = timeit(lambda light=light: TR.render_flash(maps_t, cam, light, 1500, 10.88),
                           args.repeats)
         res[name] = {"numpy_ms_per_view": 1e3 * np_ms / n, "torch_ms_per_view": 1e3 * t_ms / n,
                      "torch_over_numpy": t_ms / np_ms}

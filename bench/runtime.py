@@ -31,6 +31,7 @@ and the load average.
 """
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -96,8 +97,13 @@ def baked_synthesis_onnx(G, w_plus, path):
 
     from mgan_export.onnx_export import parity_inputs
     from mgan_runtime.latent import noise_name
-    from mgan_training.networks import (DEMOD_EPS, LRELU_GAIN, LRELU_SLOPE, fir_filter,
-                                        fir_upsample_2x)
+    from mgan_training.networks import (
+        DEMOD_EPS,
+        LRELU_GAIN,
+        LRELU_SLOPE,
+        fir_filter,
+        fir_upsample_2x,
+    )
 
     class BakedConv(nn.Module):
         def __init__(self, layer, w):  # w [w_dim]
@@ -322,8 +328,9 @@ def main():
         print(json.dumps(res, indent=2))
         return
 
-    import torch
     import onnxruntime as ort
+    import torch
+
     from mgan_export.onnx_export import parity_inputs
     from mgan_runtime.latent import noise_name
     from mgan_training.networks import Generator, GeneratorConfig, count_parameters
@@ -385,12 +392,12 @@ def main():
             fns = torch_fns(wp, noise, bf16=not large)
             if not large:
                 for k, s in sessions.items():
-                    fns[k] = (lambda s: lambda: s.run(None, feeds))(s)
+                    fns[k] = functools.partial(s.run, None, feeds)
                 if args.baked:
                     baked_feeds = {n: feeds[n] for n in names}
-                    fns["ort_baked_all"] = lambda: baked_sess.run(None, baked_feeds)
+                    fns["ort_baked_all"] = functools.partial(baked_sess.run, None, baked_feeds)
             else:
-                fns[best_ort] = (lambda s: lambda: s.run(None, feeds))(sessions[best_ort])
+                fns[best_ort] = functools.partial(sessions[best_ort].run, None, feeds)
             ts = interleaved(fns, args.repeats_large if large else args.repeats,
                              warmup=not large)
             row = {k: stats(v) for k, v in ts.items()}

@@ -32,6 +32,7 @@ def _sync(device):
 def measure(config_name, batch, variants, iters, warmup, device):
     """Phase times (median seconds) of each variant (precision, channels_last)."""
     import torch
+
     from mgan_training import train as T
 
     G_cfg, D_cfg, base = T.CONFIGS[config_name]

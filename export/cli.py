@@ -49,6 +49,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def body() -> int:
         from mgan_runtime import maps as M
+
         from .onnx_export import export_bundle  # torch is imported here, after --help
         clamps = {"paper": M.PAPER_CLAMPS, "new": M.NEW_CODE_CLAMPS, "full": M.FULL_RANGE}
         man = export_bundle(args.checkpoint, args.out, name=args.name, opset=args.opset,

@@ -44,9 +44,10 @@ import subprocess
 import tempfile
 import time
 import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -55,8 +56,14 @@ from torch import nn
 from mgan_runtime import maps as M
 from mgan_runtime.errors import CheckpointError, ModelError
 from mgan_runtime.latent import noise_name
-from mgan_runtime.model import (BUNDLE_FORMAT, BUNDLE_VERSION, MANIFEST, graph_digest,
-                                manifest_digest, sha256_file)
+from mgan_runtime.model import (
+    BUNDLE_FORMAT,
+    BUNDLE_VERSION,
+    MANIFEST,
+    graph_digest,
+    manifest_digest,
+    sha256_file,
+)
 from mgan_runtime.outputs import check_target, owner, staged_output
 from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint, validate_latents
 from mgan_training.digest import weights_digest
@@ -176,6 +183,7 @@ def _git_commit() -> str | None:
 def _producer(opset: int) -> dict:
     import onnx
     import onnxruntime as ort
+
     import mgan_runtime
     import mgan_training
     return {"mgan_export": __version__, "mgan_training": getattr(mgan_training, "__version__", ""),

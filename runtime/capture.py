@@ -80,7 +80,7 @@ class Capture:
     def resolution(self) -> int:
         return int(self.images.shape[-1])
 
-    def select(self, indices) -> "Capture":
+    def select(self, indices) -> Capture:
         """A capture with only the views ``indices`` (in that order)."""
         idx = [int(i) for i in indices]
         bad = [i for i in idx if not 0 <= i < self.num_views]

@@ -27,8 +27,14 @@ from pathlib import Path
 import numpy as np
 
 from . import maps as M
-from .capture import DEFAULT_LIGHT_POWER, Capture, grid_views, load_capture, orbit_views, \
-    save_capture
+from .capture import (
+    DEFAULT_LIGHT_POWER,
+    Capture,
+    grid_views,
+    load_capture,
+    orbit_views,
+    save_capture,
+)
 from .cliutil import run_cli, setup_logging
 from .errors import MganError, ModelError
 from .fileio import resize, write_image, write_json
@@ -463,7 +469,8 @@ def _write_html(args, maps, clamps, image_size, power, views, latent, model, met
     title = src.stem if src.is_file() else src.name
     if title in ("maps", "maps16", "16bit", "maps_latent", "latent") and src.parent.name:
         title = f"{src.parent.name}/{title}"          # out/<capture>/maps: name the capture
-    return write_viewer(target if target is not None else args.html, maps, image_size=image_size, light_power=power,
+    return write_viewer(target if target is not None else args.html, maps, image_size=image_size,
+                        light_power=power,
                         views=views, clamps=clamps, title=title, source=str(args.source),
                         info=info)
 

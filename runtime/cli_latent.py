@@ -16,8 +16,19 @@ import numpy as np
 
 from . import maps as M
 from .capture import load_capture
-from .cli import (_write_video, add_force, clamps_extra, image_grid, latent_clamps, latent_maps,
-                  load_model, material_row, single_material, video_target, view_metrics)
+from .cli import (
+    _write_video,
+    add_force,
+    clamps_extra,
+    image_grid,
+    latent_clamps,
+    latent_maps,
+    load_model,
+    material_row,
+    single_material,
+    video_target,
+    view_metrics,
+)
 from .cliutil import parse_index_list, progress_bar
 from .errors import MganError
 from .fileio import write_image, write_json

@@ -8,7 +8,7 @@ viewer's SVG loss curve (:mod:`mgan_runtime.viewer`), so that both show the same
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -171,6 +171,7 @@ def stored_clamps(extra: dict, where: str = "latent"):
         LatentError: not JSON, or ranges that are not ``-1 <= lo < hi <= 1``.
     """
     import json
+
     from . import maps as M
     from .errors import MapsError
     try:

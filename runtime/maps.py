@@ -72,7 +72,7 @@ class Clamps:
         return {k: list(v) for k, v in self.__dict__.items()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Clamps":
+    def from_dict(cls, d: dict) -> Clamps:
         """Clamps from ``{"albedo": [lo, hi], ...}`` (all four ranges).
 
         Raises:

@@ -272,7 +272,7 @@ class SessionOptions:
     spinning: bool = True            # idle intra-op threads spin-wait (onnxruntime's default)
 
     @classmethod
-    def for_model(cls, synthesis_bytes: int) -> "SessionOptions":
+    def for_model(cls, synthesis_bytes: int) -> SessionOptions:
         """The measured choice (``bench/runtime.py --cli``, 2-core CPU): for a small graph
         (the default bundle, 0.48 M parameters) one thread and basic optimization (session
         creation plus one synthesis 33 ms vs 116 ms with the defaults under load); for larger
@@ -298,7 +298,7 @@ class Model:
 
     @classmethod
     def load(cls, bundle: str | os.PathLike, providers=None,
-             options: SessionOptions | None = None) -> "Model":
+             options: SessionOptions | None = None) -> Model:
         """Load and validate a bundle: one onnxruntime session per graph.
 
         Args:

@@ -31,8 +31,8 @@ import json
 import os
 import secrets
 import shutil
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Callable, Iterable
 
 from .errors import MganError
 
@@ -84,7 +84,7 @@ def files_under(folder: str | os.PathLike) -> list[str]:
     """Relative POSIX paths of the files under ``folder`` (the markers left out), sorted."""
     folder = Path(folder)
     out = []
-    for root, dirs, files in os.walk(folder):
+    for root, _dirs, files in os.walk(folder):
         for f in files:
             rel = (Path(root) / f).relative_to(folder).as_posix()
             if rel not in _MARKERS:

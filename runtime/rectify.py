@@ -38,9 +38,9 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -79,7 +79,7 @@ class RectifyConfig:
     warn_saturated: float = 0.05      # kept photos with more clipped get a warning
     min_calibration_photos: int = 3   # photos needed to calibrate without --intrinsics
 
-    def validate(self) -> "RectifyConfig":
+    def validate(self) -> RectifyConfig:
         """Raise :class:`MarkerError` for impossible values; return ``self``."""
         def bad(what, value, expected):
             raise MarkerError(f"{what} must be {expected}, found {value}")
@@ -150,7 +150,7 @@ class Intrinsics:
                 "image_size": [int(self.width), int(self.height)],
                 "source": self.source}
 
-    def for_size(self, width: int, height: int) -> "Intrinsics":
+    def for_size(self, width: int, height: int) -> Intrinsics:
         """The same camera at another photo size of the same aspect (a resized photo)."""
         if (width, height) == (self.width, self.height):
             return self

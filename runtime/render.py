@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import maps as M
-from .errors import MapsError, CaptureError
+from .errors import CaptureError, MapsError
 
 EPS = 1e-6                   # the official epsilon in D, G (k) and the specular denominator
 FRESNEL_A = -5.55473         # Schlick spherical-Gaussian exponent: 2^((A v.h + B) v.h)

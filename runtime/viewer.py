@@ -34,17 +34,17 @@ import json
 import math
 import os
 import zlib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
 from . import maps as M
 from .capture import DEFAULT_LIGHT_POWER, Capture
 from .errors import MganError
-from .fileio import encode_image, write_text
 from .figures import finite_positive, linear_ticks, log_ticks, tick_label
+from .fileio import encode_image, write_text
 
 ASSETS = Path(__file__).resolve().parent
 VIEWER_FILE = "index.html"

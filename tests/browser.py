@@ -53,7 +53,7 @@ class BrowserError(RuntimeError):
 class Page:
     """One tab, attached through a flat DevTools session."""
 
-    def __init__(self, browser: "Browser", session: str):
+    def __init__(self, browser: Browser, session: str):
         self.browser = browser
         self.session = session
         self.requests: list[str] = []          # every URL the page requested
@@ -135,7 +135,7 @@ class Browser:
         self.events_seen: list[dict] = []
         self.pages: dict[str, Page] = {}
 
-    def __enter__(self) -> "Browser":
+    def __enter__(self) -> Browser:
         self.profile = tempfile.mkdtemp(prefix="mgan-chromium-")
         to_child_r, to_child_w = os.pipe()
         from_child_r, from_child_w = os.pipe()

@@ -23,6 +23,7 @@ def small_config(**overrides):
 def small_generator(seed: int = 0, **overrides):
     """A random small :class:`Generator` in eval mode (deterministic for a seed)."""
     import torch
+
     from mgan_training.networks import Generator
     torch.manual_seed(seed)
     G = Generator(small_config(**overrides))

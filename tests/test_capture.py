@@ -6,10 +6,11 @@ import shutil
 import numpy as np
 import pytest
 
-from helpers import YELLOW_BOX, needs_shared, yellow_box_geometry
 from mgan_runtime.capture import Capture, grid_views, load_capture, save_capture
 from mgan_runtime.errors import CaptureError
 from mgan_runtime.fileio import write_image
+
+from helpers import YELLOW_BOX, needs_shared, yellow_box_geometry
 
 
 @needs_shared(YELLOW_BOX)

@@ -159,6 +159,7 @@ def test_a_refined_latent_renders_its_refined_maps(bundle, samples, tmp_path):
 
 def test_manifest_with_bad_graphs_is_one_error(bundle, tmp_path):
     import shutil
+
     from mgan_runtime.errors import ModelError
     b = tmp_path / "b"
     shutil.copytree(bundle[0], b)

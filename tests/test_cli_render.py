@@ -7,12 +7,13 @@ import sys
 import numpy as np
 import pytest
 
-from helpers import MATERIALS, REPO, YELLOW_BOX, needs_shared
+from mgan_runtime import maps as M
 from mgan_runtime.capture import load_capture
 from mgan_runtime.cli import main
-from mgan_runtime import maps as M
 from mgan_runtime.fileio import read_image, write_image
 from mgan_runtime.mapio import load_maps
+
+from helpers import MATERIALS, REPO, YELLOW_BOX, needs_shared
 
 EXAMPLE = REPO / "examples" / "metalplates006"
 

@@ -12,6 +12,7 @@ from mgan_runtime.mapio import load_maps
 from mgan_runtime.render import render_flash
 from mgan_training import data as D
 from mgan_training import procedural as P
+
 from helpers import FORMATS, MATERIALS, SHARED_MATERIALS, needs_shared
 
 CAM = np.array([[0.0, 0.0, 16.0]])

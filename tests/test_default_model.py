@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import REPO, SHARED_MATERIALS, needs_shared
-
 from mgan_runtime.model import Model
 from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint
 from mgan_training.digest import weights_digest
 from mgan_training.fit_cli import resolve_model_path
+
+from helpers import REPO, SHARED_MATERIALS, needs_shared
 
 DEFAULT = REPO / "models" / "default"
 
@@ -60,7 +60,8 @@ def test_heldout_list_names_shared_materials(model):
     held = list(csv.DictReader(open(DEFAULT / "HELDOUT.csv", newline="")))
     assert sum("model card embedding" in r["use"] for r in held) == 8
     assert sum("fit quality" in r["use"] for r in held) >= 8
-    index = {(r["source"], r["material"]) for r in csv.DictReader(open(SHARED_MATERIALS / "index.csv", newline=""))}
+    with open(SHARED_MATERIALS / "index.csv", newline="") as f:
+        index = {(r["source"], r["material"]) for r in csv.DictReader(f)}
     for r in held:
         assert (r["source"], r["material"]) in index, r
     opts = model[1]["training_options"]

@@ -10,8 +10,6 @@ torch = pytest.importorskip("torch")
 onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 
-from helpers_export import make_small_bundle, make_small_checkpoint, small_generator  # noqa: E402
-
 from mgan_export import cli  # noqa: E402
 from mgan_export.onnx_export import export_bundle  # noqa: E402
 from mgan_runtime import maps as M  # noqa: E402
@@ -20,6 +18,8 @@ from mgan_runtime.latent import Latent, load_latent, noise_name, save_latent  # 
 from mgan_runtime.model import Model, graph_digest, manifest_digest, sha256_file  # noqa: E402
 from mgan_training.checkpoint import load_checkpoint, load_generator  # noqa: E402
 from mgan_training.digest import weights_digest  # noqa: E402
+
+from helpers_export import make_small_bundle, make_small_checkpoint, small_generator  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -27,8 +27,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import REPO
 from mgan_runtime import outputs as O
+
+from helpers import REPO
 
 PY = sys.executable
 ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")

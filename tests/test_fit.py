@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import REPO
 from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture, grid_views, load_capture, save_capture
 from mgan_runtime.errors import MganError, ModelError
@@ -27,6 +26,8 @@ from mgan_training import vgg as V
 from mgan_training.checkpoint import save_checkpoint
 from mgan_training.networks import TOY_CONFIG, toy_generator
 from mgan_training.render import render_flash
+
+from helpers import REPO
 
 EXAMPLE = REPO / "examples" / "metalplates006"
 SMALL = TOY_CONFIG
@@ -648,7 +649,8 @@ def test_bench_fit_quality_smoke(files, tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     res = subprocess.run([sys.executable, str(REPO / "bench" / "fit_quality.py"), "--model",
                           str(files["ckpt"]), "--iters", "2", "--procedural", "11", "--library",
-                          "ambientcg/Metal012,polyhaven/denim_fabric", "--threads", "1"], capture_output=True, text=True,
+                          "ambientcg/Metal012,polyhaven/denim_fabric", "--threads", "1"],
+                         capture_output=True, text=True,
                          timeout=300, env=env)
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)

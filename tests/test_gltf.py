@@ -8,10 +8,11 @@ import subprocess
 import numpy as np
 import pytest
 
-from helpers import REPO, random_maps
 from mgan_runtime import maps as M
 from mgan_runtime.fileio import read_image
 from mgan_runtime.gltf import write_gltf
+
+from helpers import REPO, random_maps
 
 NODE_MODULES = [REPO / ".ci" / "npm" / "node_modules", REPO / "node_modules"]
 

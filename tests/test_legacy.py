@@ -89,7 +89,8 @@ _BUFFERS = ("truncation.", ".kernel", ".noise")
 
 
 def _trainable(sd):
-    return sum(v.numel() for k, v in sd.items() if not any(k.startswith(b) or k.endswith(b) for b in _BUFFERS))
+    return sum(v.numel() for k, v in sd.items()
+               if not any(k.startswith(b) or k.endswith(b) for b in _BUFFERS))
 
 
 def authors_synthesis(sd, w_plus, noise):

@@ -5,12 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from helpers import FORMATS, MATERIALS, needs_shared, random_maps
 from mgan_runtime import maps as M
 from mgan_runtime.errors import MapsError
 from mgan_runtime.fileio import read_image, write_image
 from mgan_runtime.mapio import load_maps, save_maps, tex_strip
 from mgan_runtime.render import render_flash
+
+from helpers import FORMATS, MATERIALS, needs_shared, random_maps
 
 
 def test_save_load_round_trip_8_and_16_bit(tmp_path, rng):
@@ -92,7 +93,7 @@ def test_deschaintre_tiles_match_their_own_render():
         t = load_maps(f)
         assert t.shape == (9, 256, 256)
 
-        def err(m):
+        def err(m, photo=photo):
             return min(np.sqrt(np.mean((render_flash(m, [(0, 0, 2.414)], [(0, 0, 2.414)], p,
                                                      2.0, clamps=M.FULL_RANGE)[0] - photo) ** 2))
                        for p in (4, 8, 16))

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from helpers import random_maps
 from mgan_runtime import maps as M
 from mgan_runtime.errors import MapsError
+
+from helpers import random_maps
 
 
 def test_decode_matches_the_contract():

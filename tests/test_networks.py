@@ -15,8 +15,8 @@ from mgan_training.networks import (
     GeneratorConfig,
     ModulatedConv,
     count_parameters,
-    fir_upsample_2x,
     fir_kernel_2d,
+    fir_upsample_2x,
     make_noise,
     minibatch_std,
 )

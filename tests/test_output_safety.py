@@ -10,13 +10,14 @@ import shutil
 import numpy as np
 import pytest
 
-from helpers import REPO
 from mgan_runtime import outputs as O
 from mgan_runtime.capture import load_capture, save_capture
 from mgan_runtime.cli import main as render_main
 from mgan_runtime.errors import CaptureError, LatentError, MapsError, ModelError
 from mgan_runtime.latent import Latent, load_latent, save_latent
 from mgan_runtime.mapio import load_maps
+
+from helpers import REPO
 
 EXAMPLE = REPO / "examples" / "metalplates006"
 MAPS = EXAMPLE / "maps"
@@ -379,6 +380,7 @@ def test_9_fit_config_refuses_nan_and_zero_weights():
 def test_10_fractional_snapshot_kimg_gives_one_file_per_snapshot(tmp_path):
     pytest.importorskip("torch")
     import dataclasses
+
     from mgan_training import train as T
     from mgan_training.fit_cli import resolve_model_path
     G, D, cfg = T.CONFIGS["tiny"]

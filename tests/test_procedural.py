@@ -8,6 +8,7 @@ import pytest
 
 from mgan_runtime import maps as M
 from mgan_training import procedural as P
+
 from helpers import REPO
 
 SIZE = 128
@@ -61,14 +62,15 @@ def test_deterministic_and_seed_dependent(family):
 
 
 def test_no_global_rng_use():
-    np.random.seed(0)
-    state = np.random.get_state()[1].copy()
+    # the legacy global RNG on purpose: the test checks that nothing draws from it
+    np.random.seed(0)  # noqa: NPY002
+    state = np.random.get_state()[1].copy()  # noqa: NPY002
     a = P.sample_material(48, 5)
-    np.random.seed(99)
+    np.random.seed(99)  # noqa: NPY002
     b = P.sample_material(48, 5)
-    np.random.seed(0)
+    np.random.seed(0)  # noqa: NPY002
     assert np.array_equal(a, b)
-    assert np.array_equal(np.random.get_state()[1], state)
+    assert np.array_equal(np.random.get_state()[1], state)  # noqa: NPY002
 
 
 def test_family_drawn_from_seed():

@@ -3,12 +3,13 @@
 import numpy as np
 import pytest
 
-from helpers import REPO
 from mgan_runtime import maps as M
 from mgan_runtime.capture import load_capture
 from mgan_runtime.errors import MganError
 from mgan_runtime.mapio import load_maps
 from mgan_runtime.refine import RefineConfig, refine_maps
+
+from helpers import REPO
 
 EXAMPLE = REPO / "examples" / "metalplates006"
 

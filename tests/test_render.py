@@ -5,11 +5,12 @@ import pytest
 import scipy.optimize
 import torch
 
-from helpers import random_maps, yellow_box_geometry
 from mgan_runtime import maps as M
 from mgan_runtime.errors import CaptureError, MapsError
 from mgan_runtime.render import render_flash, render_flash_vjp
 from mgan_training import render as TR
+
+from helpers import random_maps, yellow_box_geometry
 
 # reference section 2.8: golden pixels of the official renderer (CPU, float32)
 GOLDEN = {

@@ -9,9 +9,10 @@ specular lobes at the lowest roughness of both clamp presets.
 import numpy as np
 import pytest
 
-from helpers import YELLOW_BOX, require_shared
 from mgan_runtime import maps as M
 from mgan_runtime.render import render_flash, render_flash_vjp
+
+from helpers import YELLOW_BOX, require_shared
 
 EPS = 1e-6
 

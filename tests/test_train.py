@@ -421,7 +421,8 @@ def test_killed_and_resumed_cli_run_equals_an_uninterrupted_one(tmp_path):
 def test_torchrun_cli_two_processes(tmp_path):
     out = tmp_path / "runs"
     r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
-                        "--nproc_per_node", "2", "-m", "mgan_training.train_cli", "--data", "procedural", "--config", "tiny",
+                        "--nproc_per_node", "2", "-m", "mgan_training.train_cli",
+                        "--data", "procedural", "--config", "tiny",
                         "--kimg", "0.04", "--workers", "0", "-q", "--outdir", str(out)],
                        env=_env(), capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]

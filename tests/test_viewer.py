@@ -16,13 +16,13 @@ import zlib
 import numpy as np
 import pytest
 
-from browser import Browser, find_chromium, net_log_page_requests, offsite_requests
-from helpers import random_maps
-
 from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture
 from mgan_runtime.render import render_flash
 from mgan_runtime.viewer import encode_maps, maps_as_textures, views_from_capture, write_viewer
+
+from browser import Browser, find_chromium, net_log_page_requests, offsite_requests
+from helpers import random_maps
 
 SIZE = 64               # a tiny material: 64 x 64 px, one canvas pixel per map pixel
 IMAGE_SIZE = 8.0        # cm
@@ -246,6 +246,7 @@ def test_summary_is_labelled(rng):
 
 def test_mgan_render_html(tmp_path, capsys):
     from mgan_runtime.cli import main
+
     from helpers import REPO
     example = REPO / "examples" / "metalplates006"
     assert main([str(example / "maps"), "--capture", str(example), "--resolution", "64",

@@ -26,8 +26,9 @@ from __future__ import annotations
 import logging
 import os
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 
@@ -111,14 +112,17 @@ def validate_latents(latents: Any, config: GeneratorConfig, source: str) -> dict
         if not isinstance(lat, Mapping) or set(lat) != {"w_plus", "noise"}:
             raise CheckpointError(f"{where} must be a dict with keys 'w_plus' and 'noise'")
         w = lat["w_plus"]
-        if not isinstance(w, torch.Tensor) or w.ndim != 3 or tuple(w.shape[1:]) != (config.num_ws, config.w_dim):
+        if (not isinstance(w, torch.Tensor) or w.ndim != 3
+                or tuple(w.shape[1:]) != (config.num_ws, config.w_dim)):
             found = list(w.shape) if isinstance(w, torch.Tensor) else type(w).__name__
-            raise CheckpointError(f"{where}: w_plus must be [N, {config.num_ws}, {config.w_dim}], got {found}")
+            raise CheckpointError(f"{where}: w_plus must be [N, {config.num_ws}, {config.w_dim}], "
+                                  f"got {found}")
         n = w.shape[0]
         noise = lat["noise"]
         if not isinstance(noise, (list, tuple)) or len(noise) != config.num_layers:
             found = len(noise) if isinstance(noise, (list, tuple)) else type(noise).__name__
-            raise CheckpointError(f"{where}: noise must be a list of {config.num_layers} tensors, got {found}")
+            raise CheckpointError(f"{where}: noise must be a list of {config.num_layers} tensors, "
+                                  f"got {found}")
         for i, (nz, shape) in enumerate(zip(noise, config.noise_shapes)):
             want = (n,) + shape[1:]
             if not isinstance(nz, torch.Tensor) or tuple(nz.shape) != want:

@@ -29,8 +29,9 @@ two latents for ``select_iterations`` iterations (Adam and the sign step are ele
 this is exactly two independent runs). On a CUDA device they are one batch of two latents (one
 generator, render and VGG pass for both); on the CPU, and when a batch runs out of memory, they
 are evaluated one after the other inside each iteration, with the same result and one
-optimizer step (on this CPU a batch of two took 7.8 s per iteration against 2 x 3.3 s). The start whose pixel loss,
-averaged over the last ``select_window`` iterations, is lower is kept and continues with its
+optimizer step (on this CPU a batch of two took 7.8 s per iteration against 2 x 3.3 s).
+The start whose pixel loss, averaged over the last ``select_window`` iterations, is lower is
+kept and continues with its
 optimizer state: the authors compared one noisy last-iteration value and threw the warm-up away
 (reference section 8, item 8). The warm-up counts towards ``iterations``.
 
@@ -65,8 +66,9 @@ import dataclasses
 import logging
 import math
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -284,7 +286,7 @@ class Views:
         return self._geometry[starts]
 
     @classmethod
-    def from_capture(cls, capture: Capture, device: torch.device | str = "cpu") -> "Views":
+    def from_capture(cls, capture: Capture, device: torch.device | str = "cpu") -> Views:
         """The views of a :class:`mgan_runtime.capture.Capture` (already selected and sized)."""
         f = dict(dtype=torch.float32, device=device)
         return cls(torch.as_tensor(capture.images, **f), torch.as_tensor(capture.camera_pos, **f),
@@ -812,7 +814,7 @@ class _LatentRows:
         return LatentCode(self.best_w[s:s + 1].detach().cpu().clone(),
                           [b[s:s + 1].detach().cpu().clone() for b in self.best_noise], self.names[s])
 
-    def select(self, k: int) -> "_LatentRows":
+    def select(self, k: int) -> _LatentRows:
         """A one-row copy of row ``k`` with its optimizer state, bests and history."""
         new = _LatentRows.__new__(_LatentRows)
         new.names = [self.names[k]]
@@ -1242,7 +1244,8 @@ def embed_maps(
 
             def objective(w_plus, noise, phase):
                 m = clamp_maps(_synth(Gx, w_plus, noise, cfg.fused_modconv), cfg.clamps)
-                err = sum((a - b).square().mean(dim=(1, 2, 3)) for a, b in zip(map_images(m), target_imgs)) / 4
+                err = sum((a - b).square().mean(dim=(1, 2, 3))
+                          for a, b in zip(map_images(m), target_imgs)) / 4
                 return err, err, torch.zeros_like(err)
 
             strategy = cfg.strategy if space == "w+n" else 1

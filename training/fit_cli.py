@@ -54,9 +54,9 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -592,7 +592,8 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
             bar.close()
             maps, capture_final = rr.maps, cap_r
             report["stages"].append({"stage": name, "resolution": res, "iterations": rr.iterations,
-                                     "seconds": rr.seconds, "pixel_mse_before": F.image_loss(start, v_r, ctx.clamps),
+                                     "seconds": rr.seconds,
+                                     "pixel_mse_before": F.image_loss(start, v_r, ctx.clamps),
                                      "pixel_mse_after": rr.best_loss, "status": rr.status})
             if rr.status != "done":
                 status, message = rr.status, rr.message
@@ -643,7 +644,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
         "rank": ctx.rank,
     })
     write_json(out / "report.json", _jsonable(report))
-    from mgan_runtime.viewer import write_fit_viewer     # OUT/<capture>/index.html
+    from mgan_runtime.viewer import write_fit_viewer  # OUT/<capture>/index.html
     write_fit_viewer(out, maps, capture_final, renders, job.fit_idx, job.hold_idx,
                      _jsonable(report), ctx.clamps, metrics=_jsonable(metrics))
     finish_incomplete(out, PROG)
@@ -755,7 +756,7 @@ def _check_out(out: Path, args, inputs=()) -> str:
                         f"--force to overwrite them") from None
 
 
-def _provenance(ctx: "_Context", job: _Job) -> dict:
+def _provenance(ctx: _Context, job: _Job) -> dict:
     """What a fit depends on: a resumed fit must have been made with the same."""
     a = ctx.args
     return {"model_sha256": ctx.model_sha256, "model": str(ctx.model_path or ""),
@@ -768,7 +769,7 @@ def _provenance(ctx: "_Context", job: _Job) -> dict:
             "lr": a.lr}
 
 
-def _check_provenance(ctx: "_Context", job: _Job) -> None:
+def _check_provenance(ctx: _Context, job: _Job) -> None:
     """Refuse ``--resume`` of a state made by another model, views or loss settings."""
     if job.resume is None:
         return
@@ -846,10 +847,10 @@ def _prepare_jobs(args, resolution: int) -> list[_Job]:
 def _run(args) -> int:
     _check_args(args)
     clamps = _clamps(args)
+    import torch
+
     from . import fit as F
     from .vgg import load_feature_extractor
-
-    import torch
     torch.set_num_threads(_threads(args.threads))
     world = int(os.environ.get("WORLD_SIZE", "1") or 1)
     rank = int(os.environ.get("RANK", "0") or 0)

@@ -38,16 +38,23 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 
 from mgan_runtime.errors import CheckpointError
 from mgan_runtime.fileio import sha256_file
 
-from .checkpoint import FORMAT, FORMAT_VERSION, _describe_mismatch, _package_version, load_torch_file
+from .checkpoint import (
+    FORMAT,
+    FORMAT_VERSION,
+    _describe_mismatch,
+    _package_version,
+    load_torch_file,
+)
 from .networks import GeneratorConfig, fir_kernel_2d
 
 log = logging.getLogger(__name__)
@@ -251,7 +258,8 @@ def load_official_w_plus(path: str | os.PathLike, config: GeneratorConfig = OFFI
     return obj.detach().to(torch.float32).contiguous()
 
 
-def load_official_noise(path: str | os.PathLike, config: GeneratorConfig = OFFICIAL_CONFIG) -> list[torch.Tensor]:
+def load_official_noise(path: str | os.PathLike,
+                        config: GeneratorConfig = OFFICIAL_CONFIG) -> list[torch.Tensor]:
     """Read ``latent_const_N_256.pt``, a list of ``num_layers`` tensors ``[1, 1, r, r]``.
 
     Returns:

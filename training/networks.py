@@ -35,8 +35,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -150,7 +150,7 @@ class GeneratorConfig:
         return _config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "GeneratorConfig":
+    def from_dict(cls, d: dict) -> GeneratorConfig:
         """Inverse of :meth:`to_dict`; unknown fields raise :class:`ModelError`."""
         return config_from_dict(cls, d)
 
@@ -190,7 +190,7 @@ class DiscriminatorConfig:
         return _config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "DiscriminatorConfig":
+    def from_dict(cls, d: dict) -> DiscriminatorConfig:
         return config_from_dict(cls, d)
 
 

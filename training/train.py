@@ -42,10 +42,11 @@ import math
 import os
 import resource
 import time
+from collections.abc import Callable, Mapping, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -56,7 +57,13 @@ from mgan_runtime import maps as M
 from mgan_runtime.errors import CheckpointError, DataError, MganError, ModelError
 
 from . import checkpoint as ckpt_io
-from .networks import Discriminator, DiscriminatorConfig, Generator, GeneratorConfig, config_from_dict
+from .networks import (
+    Discriminator,
+    DiscriminatorConfig,
+    Generator,
+    GeneratorConfig,
+    config_from_dict,
+)
 from .render import render_flash
 
 log = logging.getLogger(__name__)
@@ -141,7 +148,7 @@ class TrainConfig:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> "TrainConfig":
+    def from_dict(cls, d: Mapping) -> TrainConfig:
         """Inverse of :meth:`to_dict`; unknown fields raise :class:`MganError`."""
         return config_from_dict(cls, d, MganError)
 

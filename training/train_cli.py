@@ -9,10 +9,11 @@ Examples::
 
 A fresh run writes to ``OUTDIR/NNNNN-CONFIG-DATA/``, marked ``.incomplete`` (see
 :mod:`mgan_runtime.outputs`) until it stops cleanly (done, or SIGINT / SIGTERM with
-``latest.pt`` written); a killed run keeps the mark and ``--resume`` continues it. ``--resume PATH`` continues in the run
-folder that holds PATH (or, for a checkpoint outside a run folder, starts a new run from its
-weights and counters); ``--resume auto`` takes ``OUTDIR/latest.pt`` or the newest run under
-OUTDIR with a ``latest.pt``, and starts afresh when there is none (for requeued cluster jobs).
+``latest.pt`` written); a killed run keeps the mark and ``--resume`` continues it.
+``--resume PATH`` continues in the run folder that holds PATH (or, for a checkpoint outside a
+run folder, starts a new run from its weights and counters); ``--resume auto`` takes
+``OUTDIR/latest.pt`` or the newest run under OUTDIR with a ``latest.pt``, and starts afresh
+when there is none (for requeued cluster jobs).
 SIGINT / SIGTERM stop after the current step and write ``latest.pt``.
 
 Bad input (an unreadable dataset, a checkpoint of another architecture, a truncated file, an
@@ -30,8 +31,8 @@ import os
 import re
 import signal
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from mgan_runtime.cliutil import run_cli
 from mgan_runtime.errors import CheckpointError, MganError
@@ -158,7 +159,7 @@ def _train(argv: Sequence[str] | None) -> int:
     from mgan_runtime.fileio import write_json
 
     from . import checkpoint as ckpt_io
-    from .train import CONFIGS, Trainer, TrainConfig, dataset_name, init_distributed, open_dataset
+    from .train import CONFIGS, TrainConfig, Trainer, dataset_name, init_distributed, open_dataset
 
     args = build_parser().parse_args(argv)
     if args.workers is not None and args.workers < 0:
