@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from mgan_runtime import maps as M
 from mgan_runtime.cliutil import run_cli, setup_logging
 
 PROG = "mgan-export"
@@ -31,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     ap.add_argument("--tolerance", type=float, default=1e-4,
                     help="max abs error onnxruntime vs torch accepted (default 1e-4)")
-    ap.add_argument("--clamps", choices=("paper", "new", "full"), default="paper",
+    ap.add_argument("--clamps", choices=tuple(M.CLAMP_PRESETS), default="paper",
                     help="map value ranges recorded for the runtime (paper: roughness "
                          "[-0.3, 1]; new: [-0.5, 0.5]; full: none)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the parity inputs")
@@ -48,13 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose, args.quiet)
 
     def body() -> int:
-        from mgan_runtime import maps as M
-
         from .onnx_export import export_bundle  # torch is imported here, after --help
-        clamps = {"paper": M.PAPER_CLAMPS, "new": M.NEW_CODE_CLAMPS, "full": M.FULL_RANGE}
         man = export_bundle(args.checkpoint, args.out, name=args.name, opset=args.opset,
                             tolerance=args.tolerance, seed=args.seed,
-                            clamps=clamps[args.clamps], force=args.force)
+                            clamps=M.CLAMP_PRESETS[args.clamps], force=args.force)
         if not args.quiet:
             print(f"{args.out}: bundle {man['name']} ({man['resolution']} px, "
                   f"parity {man['parity']['max_abs_error']:.2e})")

@@ -30,6 +30,7 @@ from .fileio import IMAGE_EXTENSIONS, read_image, read_json, resize, write_image
 log = logging.getLogger(__name__)
 
 DEFAULT_LIGHT_POWER = 1500.0  # the official "smartphone flash" intensity, per RGB channel
+PREVIEW_IMAGE_SIZE = 6.848    # cm: material width of synthetic views and sheets (the authors' captures)
 
 
 @dataclass

@@ -25,19 +25,12 @@ from pathlib import Path
 
 from . import markers as MK
 from . import rectify as RC
-from .cliutil import progress_bar, run_cli, setup_logging
+from .cliutil import ArgParser, parse_cli, progress_bar, run_cli, setup_logging
 from .errors import MarkerError
 
 log = logging.getLogger(__name__)
 
 PROG = "mgan-capture"
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with the toolkit's one-line errors (exit status 2)."""
-
-    def error(self, message):
-        self.exit(2, f"{PROG}: error: {message}\n")
 
 
 def _floats(text: str, what: str, counts=(2, 3)) -> tuple:
@@ -52,7 +45,7 @@ def _floats(text: str, what: str, counts=(2, 3)) -> tuple:
 
 
 def _frame_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=f"{PROG} frame",
+    p = ArgParser(prog=f"{PROG} frame",
                 description="Write a print-ready page with the 16-tag AprilTag 36h11 frame "
                             "(the authors' layout) and a 10 cm ruler to check the print scale.")
     p.add_argument("--size", type=float, required=True,
@@ -67,7 +60,7 @@ def _frame_parser() -> argparse.ArgumentParser:
 
 
 def _capture_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG,
+    p = ArgParser(prog=PROG,
                 description="Calibrate raw flash photos of a sample inside the printed marker "
                             "frame and write a rectified capture folder. "
                             f"'{PROG} frame --help' makes the frame.",
@@ -198,11 +191,13 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``mgan-capture``."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "frame":
-        args = _frame_parser().parse_args(argv[1:])
+        args = parse_cli(PROG, _frame_parser(), argv[1:])
         body = frame_command
     else:
-        args = _capture_parser().parse_args(argv)
+        args = parse_cli(PROG, _capture_parser(), argv)
         body = capture_command
+    if isinstance(args, int):
+        return args
     setup_logging(quiet=args.quiet)
     return run_cli(PROG, lambda: body(args))
 

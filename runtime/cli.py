@@ -29,6 +29,7 @@ import numpy as np
 from . import maps as M
 from .capture import (
     DEFAULT_LIGHT_POWER,
+    PREVIEW_IMAGE_SIZE,
     Capture,
     grid_views,
     load_capture,
@@ -47,7 +48,7 @@ from .render import render_flash
 log = logging.getLogger(__name__)
 
 PROG = "mgan-render"
-CLAMP_PRESETS = {"paper": M.PAPER_CLAMPS, "new": M.NEW_CODE_CLAMPS, "full": M.FULL_RANGE}
+CLAMP_PRESETS = M.CLAMP_PRESETS           # re-exported (the --clamps names)
 SUBCOMMANDS = ("sample", "morph", "vary", "refine")
 PREVIEW_VIEW = ((0.0, 0.0, 16.0),)      # the flash of contact sheets: centred, 16 cm above
 
@@ -75,7 +76,7 @@ def material_row(maps: np.ndarray, image_size: float, clamps: M.Clamps,
     imgs = maps_to_images(maps, clamps)
     pos = np.asarray(views, np.float64)
     renders = render_flash(maps, pos, pos, light_power, image_size, clamps=clamps)
-    return [imgs[k] for k in ("albedo", "normal", "roughness", "specular")] + list(renders)
+    return [imgs[k] for k in M.MAP_NAMES] + list(renders)
 
 
 def view_metrics(photos: np.ndarray, renders: np.ndarray, names: list[str]) -> dict:
@@ -220,7 +221,8 @@ def _render_parser() -> argparse.ArgumentParser:
                    help="synthetic collocated flash views (novel views when a capture or a "
                    "latent's geometry gives the main views)")
     g.add_argument("--image-size", type=float, default=None,
-                   help="material width in cm for --views (default: the capture's, else 6.848)")
+                   help="material width in cm for --views (default: the capture's, else "
+                        f"{PREVIEW_IMAGE_SIZE})")
     g.add_argument("--distance", type=float, default=16.0,
                    help="flash height above the material in cm for --views (default 16)")
     g.add_argument("--spacing", type=float, default=3.0,
@@ -313,7 +315,7 @@ def render_command(args: argparse.Namespace) -> int:
                       latent.light_power if latent.light_power is not None
                       else np.full(3, DEFAULT_LIGHT_POWER), latent.image_size,
                       source=f"{source} (fitted views)")
-    size = args.image_size or (cap.image_size if cap is not None else 6.848)
+    size = args.image_size or (cap.image_size if cap is not None else PREVIEW_IMAGE_SIZE)
     power = np.full(3, args.light_power) if args.light_power else \
         (cap.light_power if cap is not None else np.full(3, DEFAULT_LIGHT_POWER))
     synthetic = None

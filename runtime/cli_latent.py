@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from . import maps as M
-from .capture import load_capture
+from .capture import PREVIEW_IMAGE_SIZE, load_capture
 from .cli import (
     _write_video,
     add_force,
@@ -40,7 +40,7 @@ from .render import render_flash
 
 log = logging.getLogger(__name__)
 
-SHEET_IMAGE_SIZE = 6.848      # cm: contact-sheet renders use the paper's synthetic layout
+SHEET_IMAGE_SIZE = PREVIEW_IMAGE_SIZE  # cm: contact-sheet renders use the paper's synthetic layout
 SHEET_MAX_ROWS = 64           # materials shown on a contact sheet (the rest are only written)
 
 
@@ -165,8 +165,7 @@ def sample_command(args) -> int:
         write_json(tmp / "sample.json", {"model": model.name, "seeds": seeds,
                                          "truncation": args.truncation, "noise": args.noise,
                                          "sheet_seeds": seeds[:SHEET_MAX_ROWS],
-                                         "sheet_columns": ["albedo", "normal", "roughness",
-                                                           "specular", "flash render"]})
+                                         "sheet_columns": [*M.MAP_NAMES, "flash render"]})
     if not args.quiet:
         print(f"mgan-render sample: {len(seeds)} materials -> {out} (sheet.png) "
               f"({time.perf_counter() - t0:.2f} s)")

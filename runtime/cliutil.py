@@ -1,12 +1,35 @@
-"""Helpers shared by the command-line tools: one-line errors, logging, index lists."""
+"""Helpers shared by the command-line tools: the parser, one-line errors, logging, index lists."""
 
 from __future__ import annotations
 
+import argparse
 import logging
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
-from .errors import MganError
+from .errors import MganError, UsageError
+
+
+class ArgParser(argparse.ArgumentParser):
+    """The parser of every tool: a usage error raises :class:`UsageError` (an ``MganError``)
+    instead of printing the usage, so that it is reported as one line ``prog: error: ...`` with
+    exit status 2 (by :func:`run_cli` or :func:`parse_cli`). Sub-parsers are of this class too."""
+
+    def error(self, message):
+        raise UsageError(message)
+
+
+def parse_cli(prog: str, parser: argparse.ArgumentParser,
+              argv: Sequence[str] | None) -> argparse.Namespace | int:
+    """``parser.parse_args(argv)``, or the exit status where there is nothing to run: 2 after a
+    usage error printed as one line ``prog: error: ...``, 0 after ``--help``."""
+    try:
+        return parser.parse_args(argv)
+    except UsageError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except SystemExit as e:  # --help, --version
+        return int(e.code or 0)
 
 
 def run_cli(prog: str, body: Callable[[], int | None]) -> int:

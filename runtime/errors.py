@@ -10,6 +10,10 @@ class MganError(Exception):
     """Base class of the errors a user can cause; the CLIs turn it into one line, exit 2."""
 
 
+class UsageError(MganError):
+    """A command line argparse cannot parse (unknown option, missing argument, bad choice)."""
+
+
 class MapsError(MganError):
     """A map tensor or a map file that does not follow the maps contract."""
 

@@ -12,6 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from . import maps as M
 from .fileio import _cv2
 
 FONT_SCALE_PER_PX = 1 / 30.0   # Hershey simplex is about 30 px tall at scale 1
@@ -252,7 +253,7 @@ def fit_summary(map_images: dict, photos: np.ndarray, renders: np.ndarray,
     """
     r = photos.shape[-1]
     names = list(names) if names is not None else [f"{i:02d}" for i in range(len(photos))]
-    keys = ("albedo", "normal", "roughness", "specular")
+    keys = M.MAP_NAMES
     rows = [[map_images[k] for k in keys] + [loss_plot(loss, (r, r))]]
     labels = ["maps"]
     captions: list = [[MAP_CAPTIONS[k] for k in keys] + ["loss (log scale)"]]

@@ -46,7 +46,7 @@ from .fileio import IMAGE_EXTENSIONS, read_image, resize, write_image, write_jso
 
 log = logging.getLogger(__name__)
 
-MAP_FILES = ("albedo", "normal", "roughness", "specular")
+MAP_FILES = M.MAP_NAMES      # albedo.png, normal.png, roughness.png, specular.png
 FORMAT_NAME = "mgan-maps"
 
 

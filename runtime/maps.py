@@ -39,6 +39,7 @@ CHANNEL_LAYOUT = {
     "roughness": [5],
     "specular": [6, 7, 8],
 }
+MAP_NAMES = ("albedo", "normal", "roughness", "specular")  # the four maps, in file/sheet order
 GAMMA = 2.2                  # the official code's plain power curve (not piecewise sRGB)
 NORMAL_XY2_MAX = 1.0 - 1e-6  # clamp of x^2 + y^2 before sqrt, as the official decoder
 NORMAL_Z2_MIN = 1e-6         # the same clamp seen from z: z^2 = max(1 - x^2 - y^2, 1e-6)
@@ -59,7 +60,7 @@ class Clamps:
     specular: tuple[float, float] = (-1.0, 1.0)   # specular albedo, channels 6-8
 
     def __post_init__(self):
-        for name in ("albedo", "normal", "roughness", "specular"):
+        for name in MAP_NAMES:
             v = getattr(self, name)
             try:
                 lo, hi = (float(x) for x in v)
@@ -79,7 +80,7 @@ class Clamps:
             MapsError: another key set, ranges that are not two numbers with
                 ``-1 <= lo < hi <= 1``.
         """
-        keys = ("albedo", "normal", "roughness", "specular")
+        keys = MAP_NAMES
         if not isinstance(d, dict) or sorted(d) != sorted(keys):
             raise MapsError(f"clamps: expected the ranges {list(keys)}, found "
                             f"{sorted(d) if isinstance(d, dict) else d!r}")
@@ -105,6 +106,8 @@ class Clamps:
 PAPER_CLAMPS = Clamps()
 NEW_CODE_CLAMPS = Clamps(roughness=(-0.5, 0.5))
 FULL_RANGE = Clamps(roughness=(-1.0, 1.0))
+# the named presets of the command-line tools' --clamps
+CLAMP_PRESETS = {"paper": PAPER_CLAMPS, "new": NEW_CODE_CLAMPS, "full": FULL_RANGE}
 
 
 @dataclass(frozen=True)
@@ -168,13 +171,27 @@ def normal_z2(r2: np.ndarray) -> np.ndarray:
     return np.maximum(1 - r2, NORMAL_Z2_MIN)
 
 
+def normal_parts(x: np.ndarray, y: np.ndarray):
+    """The normal decoding, with what the renderer's backward pass reuses.
+
+    Args:
+        x, y: the encoded normal channels, ``[..., 1, H, W]`` each.
+
+    Returns:
+        ``(nx, ny, nz, z, inv_len)``: the unit normal's components, the unnormalized
+        ``z = sqrt(normal_z2(x^2 + y^2))`` and ``1 / |(x, y, z)|``.
+    """
+    r2 = x * x + y * y
+    z2 = normal_z2(r2)
+    z = np.sqrt(z2)
+    inv_len = 1 / np.sqrt(r2 + z2)
+    return x * inv_len, y * inv_len, z * inv_len, z, inv_len
+
+
 def normal_from_xy(xy: np.ndarray) -> np.ndarray:
     """Unit normal ``[..., 3, H, W]`` from the encoded x, y channels ``[..., 2, H, W]``."""
-    x = xy[..., 0:1, :, :]
-    y = xy[..., 1:2, :, :]
-    z = np.sqrt(normal_z2(x * x + y * y))
-    n = np.concatenate([x, y, z], axis=-3)
-    return n / np.linalg.norm(n, axis=-3, keepdims=True)
+    nx, ny, nz, _, _ = normal_parts(xy[..., 0:1, :, :], xy[..., 1:2, :, :])
+    return np.concatenate([nx, ny, nz], axis=-3)
 
 
 def decode(maps: np.ndarray, clamps: Clamps | None = FULL_RANGE) -> DecodedMaps:

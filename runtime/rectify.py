@@ -44,10 +44,19 @@ from pathlib import Path
 
 import numpy as np
 
+from . import maps as M
 from . import markers as MK
 from .capture import DEFAULT_LIGHT_POWER, Capture, save_capture
 from .errors import MarkerError
-from .fileio import atomic_write_bytes, read_image, read_json, resize, write_image, write_json
+from .fileio import (
+    atomic_write_bytes,
+    jsonable,
+    read_image,
+    read_json,
+    resize,
+    write_image,
+    write_json,
+)
 
 log = logging.getLogger(__name__)
 
@@ -675,22 +684,10 @@ class CaptureReport:
             "camera": self.intrinsics.to_dict(),
             "calibration_rms_px": self.calibration_rms_px,
             "focal_rel_std": self.focal_rel_std,
-            "photos": [_jsonable(asdict(p)) for p in self.photos],
+            "photos": [jsonable(asdict(p)) for p in self.photos],
             "warnings": list(self.warnings),
             "seconds": dict(self.seconds),
         }
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, (np.floating, np.integer)):
-        return _jsonable(x.item())
-    return x
 
 
 @dataclass
@@ -1118,7 +1115,7 @@ def write_raw_capture(out_dir: str | os.PathLike, result: RawCaptureResult) -> P
         ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])
         if ok:
             atomic_write_bytes(out / "overlays" / f"{stem}.jpg", buf.tobytes())
-    write_json(out / "capture_report.json", _jsonable(result.report.to_dict()))
+    write_json(out / "capture_report.json", jsonable(result.report.to_dict()))
     return out
 
 
@@ -1213,7 +1210,7 @@ def simulate_photo(intr: Intrinsics, pose: Pose, size: float, depth: float,
     albedo = ink_albedo + (paper_albedo - ink_albedo) * canvas.astype(np.float32) / 255.0
     paper = cv2.remap(albedo, x0 * ppc + (n / 2 - 0.5), -y0 * ppc + (n / 2 - 0.5),
                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.3)
-    paper = np.clip(paper * shade, 1e-6, 1.0) ** (1 / 2.2)
+    paper = np.clip(paper * shade, 1e-6, 1.0) ** (1 / M.GAMMA)
 
     m = material.shape[-1]
     mat = np.ascontiguousarray(np.transpose(material, (1, 2, 0)), dtype=np.float32)

@@ -134,10 +134,7 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
     a2 = alpha * alpha
     ux, uy = t[:, 3:4], t[:, 4:5]
     r2 = ux * ux + uy * uy
-    uz2 = M.normal_z2(r2)
-    uz = np.sqrt(uz2)
-    inv_u = f(1) / np.sqrt(r2 + uz2)                           # 1 / |(x, y, z)|
-    nx, ny, nz = ux * inv_u, uy * inv_u, uz * inv_u
+    nx, ny, nz, uz, inv_u = M.normal_parts(ux, uy)             # inv_u = 1 / |(x, y, z)|
 
     ndv = nx * g.vx + ny * g.vy + nz * g.vz                    # [N, 1, H, W]
     nv = np.maximum(ndv, f(0))
@@ -190,7 +187,7 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
         out = L
     else:
         Lc = np.clip(L, f(OUT_MIN), f(1), out=L if grad_out is None else None)
-        out = np.power(Lc, f(1 / 2.2), out=Lc if grad_out is None else None)
+        out = np.power(Lc, f(1 / M.GAMMA), out=Lc if grad_out is None else None)
     if grad_out is None:
         return out, None
 
@@ -200,7 +197,7 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
         gL = go
     else:
         mask = (L >= f(OUT_MIN)) & (L <= f(1))
-        gL = np.where(mask, go * f(1 / 2.2) * out / Lc, f(0))
+        gL = np.where(mask, go * f(1 / M.GAMMA) * out / Lc, f(0))
     gfr = gL * (Ipow * geo)                                    # [N, 3, H, W]
     g_nl = np.sum(gL * fr * Ipow, axis=1, keepdims=True) * g.inv_d2
     g_albedo = gfr * (f(1) - f0) * f(INV_PI)

@@ -7,8 +7,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from mgan_runtime import sysinfo  # noqa: E402
+from mgan_training import device, fit_cli  # noqa: E402
 from mgan_training import fit as F  # noqa: E402
-from mgan_training import fit_cli  # noqa: E402
 from mgan_training.networks import toy_generator  # noqa: E402
 
 CPU = torch.device("cpu")
@@ -30,7 +30,7 @@ def test_requested_precisions_pass_and_bad_ones_fail():
 
 
 def test_auto_is_fp32_without_native_bf16(monkeypatch):
-    monkeypatch.setattr(F, "cpu_flags", lambda: {"avx2", "fma"})
+    monkeypatch.setattr(device, "cpu_flags", lambda: {"avx2", "fma"})
     called = []
     precision, why = F.choose_precision("auto", CPU, 256, lambda p: called.append(p) or 1.0)
     assert precision == "fp32" and "no native bf16" in why
@@ -38,7 +38,7 @@ def test_auto_is_fp32_without_native_bf16(monkeypatch):
 
 
 def test_auto_measures_and_never_picks_the_slower_path(monkeypatch):
-    monkeypatch.setattr(F, "cpu_flags", lambda: {"avx2", "amx_bf16"})
+    monkeypatch.setattr(device, "cpu_flags", lambda: {"avx2", "amx_bf16"})
     slow_bf16 = {"fp32": 1.0, "bf16": 0.95}.get
     precision, why = F.choose_precision("auto", CPU, 256, slow_bf16)
     assert precision == "fp32" and "not faster" in why and "bf16 0.95 s" in why

@@ -104,3 +104,65 @@ def test_clamps_serialize():
     assert M.Clamps.from_dict(c.to_dict()) == c
     lo, hi = c.bounds()
     assert lo[5] == -0.5 and hi[5] == 0.5 and lo[0] == -1
+
+
+def _normal_xy(rng, size=16):
+    """Encoded normal x, y in [-1, 1]^2: about a fifth of the pixels are grazing (x^2+y^2 >= 1)."""
+    return rng.uniform(-1, 1, (2, size, size))
+
+
+def test_shared_normal_decoder_parts_and_torch_twin(rng):
+    xy = _normal_xy(rng)
+    n = M.normal_from_xy(xy)
+    nx, ny, nz, z, inv_len = M.normal_parts(xy[0:1], xy[1:2])
+    np.testing.assert_array_equal(n, np.concatenate([nx, ny, nz]))
+    np.testing.assert_allclose(np.linalg.norm(n, axis=0), 1, atol=1e-12)
+    np.testing.assert_allclose(z ** 2, M.normal_z2(xy[0:1] ** 2 + xy[1:2] ** 2), rtol=1e-12)
+    np.testing.assert_allclose(n[:2] / n[2:], xy / z, rtol=1e-10)    # direction (x, y, z)
+    torch = pytest.importorskip("torch")
+    from mgan_training.render import normal_from_xy as torch_normal
+    np.testing.assert_allclose(torch_normal(torch.from_numpy(xy)).numpy(), n, atol=1e-12)
+
+
+def test_map_images_show_the_shared_normal(rng):
+    from mgan_runtime.mapio import maps_to_images
+    maps = random_maps(rng, size=16)[0]
+    maps[3:5] = _normal_xy(rng).astype(np.float32)
+    img = maps_to_images(maps)["normal"]
+    np.testing.assert_allclose(img, (M.normal_from_xy(maps[3:5]) + 1) / 2, atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_renderers_shade_with_the_shared_normal(rng, backend):
+    """Two materials that differ only in their (dielectric-free, F0 = 0) albedo: the difference
+    of their linear renders is (a0 - a1) / pi * max(n.l, 0) / d^2 with n from
+    ``M.normal_from_xy``, whatever the specular lobe adds to both."""
+    size, width = 16, 4.0
+    xy = _normal_xy(rng, size)
+    albedo = (0.2, 0.7)                                        # linear
+    maps = np.zeros((2, 9, size, size))
+    maps[:, 3:5] = xy
+    maps[:, 5] = 0.5
+    maps[:, 6:9] = -1.0                                        # F0 = 0
+    for k, a in enumerate(albedo):
+        maps[k, 0:3] = 2 * a ** (1 / M.GAMMA) - 1
+    cam = np.array([[1.0, -2.0, 12.0]])
+    if backend == "numpy":
+        from mgan_runtime.render import render_flash
+        L = [render_flash(maps[k:k + 1], cam, cam, 1.0, width, linear=True)[0, 0]
+             for k in range(2)]
+    else:
+        torch = pytest.importorskip("torch")
+        from mgan_training.render import render_flash
+        L = [render_flash(torch.from_numpy(maps[k:k + 1]), cam, cam, 1.0, width,
+                          linear=True)[0, 0].numpy() for k in range(2)]
+    j = (np.arange(size) + 0.5) / size - 0.5
+    p = np.stack([np.broadcast_to(j[None, :] * width, (size, size)),
+                  np.broadcast_to(-j[:, None] * width, (size, size)), np.zeros((size, size))])
+    to_light = cam[0][:, None, None] - p
+    d2 = (to_light ** 2).sum(0)
+    n_l = np.maximum((M.normal_from_xy(xy) * to_light).sum(0) / np.sqrt(d2), 0)
+    a = [M.to_linear(maps[k, 0]) for k in range(2)]
+    np.testing.assert_allclose(L[0] - L[1], (a[0] - a[1]) / np.pi * n_l / d2, rtol=1e-9,
+                               atol=1e-15)
+    assert (n_l == 0).any() and (n_l > 0).mean() > 0.5

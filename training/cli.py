@@ -11,18 +11,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from mgan_runtime.cliutil import ArgParser, parse_cli
 from mgan_runtime.errors import MganError
-
-
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a usage error as one line (``prog: error: ...``), status 2."""
-
-    def error(self, message):  # noqa: D401 - argparse API
-        raise _UsageError(message)
 
 
 def _fail(prog: str, message: str) -> int:
@@ -42,7 +32,7 @@ def _is_torch_file(path: Path) -> bool:
 
 
 def _import_parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = ArgParser(
         prog="mgan-import",
         description="Convert the authors' MaterialGAN generator (materialgan.pth) and their "
                     "initial latents into a mgan-checkpoint file.",
@@ -71,12 +61,9 @@ def import_main(argv: Sequence[str] | None = None) -> int:
     """
     prog = "mgan-import"
     parser = _import_parser()
-    try:
-        args = parser.parse_args(argv)
-    except _UsageError as exc:
-        return _fail(prog, str(exc))
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0)
+    args = parse_cli(prog, parser, argv)
+    if isinstance(args, int):
+        return args
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
     out = Path(args.out)

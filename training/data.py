@@ -42,12 +42,13 @@ import numpy as np
 
 from mgan_runtime import maps as M
 from mgan_runtime.errors import DataError, MganError
+from mgan_runtime.fileio import IMAGE_EXTENSIONS
 
 from . import procedural
 
 log = logging.getLogger(__name__)
 
-MAP_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".exr")
+MAP_SUFFIXES = IMAGE_EXTENSIONS
 ARRAY_SUFFIXES = (".npy", ".npz")
 
 

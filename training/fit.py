@@ -61,7 +61,6 @@ about 2x faster than NCHW on this CPU (``bench/fit_speed.py``).
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import logging
 import math
@@ -78,9 +77,21 @@ from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture
 from mgan_runtime.errors import MganError, ModelError
 from mgan_runtime.fileio import resize
+from mgan_runtime.latent import noise_name
 from mgan_runtime.mapio import maps_to_images
-from mgan_runtime.sysinfo import NATIVE_BF16_FLAGS, cpu_flags, cpu_has_native_bf16
 
+from .device import (  # noqa: F401 (re-exported)
+    BF16_MIN_RESOLUTION,
+    BF16_MIN_SPEEDUP,
+    PRECISIONS,
+    choose_precision,
+    cpu_has_fast_bf16,
+    model_copy,
+    precision_dtype,
+    resolve_device,
+    resolve_precision,
+)
+from .latents import LatentCode, low_roughness_maps, mean_latent, mean_w  # noqa: F401 (re-exported)
 from .render import FlashGeometry, clamp_maps, flash_geometry, normal_from_xy, render_flash
 from .vgg import DEFAULT_FEATURE_WEIGHTS
 
@@ -89,9 +100,8 @@ log = logging.getLogger(__name__)
 STRATEGIES = {1: "W+ only", 2: "W+ and noise jointly", 3: "alternate W+ and noise"}
 OPTIMIZERS = ("adam", "sign")
 INITS = ("auto", "mean", "low_roughness")
-PRECISIONS = ("fp32", "bf16")
 LATENT_SPACES = ("w", "w+", "w+n")
-MAP_NAMES = ("albedo", "normal", "roughness", "specular")
+MAP_NAMES = M.MAP_NAMES
 
 Callback = Callable[[int, dict], Any]
 
@@ -240,19 +250,6 @@ class PixelFitConfig:
         _check_loss_weights("PixelFitConfig", self.pixel_weight, self.feature_weight)
         _check_layer_weights("PixelFitConfig.layer_weights", self.layer_weights)
         _check_common(self, "PixelFitConfig")
-
-
-@dataclass
-class LatentCode:
-    """One latent: W+ ``[1, num_ws, w_dim]`` and noise ``num_layers x [1, 1, r, r]`` (CPU float32)."""
-
-    w_plus: torch.Tensor
-    noise: list[torch.Tensor]
-    name: str = ""
-
-    def numpy(self) -> tuple[np.ndarray, list[np.ndarray]]:
-        return (self.w_plus.detach().cpu().float().numpy(),
-                [n.detach().cpu().float().numpy() for n in self.noise])
 
 
 @dataclass
@@ -456,30 +453,6 @@ def choose_start(histories: Mapping[str, Sequence[float]], window: int) -> tuple
     return chosen, scores
 
 
-def resolve_device(device: str = "auto") -> torch.device:
-    """``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError):
-        raise MganError(f"--device must be auto, cpu or cuda[:N], found {device!r}") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise MganError("--device cuda: no CUDA device is available (use --device cpu)")
-    if dev.type not in ("cpu", "cuda"):
-        raise MganError(f"--device must be auto, cpu or cuda[:N], found {device!r}")
-    return dev
-
-
-def cpu_has_fast_bf16() -> bool:
-    """Whether this CPU has bf16 matrix units (AMX-BF16 or AVX512-BF16; Linux /proc/cpuinfo)."""
-    return cpu_has_native_bf16()
-
-
-BF16_MIN_RESOLUTION = 128   # below, bf16 was measured slower on the CPU (conversion overhead)
-BF16_MIN_SPEEDUP = 1.15     # "auto" takes bf16 only if the probe finds it at least this much faster
-
-
 def precision_probe(G: nn.Module, extractor: nn.Module | None, device: torch.device, *,
                     channels_last: bool = True, views: int = 2, repeats: int = 2):
     """A function ``probe(precision) -> seconds`` that times what dominates a fit iteration: the
@@ -498,7 +471,7 @@ def precision_probe(G: nn.Module, extractor: nn.Module | None, device: torch.dev
             img = (_synth(Gx, w, noise, False)[:, :3].clamp(-1, 1) + 1) * 0.5
             img = img.repeat(views, 1, 1, 1)
             if Ex is not None:
-                x = img.to(_dtype(precision))
+                x = img.to(precision_dtype(precision))
                 if channels_last:
                     x = x.contiguous(memory_format=torch.channels_last)
                 loss = sum(f.float().square().mean() for f in Ex(x))
@@ -512,61 +485,6 @@ def precision_probe(G: nn.Module, extractor: nn.Module | None, device: torch.dev
         return best
 
     return probe
-
-
-def choose_precision(precision: str, device: torch.device, resolution: int = 256,
-                     probe=None) -> tuple[str, str]:
-    """``(precision, reason)``: "auto" becomes bf16 only where it is native and, given a
-    :func:`precision_probe`, measured at least :data:`BF16_MIN_SPEEDUP` times faster in this
-    process; fp32 everywhere else (emulated bf16 was measured 15x slower on an AVX2-only CPU)."""
-    if precision != "auto":
-        if precision not in PRECISIONS:
-            raise MganError(f"precision must be auto, fp32 or bf16, found {precision!r}")
-        return precision, "requested"
-    if resolution < BF16_MIN_RESOLUTION:
-        return "fp32", (f"working resolution {resolution} < {BF16_MIN_RESOLUTION}: bf16 "
-                        f"conversions cost more than they save")
-    if device.type == "cuda":
-        if not torch.cuda.is_bf16_supported():
-            return "fp32", "this CUDA device has no bf16"
-        native = f"{torch.cuda.get_device_name(device)} has bf16"
-    else:
-        flags = sorted(cpu_flags() & set(NATIVE_BF16_FLAGS))
-        if not flags:
-            return "fp32", "this CPU has no native bf16 (no amx_bf16 or avx512_bf16): bf16 " \
-                           "would be emulated, many times slower"
-        native = f"the CPU has {' and '.join(flags)}"
-    if probe is None:
-        return "bf16", f"{native} (not measured)"
-    t32, t16 = probe("fp32"), probe("bf16")
-    measured = f"generator + features, forward and backward: fp32 {t32:.3g} s, bf16 {t16:.3g} s"
-    if t16 * BF16_MIN_SPEEDUP <= t32:
-        return "bf16", f"{native}; measured {measured}"
-    return "fp32", f"{native}, but bf16 is not faster here; measured {measured}"
-
-
-def resolve_precision(precision: str, device: torch.device, resolution: int = 256,
-                      probe=None) -> str:
-    """``"auto"`` -> "bf16" or "fp32" by :func:`choose_precision` (the reason is logged);
-    "fp32" and "bf16" pass."""
-    chosen, reason = choose_precision(precision, device, resolution, probe)
-    if precision == "auto":
-        log.info("precision auto -> %s: %s", chosen, reason)
-    return chosen
-
-
-def _dtype(precision: str) -> torch.dtype:
-    return torch.bfloat16 if precision == "bf16" else torch.float32
-
-
-def model_copy(module: nn.Module | None, precision: str, channels_last: bool = False):
-    """The module itself (fp32) or a frozen bf16 copy; channels_last converts a copy too."""
-    if module is None or (precision == "fp32" and not channels_last):
-        return module
-    out = copy.deepcopy(module).to(_dtype(precision))
-    if channels_last:
-        out = out.to(memory_format=torch.channels_last)
-    return out.requires_grad_(False)
 
 
 def _aborted(abort) -> bool:
@@ -699,7 +617,7 @@ class FitLoss:
                  channels_last: bool = False):
         self.views = views
         self.device = views.images.device
-        self.dtype = _dtype(precision)
+        self.dtype = precision_dtype(precision)
         self.channels_last = channels_last
         self.pixel_weight = float(pixel_weight)
         if extractor is not None and feature_weight is None:
@@ -843,7 +761,7 @@ class _LatentRows:
     # -- snapshot / restore ------------------------------------------------------------------
 
     def params(self) -> list[tuple[str, torch.Tensor]]:
-        return [("w", self.w)] + [(f"noise_{i:02d}", n) for i, n in enumerate(self.noise)]
+        return [("w", self.w)] + [(noise_name(i), n) for i, n in enumerate(self.noise)]
 
     def optimizer_state(self) -> dict:
         out = {}
@@ -961,35 +879,6 @@ def _nan_message(it, total, rows) -> str:
 
 # ---------------------------------------------------------------------------------------------
 # Starting latents
-
-
-@torch.no_grad()
-def mean_w(G: nn.Module, seed: int = 0, samples: int = 4096) -> torch.Tensor:
-    """``G.w_avg`` ``[w_dim]``, or for an untrained generator (``w_avg`` all zero) the mean of
-    ``mapping(z)`` over ``samples`` seeded draws."""
-    w_avg = G.w_avg.detach().float()
-    if torch.count_nonzero(w_avg) > 0:
-        return w_avg.cpu()
-    dev = w_avg.device
-    g = torch.Generator(device=dev).manual_seed(int(seed))
-    z = torch.randn(samples, G.config.z_dim, generator=g, device=dev)
-    log.info("the generator's w_avg is zero (untrained?): using the mean of %d mapped z", samples)
-    return G.mapping(z).mean(0).float().cpu()
-
-
-def mean_latent(G: nn.Module, seed: int = 0) -> LatentCode:
-    """The mean start: :func:`mean_w` in every W+ row, zero noise."""
-    cfg = G.config
-    w = mean_w(G, seed).reshape(1, 1, -1).repeat(1, cfg.num_ws, 1)
-    return LatentCode(w, [torch.zeros(s) for s in cfg.noise_shapes], "mean")
-
-
-def low_roughness_maps(resolution: int, albedo: float = 0.3, specular: float = 0.04,
-                       roughness: float = 0.15) -> np.ndarray:
-    """A constant glossy dielectric (linear albedo, F0, roughness rho; flat normal): ``[9, R, R]``."""
-    s = (resolution, resolution)
-    return M.encode(np.full((3,) + s, albedo, np.float32), np.zeros((2,) + s, np.float32),
-                    np.full((1,) + s, roughness, np.float32), np.full((3,) + s, specular, np.float32))
 
 
 def initial_latents(G: nn.Module, stored: Mapping | None = None, *, names: Sequence[str] = INITS[1:],

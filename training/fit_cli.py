@@ -63,10 +63,17 @@ import numpy as np
 from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture, find_capture_json, load_capture
 from mgan_runtime.cli import clamps_extra, image_grid, view_metrics
-from mgan_runtime.cliutil import parse_index_list, progress_bar, run_cli, setup_logging
+from mgan_runtime.cliutil import (
+    ArgParser,
+    parse_cli,
+    parse_index_list,
+    progress_bar,
+    run_cli,
+    setup_logging,
+)
 from mgan_runtime.errors import CaptureError, MganError, ModelError
-from mgan_runtime.fileio import atomic_write_bytes, read_json, write_image, write_json
-from mgan_runtime.latent import Latent, save_latent
+from mgan_runtime.fileio import atomic_write_bytes, jsonable, read_json, write_image, write_json
+from mgan_runtime.latent import Latent, noise_name, save_latent
 from mgan_runtime.mapio import load_maps, maps_to_images, save_maps
 from mgan_runtime.outputs import begin_incomplete, check_target, files_under, finish_incomplete
 from mgan_runtime.render import render_flash as np_render
@@ -77,23 +84,14 @@ log = logging.getLogger(__name__)
 PROG = "mgan-fit"
 DEFAULT_MODEL = Path("models") / "default"
 REPO_ROOT = Path(__file__).resolve().parents[1]
-CLAMP_PRESETS = {"paper": M.PAPER_CLAMPS, "new": M.NEW_CODE_CLAMPS, "full": M.FULL_RANGE}
+CLAMP_PRESETS = M.CLAMP_PRESETS           # re-exported (the --clamps names)
 MAX_VIEWS = 25
 REPORT_FORMAT = "mgan-fit-report"
 STATE_FILE = "fit_state.npz"
 
 
-class _UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # noqa: D401 - argparse API
-        raise _UsageError(message)
-
-
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Fit SVBRDF maps to flash photos through the MaterialGAN "
+    p = ArgParser(prog=PROG, description="Fit SVBRDF maps to flash photos through the MaterialGAN "
                 "generator (or per pixel), write latent, maps, renders and a report.")
     p.add_argument("captures", nargs="*", metavar="CAPTURE",
                    help="capture folders (or their JSON), or parent folders of captures")
@@ -332,9 +330,10 @@ def _load_state(path: Path) -> dict:
         k = len(meta["noise_shapes"])
         return FitState(
             iteration=int(meta["iteration"]), stage=meta["stage"], rows=list(meta["rows"]),
-            w_plus=data["w_plus"], noise=[data[f"noise_{i:02d}"] for i in range(k)],
+            w_plus=data["w_plus"], noise=[data[noise_name(i)] for i in range(k)],
             optimizer={key[4:]: v for key, v in data.items() if key.startswith("opt.")},
-            best_w_plus=data["best_w_plus"], best_noise=[data[f"best_noise_{i:02d}"] for i in range(k)],
+            best_w_plus=data["best_w_plus"],
+            best_noise=[data["best_" + noise_name(i)] for i in range(k)],
             best_loss=[math.inf if x is None else float(x) for x in meta["best_loss"]],
             best_iteration=meta["best_iteration"],
             history=meta["history"], selection=meta["selection"], config=meta["config"])
@@ -364,8 +363,8 @@ def _save_state(path: Path, state, provenance: dict | None = None) -> None:
     arrays = {"meta": np.array(json.dumps(meta)), "w_plus": state.w_plus,
               "best_w_plus": state.best_w_plus}
     for i, (n, b) in enumerate(zip(state.noise, state.best_noise)):
-        arrays[f"noise_{i:02d}"] = n
-        arrays[f"best_noise_{i:02d}"] = b
+        arrays[noise_name(i)] = n
+        arrays["best_" + noise_name(i)] = b
     for k, v in state.optimizer.items():
         arrays[f"opt.{k}"] = v
     buf = io.BytesIO()
@@ -643,10 +642,10 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
         "threads": torch.get_num_threads(), "cpu": cpu_info(),
         "rank": ctx.rank,
     })
-    write_json(out / "report.json", _jsonable(report))
+    write_json(out / "report.json", jsonable(report))
     from mgan_runtime.viewer import write_fit_viewer  # OUT/<capture>/index.html
     write_fit_viewer(out, maps, capture_final, renders, job.fit_idx, job.hold_idx,
-                     _jsonable(report), ctx.clamps, metrics=_jsonable(metrics))
+                     jsonable(report), ctx.clamps, metrics=jsonable(metrics))
     finish_incomplete(out, PROG)
     fit_m = metrics.get("fitted", {}).get("mean_rmse")
     hold_m = metrics.get("holdout", {}).get("mean_rmse")
@@ -673,20 +672,6 @@ def _cfg_dict(cfg) -> dict:
     d = dataclasses.asdict(cfg)
     d["clamps"] = cfg.clamps.to_dict()
     return d
-
-
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(float(obj)) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
 
 
 def _maps_name(path: str) -> str:
@@ -721,7 +706,7 @@ def _embed_only(ctx: _Context) -> int:
               "map_rmse": {r.space: r.map_rmse for r in res},
               "loss": {r.space: r.loss for r in res},
               "seconds": {r.space: r.seconds for r in res}}
-    write_json(out / "embed.json", _jsonable(report))
+    write_json(out / "embed.json", jsonable(report))
     finish_incomplete(out, PROG)
     if not ctx.quiet:
         print(f"{PROG}: embedded {args.embed} -> {out}")
@@ -974,13 +959,9 @@ class _sigint_to:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``mgan-fit``; returns the exit status (0; 2 on bad input or NaN; 130 on
     Ctrl-C)."""
-    try:
-        args = _parser().parse_args(list(sys.argv[1:] if argv is None else argv))
-    except _UsageError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0)
+    args = parse_cli(PROG, _parser(), list(sys.argv[1:] if argv is None else argv))
+    if isinstance(args, int):
+        return args
     setup_logging(args.verbose, args.quiet or not args.verbose)
     return run_cli(PROG, lambda: _run(args))
 

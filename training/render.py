@@ -179,7 +179,7 @@ def render_flash(maps: torch.Tensor, camera_pos, light_pos, light_power, image_s
     L = (diffuse + S * F) * (nl * g.inv_d2) * power.reshape(1, 3, 1, 1)
     if linear:
         return L
-    return L.clamp(OUT_MIN, 1.0) ** (1 / 2.2)
+    return L.clamp(OUT_MIN, 1.0) ** (1 / M.GAMMA)
 
 
 def render_flash_vjp(maps, camera_pos, light_pos, light_power, image_size: float, grad_output,

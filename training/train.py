@@ -53,10 +53,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from mgan_runtime import maps as M
+from mgan_runtime.capture import PREVIEW_IMAGE_SIZE
 from mgan_runtime.errors import CheckpointError, DataError, MganError, ModelError
 
 from . import checkpoint as ckpt_io
+from .device import PRECISIONS
+from .latents import compute_initial_latents, embed_latent, low_roughness_maps, mean_latent
 from .networks import (
     Discriminator,
     DiscriminatorConfig,
@@ -68,7 +70,10 @@ from .render import render_flash
 
 log = logging.getLogger(__name__)
 
-PRECISIONS = ("fp32", "bf16")
+# the initial latents moved to .latents; their old names here
+embed_maps = embed_latent
+low_roughness_target = low_roughness_maps
+
 # Phase ids of the counter-based random streams.
 _PHASE_G_MAIN, _PHASE_G_REG, _PHASE_D_MAIN, _STREAM_SAMPLES = 0, 1, 2, 3
 TRAINING_STATE_VERSION = 1
@@ -531,132 +536,11 @@ def batch_iterator(dataset, batch_total: int, info: DistInfo, start_step: int = 
 
 
 # ---------------------------------------------------------------------------------------------
-# Initial latents
-
-
-def mean_latent(G: Generator) -> dict:
-    """The mean latent: ``w_avg`` repeated to ``[1, num_ws, w_dim]`` with zero noise.
-
-    The authors' [OLD] code started from their average latent with random N(0, 1) noise and
-    the [NEW] code with zero noise; we store zero noise, which makes the start deterministic and
-    lets the fitting add noise if it wants to.
-    """
-    cfg = G.config
-    w = G.w_avg.detach().float().cpu().reshape(1, 1, -1).repeat(1, cfg.num_ws, 1)
-    return {"w_plus": w, "noise": G.make_noise(1, "zero", device="cpu")}
-
-
-def low_roughness_target(resolution: int, albedo: float = 0.3, specular: float = 0.04,
-                         roughness: float = 0.15) -> np.ndarray:
-    """A constant glossy dielectric: grey linear albedo, grey F0, roughness rho, flat normal.
-
-    Returns:
-        float32 ``[9, R, R]`` in [-1, 1].
-    """
-    s = (resolution, resolution)
-    return M.encode(np.full((3,) + s, albedo, np.float32),
-                    np.zeros((2,) + s, np.float32),
-                    np.full((1,) + s, roughness, np.float32),
-                    np.full((3,) + s, specular, np.float32))
-
-
-def embed_maps(
-    G: Generator,
-    target: torch.Tensor,
-    steps: int = 300,
-    lr: float = 0.02,
-    noise_weight: float = 1e-3,
-    device: torch.device | str = "cpu",
-) -> tuple[dict, float]:
-    """Embed known maps into W+ and noise by Adam on a map-space MSE, starting from ``w_avg``.
-
-    Loss: ``mean((G.synthesis(w_plus, noise) - target)²) + noise_weight · mean(noise²)``, the
-    learning rate ramped down with a cosine over the last three quarters of the steps.
-
-    Args:
-        G: the generator (its weights are not changed).
-        target: ``[1, 9, R, R]`` maps in [-1, 1].
-        steps: Adam iterations.
-        lr: Adam learning rate.
-        noise_weight: weight of the L2 pull of the noise towards 0.
-        device: where to optimize.
-
-    Returns:
-        ``({"w_plus": [1, num_ws, w_dim], "noise": [num_layers x [1, 1, r, r]]}, final map MSE)``.
-    """
-    cfg = G.config
-    G = G.to(device)
-    target = target.to(device=device, dtype=torch.float32).reshape(1, cfg.img_channels, cfg.resolution,
-                                                                 cfg.resolution)
-    w = G.w_avg.detach().float().reshape(1, 1, -1).repeat(1, cfg.num_ws, 1).clone().requires_grad_(True)
-    noise = [n.requires_grad_(True) for n in G.make_noise(1, "zero", device=device)]
-    opt = torch.optim.Adam([w] + noise, lr=lr, betas=(0.9, 0.999))
-    req = [p.requires_grad for p in G.parameters()]
-    G.requires_grad_(False)
-    mse = float("nan")
-    try:
-        for i in range(steps):
-            t = i / max(steps - 1, 1)
-            scale = 1.0 if t < 0.25 else 0.5 * (1 + math.cos(math.pi * (t - 0.25) / 0.75))
-            for gr in opt.param_groups:
-                gr["lr"] = lr * max(scale, 0.02)
-            maps = G.synthesis(w, noise)
-            err = (maps - target).square().mean()
-            loss = err + noise_weight * sum(n.square().mean() for n in noise) / len(noise)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            mse = float(err.detach())
-    finally:
-        for p, r in zip(G.parameters(), req):
-            p.requires_grad_(r)
-    return {"w_plus": w.detach().cpu(), "noise": [n.detach().cpu() for n in noise]}, mse
-
-
-def compute_initial_latents(
-    G_ema: Generator,
-    steps: int = 300,
-    device: torch.device | str = "cpu",
-    albedo: float = 0.3,
-    specular: float = 0.04,
-    roughness: float = 0.15,
-) -> dict:
-    """The two initial latents of the paper, in the checkpoint's ``latents`` structure.
-
-    * ``mean``: :func:`mean_latent` (``w_avg`` in every row, zero noise);
-    * ``low_roughness``: a constant glossy dielectric (:func:`low_roughness_target`) embedded
-      by :func:`embed_maps` from the mean latent, W+ and noise together. The authors' README
-      recommends this start for specular materials whose highlights would otherwise be baked
-      into the roughness.
-
-    Args:
-        G_ema: the trained (EMA) generator.
-        steps: Adam steps of the embedding (0: only ``mean``).
-        device: where to optimize.
-        albedo, specular, roughness: the constant material (linear values).
-
-    Returns:
-        ``{"mean": {"w_plus", "noise"}, "low_roughness": {...}}``, CPU float32 tensors with
-        batch 1.
-    """
-    out = {"mean": mean_latent(G_ema)}
-    if steps > 0:
-        target = torch.from_numpy(low_roughness_target(G_ema.config.resolution, albedo, specular,
-                                                       roughness))[None]
-        t0 = time.perf_counter()
-        lat, mse = embed_maps(G_ema, target, steps=steps, device=device)
-        out["low_roughness"] = lat
-        log.info("low-roughness latent: map MSE %.4g after %d steps (%.1f s)", mse, steps,
-                 time.perf_counter() - t0)
-    return out
-
-
-# ---------------------------------------------------------------------------------------------
 # Sample sheets
 
 
 SAMPLE_VIEWS = ((0.0, 0.0, 16.0), (-3.0, 3.0, 16.0))  # collocated flash positions, cm
-SAMPLE_IMAGE_SIZE = 6.848                            # material width, cm (the authors' captures)
+SAMPLE_IMAGE_SIZE = PREVIEW_IMAGE_SIZE               # material width, cm (the authors' captures)
 SAMPLE_LIGHT_POWER = 1500.0
 
 
@@ -789,7 +673,8 @@ class Trainer:
         ck = ckpt_io.build_checkpoint(
             G=self.G, G_ema=self.G_ema, D=self.D, G_opt=self.G_opt, D_opt=self.D_opt,
             kimg=self.cur_nimg / 1000.0, training_options=dict(training_options or {}),
-            latents=latents if latents is not None else {"mean": mean_latent(self.G_ema)})
+            latents=latents if latents is not None
+            else {"mean": mean_latent(self.G_ema, samples=0).to_dict()})
         ck["training_state"] = self.training_state()
         return ck
 

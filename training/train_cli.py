@@ -34,18 +34,11 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from mgan_runtime.cliutil import run_cli
+from mgan_runtime.cliutil import ArgParser, run_cli
 from mgan_runtime.errors import CheckpointError, MganError
 
 PROG = "mgan-train"
 log = logging.getLogger(__name__)
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse whose usage errors become :class:`MganError` (one line, exit status 2)."""
-
-    def error(self, message):  # noqa: D401 - argparse API
-        raise MganError(message)
 
 
 def _positive_int(text: str) -> int:
@@ -80,9 +73,10 @@ def _nonneg_float(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     from .train import CONFIGS, PRECISIONS
-    p = _Parser(prog=PROG, description="Train the MaterialGAN generator (StyleGAN2, 9-channel SVBRDF maps).",
-                epilog="Multi-GPU / multi-node: launch with torchrun; --batch is the total over all "
-                       "processes.")
+    p = ArgParser(prog=PROG,
+                  description="Train the MaterialGAN generator (StyleGAN2, 9-channel SVBRDF maps).",
+                  epilog="Multi-GPU / multi-node: launch with torchrun; --batch is the total over "
+                         "all processes.")
     p.add_argument("--data", metavar="SPEC",
                    help="procedural | DIR (folders of maps) | deschaintre:DIR (5-tile PNGs) | "
                         "mix:SPEC,SPEC (required unless resuming)")

@@ -1,0 +1,95 @@
+"""Devices and number formats: the device a run uses, bf16 or fp32, and model copies in them."""
+
+from __future__ import annotations
+
+import copy
+import logging
+
+import torch
+from torch import nn
+
+from mgan_runtime.errors import MganError
+from mgan_runtime.sysinfo import NATIVE_BF16_FLAGS, cpu_flags, cpu_has_native_bf16
+
+log = logging.getLogger(__name__)
+
+PRECISIONS = ("fp32", "bf16")
+
+
+def resolve_device(device: str = "auto") -> torch.device:
+    """``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise MganError(f"--device must be auto, cpu or cuda[:N], found {device!r}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise MganError("--device cuda: no CUDA device is available (use --device cpu)")
+    if dev.type not in ("cpu", "cuda"):
+        raise MganError(f"--device must be auto, cpu or cuda[:N], found {device!r}")
+    return dev
+
+
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU has bf16 matrix units (AMX-BF16 or AVX512-BF16; Linux /proc/cpuinfo)."""
+    return cpu_has_native_bf16()
+
+
+BF16_MIN_RESOLUTION = 128   # below, bf16 was measured slower on the CPU (conversion overhead)
+BF16_MIN_SPEEDUP = 1.15     # "auto" takes bf16 only if the probe finds it at least this much faster
+
+
+def choose_precision(precision: str, device: torch.device, resolution: int = 256,
+                     probe=None) -> tuple[str, str]:
+    """``(precision, reason)``: "auto" becomes bf16 only where it is native and, given a
+    :func:`precision_probe`, measured at least :data:`BF16_MIN_SPEEDUP` times faster in this
+    process; fp32 everywhere else (emulated bf16 was measured 15x slower on an AVX2-only CPU)."""
+    if precision != "auto":
+        if precision not in PRECISIONS:
+            raise MganError(f"precision must be auto, fp32 or bf16, found {precision!r}")
+        return precision, "requested"
+    if resolution < BF16_MIN_RESOLUTION:
+        return "fp32", (f"working resolution {resolution} < {BF16_MIN_RESOLUTION}: bf16 "
+                        f"conversions cost more than they save")
+    if device.type == "cuda":
+        if not torch.cuda.is_bf16_supported():
+            return "fp32", "this CUDA device has no bf16"
+        native = f"{torch.cuda.get_device_name(device)} has bf16"
+    else:
+        flags = sorted(cpu_flags() & set(NATIVE_BF16_FLAGS))
+        if not flags:
+            return "fp32", "this CPU has no native bf16 (no amx_bf16 or avx512_bf16): bf16 " \
+                           "would be emulated, many times slower"
+        native = f"the CPU has {' and '.join(flags)}"
+    if probe is None:
+        return "bf16", f"{native} (not measured)"
+    t32, t16 = probe("fp32"), probe("bf16")
+    measured = f"generator + features, forward and backward: fp32 {t32:.3g} s, bf16 {t16:.3g} s"
+    if t16 * BF16_MIN_SPEEDUP <= t32:
+        return "bf16", f"{native}; measured {measured}"
+    return "fp32", f"{native}, but bf16 is not faster here; measured {measured}"
+
+
+def resolve_precision(precision: str, device: torch.device, resolution: int = 256,
+                      probe=None) -> str:
+    """``"auto"`` -> "bf16" or "fp32" by :func:`choose_precision` (the reason is logged);
+    "fp32" and "bf16" pass."""
+    chosen, reason = choose_precision(precision, device, resolution, probe)
+    if precision == "auto":
+        log.info("precision auto -> %s: %s", chosen, reason)
+    return chosen
+
+
+def precision_dtype(precision: str) -> torch.dtype:
+    return torch.bfloat16 if precision == "bf16" else torch.float32
+
+
+def model_copy(module: nn.Module | None, precision: str, channels_last: bool = False):
+    """The module itself (fp32) or a frozen bf16 copy; channels_last converts a copy too."""
+    if module is None or (precision == "fp32" and not channels_last):
+        return module
+    out = copy.deepcopy(module).to(precision_dtype(precision))
+    if channels_last:
+        out = out.to(memory_format=torch.channels_last)
+    return out.requires_grad_(False)
