@@ -206,8 +206,8 @@ def save_sheet(path: Path, maps: list[np.ndarray], cap: Capture) -> None:
     """Rows: the held-out photos (left blank under the map columns), then per material its
     maps and its renders of the held-out views (same order as the JSON's methods; with ground
     truth first for synthetic materials)."""
-    from mgan_runtime.cli import image_grid
     from mgan_runtime.mapio import maps_to_images
+    from mgan_runtime.preview import image_grid
     hold = cap.select(HOLDOUT)
     blank = np.ones_like(hold.images[0])
     rows = [[blank] * 4 + list(hold.images)]

@@ -10,10 +10,12 @@ without ``--force``, parity worse than the tolerance) gives one line
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from mgan_runtime import maps as M
 from mgan_runtime.cliutil import run_cli, setup_logging
+from mgan_runtime.errors import ModelError
 
 PROG = "mgan-export"
 
@@ -49,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose, args.quiet)
 
     def body() -> int:
+        if os.path.lexists(args.out) and not args.force:
+            raise ModelError(f"{args.out}: already exists (pass --force to replace it)")
         from .onnx_export import export_bundle  # torch is imported here, after --help
         man = export_bundle(args.checkpoint, args.out, name=args.name, opset=args.opset,
                             tolerance=args.tolerance, seed=args.seed,

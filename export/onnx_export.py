@@ -401,8 +401,8 @@ def bundle_files(folder: Path) -> list[str] | None:
 def _prepare_out(out_dir: Path, force: bool, inputs=()) -> str:
     if out_dir.exists() or out_dir.is_symlink():
         if not force:
-            raise ModelError(f"{out_dir}: already exists (pass force=True / --force to "
-                             "replace it)")
+            raise ModelError(f"{out_dir}: already exists (replacing it needs "
+                             "force=True)")
         if not out_dir.is_dir() or (any(out_dir.iterdir()) and bundle_files(out_dir) is None
                                     and owner(out_dir) is None):
             raise ModelError(f"{out_dir}: exists and is not a model bundle; not replacing it")

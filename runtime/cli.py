@@ -36,13 +36,30 @@ from .capture import (
     orbit_views,
     save_capture,
 )
+
+# the names marked noqa: F401 lived here before: they stay importable from here
+from .cli_common import (  # noqa: F401
+    add_force,
+    is_latent_file,
+    latent_maps,
+    load_model,
+    single_material,
+    video_target,
+    write_video_file,
+)
 from .cliutil import run_cli, setup_logging
-from .errors import MganError, ModelError
+from .errors import MganError
 from .fileio import resize, write_image, write_json
-from .latent import Latent, load_latent
-from .mapio import load_maps, maps_to_images, save_maps
-from .metrics import rmse, ssim
-from .outputs import check_new_file, check_target, staged_output
+from .latent import Latent, clamps_extra, latent_clamps, load_latent  # noqa: F401
+from .mapio import load_maps, save_maps
+from .outputs import check_target, staged_output
+from .preview import (  # noqa: F401
+    PREVIEW_VIEW,
+    image_grid,
+    material_row,
+    relight_positions,
+    view_metrics,
+)
 from .render import render_flash
 
 log = logging.getLogger(__name__)
@@ -50,148 +67,6 @@ log = logging.getLogger(__name__)
 PROG = "mgan-render"
 CLAMP_PRESETS = M.CLAMP_PRESETS           # re-exported (the --clamps names)
 SUBCOMMANDS = ("sample", "morph", "vary", "refine")
-PREVIEW_VIEW = ((0.0, 0.0, 16.0),)      # the flash of contact sheets: centred, 16 cm above
-
-
-# --------------------------------------------------------------------------------------------
-# Pictures and metrics
-
-
-def image_grid(rows: list[list[np.ndarray]], pad: int = 4, fill: float = 1.0) -> np.ndarray:
-    """Tile ``[3, H, W]`` images into one ``[3, H', W']`` picture (rows of equal-size tiles)."""
-    h, w = rows[0][0].shape[1:]
-    ncol = max(len(r) for r in rows)
-    out = np.full((3, len(rows) * (h + pad) - pad, ncol * (w + pad) - pad), fill, np.float32)
-    for i, row in enumerate(rows):
-        for j, img in enumerate(row):
-            if img.shape[1:] != (h, w):
-                img = resize(img, (h, w))
-            out[:, i * (h + pad):i * (h + pad) + h, j * (w + pad):j * (w + pad) + w] = img
-    return out
-
-
-def material_row(maps: np.ndarray, image_size: float, clamps: M.Clamps,
-                 views=PREVIEW_VIEW, light_power: float = DEFAULT_LIGHT_POWER) -> list:
-    """[albedo, normal, roughness, specular, flash render(s)] tiles of one material."""
-    imgs = maps_to_images(maps, clamps)
-    pos = np.asarray(views, np.float64)
-    renders = render_flash(maps, pos, pos, light_power, image_size, clamps=clamps)
-    return [imgs[k] for k in M.MAP_NAMES] + list(renders)
-
-
-def view_metrics(photos: np.ndarray, renders: np.ndarray, names: list[str]) -> dict:
-    """Per-view RMSE and SSIM in gamma space, and their means."""
-    views = [{"view": n, "rmse": rmse(p, r), "ssim": ssim(p, r)}
-             for n, p, r in zip(names, photos, renders)]
-    return {
-        "space": "gamma-encoded [0, 1] (photo / 255 vs clamp(L, 1e-6, 1)^(1/2.2))",
-        "views": views,
-        "mean_rmse": float(np.mean([v["rmse"] for v in views])),
-        "mean_ssim": float(np.mean([v["ssim"] for v in views])),
-    }
-
-
-def relight_positions(num: int, distance: float, radius: float) -> np.ndarray:
-    """A flash path for relighting videos: a circle that spirals in to the centre and out."""
-    t = np.linspace(0.0, 1.0, num, endpoint=False)
-    r = radius * (0.35 + 0.65 * np.abs(np.cos(np.pi * t)))
-    a = 2.0 * np.pi * 2.0 * t
-    return np.stack([r * np.cos(a), r * np.sin(a), np.full(num, distance)], 1)
-
-
-# --------------------------------------------------------------------------------------------
-# Sources: maps or latents
-
-
-def _is_latent_file(path: Path) -> bool:
-    """An .npz that holds ``format``: a latent (an unreadable .npz is reported by the reader
-    that gets it, naming the file)."""
-    if path.suffix.lower() != ".npz" or not path.is_file():
-        return False
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return "format" in z.files and str(z["format"]) == "mgan-latent"
-    except Exception:
-        return False
-
-
-def video_target(out: Path, value: str, what: str = "--video") -> tuple[Path | None, Path | None]:
-    """Where a video goes, checked before anything is written: ``(path inside OUT relative to
-    it, None)`` for a relative name, which must stay inside OUT, or ``(None, absolute path)``
-    for an explicit absolute one outside OUT (its folder must exist; it must not)."""
-    from .video import VIDEO_EXTENSIONS
-    p = Path(value)
-    if p.suffix.lower() not in VIDEO_EXTENSIONS:
-        raise MganError(f"{what} {value}: expected a file name ending in "
-                        f"{', '.join(VIDEO_EXTENSIONS)}")
-    if p.is_absolute():
-        here = out.resolve()
-        target = Path(os.path.abspath(p))
-        if here in target.parents:
-            return target.relative_to(here), None
-        return None, check_new_file(target, what)
-    rel = Path(os.path.normpath(p))
-    if rel.parts[:1] == ("..",) or rel == Path("."):
-        raise MganError(f"{what} {value}: a relative name must stay inside OUT ({out}); give "
-                        f"an absolute path to write the video elsewhere")
-    return rel, None
-
-
-def add_force(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--force", action="store_true",
-                   help="replace OUT when it holds an earlier output of this same command "
-                   "(only then; files it did not write are never deleted)")
-
-
-def load_model(path: str | None, required: bool = True):
-    """The model bundle of ``--model`` (or ``MGAN_MODEL``); ``None`` when absent and allowed."""
-    path = path or os.environ.get("MGAN_MODEL")
-    if not path:
-        if required:
-            raise ModelError("this needs a model bundle: give --model BUNDLE (made by "
-                             "mgan-export) or set MGAN_MODEL")
-        return None
-    from .model import Model
-    return Model.load(path)
-
-
-def latent_maps(lat: Latent, model, where: str) -> np.ndarray:
-    """Maps ``[N, 9, R, R]`` of a latent: its stored maps when they are authoritative (a
-    refined latent: the maps are no longer what W+ decodes to), else decoded by the model,
-    else the stored maps."""
-    if model is not None:
-        model.check_latent(lat, where)
-    if lat.maps is not None and bool(lat.extra.get("refined", False)):
-        log.info("%s: refined latent, using its stored maps", where)
-        return lat.maps.astype(np.float32)
-    if model is not None:
-        return model.decode_latent(lat)
-    if lat.maps is not None:
-        log.info("%s: no --model given, using the maps stored in the latent", where)
-        return lat.maps.astype(np.float32)
-    raise ModelError(f"{where}: has no stored maps; give --model BUNDLE to decode it")
-
-
-def latent_clamps(lat: Latent, model) -> M.Clamps:
-    """The clamps of a latent's maps: those recorded in the latent (the fit's), else the
-    model's, else none beyond the valid range (stored maps were clamped when they were made)."""
-    if "clamps" in lat.extra:
-        from .latent import stored_clamps
-        return stored_clamps(lat.extra)
-    if model is not None:
-        return model.clamps
-    return M.FULL_RANGE
-
-
-def clamps_extra(clamps: M.Clamps) -> dict:
-    """The ``extra`` entry that records clamps in a latent.npz."""
-    import json
-    return {"clamps": np.array(json.dumps(clamps.to_dict()))}
-
-
-def single_material(lat: Latent, where: str) -> None:
-    if lat.batch != 1:
-        raise MganError(f"{where}: holds {lat.batch} materials; this command takes one")
 
 
 # --------------------------------------------------------------------------------------------
@@ -288,7 +163,7 @@ def render_command(args: argparse.Namespace) -> int:
         mode = check_target(out, PROG, force=args.force, inputs=[
             source, args.capture, args.model or os.environ.get("MGAN_MODEL")])
         video_rel, video_abs = video_target(out, args.video) if args.video else (None, None)
-    if _is_latent_file(source):
+    if is_latent_file(source):
         latent = load_latent(source)
         single_material(latent, str(source))
         model = load_model(args.model, required=latent.maps is None)
@@ -368,7 +243,7 @@ def render_command(args: argparse.Namespace) -> int:
         written = _write_render(tmp, args, maps, clamps, cap, photos, renders, metrics, novel,
                                 latent, res)
         if frames is not None:
-            got = _write_video(tmp / video_rel if video_rel else video_abs, frames)
+            got = write_video_file(tmp / video_rel if video_rel else video_abs, frames)
             written.append(str(out / got.relative_to(tmp)) if video_rel else str(got))
         if html_in_out:          # the page is part of OUT: staged with it
             rel = Path(args.html).resolve().relative_to(out.resolve())
@@ -484,13 +359,6 @@ def _html_only(args, maps, clamps, image_size, power, views, latent, model, t0, 
               f"{path} ({time.perf_counter() - t0:.2f} s)")
     return 0
 
-
-def _write_video(path: Path, frames) -> Path:
-    from .video import write_video
-    got = write_video(path, frames)
-    if got != path:
-        log.warning("wrote PNG frames to %s instead of %s", got, path.name)
-    return got
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,25 +16,21 @@ import numpy as np
 
 from . import maps as M
 from .capture import PREVIEW_IMAGE_SIZE, load_capture
-from .cli import (
-    _write_video,
+from .cli_common import (
     add_force,
-    clamps_extra,
-    image_grid,
-    latent_clamps,
     latent_maps,
     load_model,
-    material_row,
     single_material,
     video_target,
-    view_metrics,
+    write_video_file,
 )
 from .cliutil import parse_index_list, progress_bar
 from .errors import MganError
 from .fileio import write_image, write_json
-from .latent import Latent, load_latent, save_latent
+from .latent import Latent, clamps_extra, latent_clamps, load_latent, save_latent
 from .mapio import save_maps
 from .outputs import check_target, staged_output
+from .preview import image_grid, material_row, view_metrics
 from .refine import RefineConfig, refine_maps
 from .render import render_flash
 
@@ -225,7 +221,7 @@ def morph_command(args) -> int:
             def held():                                  # 3 video frames per step
                 for f in frames:
                     yield from (f, f, f)
-            got = _write_video(tmp / video_rel if video_rel else video_abs, held)
+            got = write_video_file(tmp / video_rel if video_rel else video_abs, held)
             written = f", {out / got.relative_to(tmp) if video_rel else got}"
         write_json(tmp / "morph.json", {"a": str(args.a), "b": str(args.b),
                                         "steps": args.steps,

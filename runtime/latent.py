@@ -25,6 +25,7 @@ key                 content
 from __future__ import annotations
 
 import io
+import json
 import os
 import re
 from dataclasses import dataclass, field
@@ -32,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import maps as M
 from .errors import LatentError
 from .fileio import atomic_write_bytes
 
@@ -170,9 +172,6 @@ def stored_clamps(extra: dict, where: str = "latent"):
     Raises:
         LatentError: not JSON, or ranges that are not ``-1 <= lo < hi <= 1``.
     """
-    import json
-
-    from . import maps as M
     from .errors import MapsError
     try:
         d = json.loads(str(extra["clamps"]))
@@ -249,3 +248,18 @@ def load_latent(path: str | os.PathLike) -> Latent:
             image_size=opt("image_size", float), extra=extra)
     except LatentError as e:
         raise LatentError(f"{path}: {e}".replace(": latent:", ":")) from None
+
+
+def latent_clamps(lat: Latent, model) -> M.Clamps:
+    """The clamps of a latent's maps: those recorded in the latent (the fit's), else the
+    model's, else none beyond the valid range (stored maps were clamped when they were made)."""
+    if "clamps" in lat.extra:
+        return stored_clamps(lat.extra)
+    if model is not None:
+        return model.clamps
+    return M.FULL_RANGE
+
+
+def clamps_extra(clamps: M.Clamps) -> dict:
+    """The ``extra`` entry that records clamps in a latent.npz."""
+    return {"clamps": np.array(json.dumps(clamps.to_dict()))}

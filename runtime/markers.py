@@ -187,8 +187,8 @@ def _page_layout(config: FrameConfig):
                    h_cm - _TOP_CM - 2 * _FRAME_MARGIN_CM - _BELOW_CM)
     if not (math.isfinite(config.size) and 0 < config.size <= max_size):
         raise MarkerError(f"a {config.size:g} cm frame does not fit on {config.paper.upper()} "
-                          f"paper (0 < size <= {max_size:.1f} cm); use --paper a3 or a smaller "
-                          f"--size")
+                          f"paper (0 < size <= {max_size:.1f} cm); use A3 paper or a smaller "
+                          f"frame")
     W, H = int(round(w_cm * ppc)), int(round(h_cm * ppc))
     n = int(round((config.size + 2 * _FRAME_MARGIN_CM) * ppc))
     return ppc, W, H, int(round(_TOP_CM * ppc)), (W - n) // 2

@@ -447,7 +447,7 @@ def calibrate(detections: list[Detection], width: int, height: int, size: float,
         if np.isfinite(res[0]) and (best is None or res[0] < best[0] - 1e-9):
             best = res
     if best is None:
-        raise MarkerError("camera calibration failed on every start; pass --intrinsics")
+        raise MarkerError("camera calibration failed on every start; give the camera intrinsics")
     if lens_model == "full":
         flags = cv2.CALIB_USE_INTRINSIC_GUESS
         try:
@@ -456,8 +456,8 @@ def calibrate(detections: list[Detection], width: int, height: int, size: float,
             if np.isfinite(res[0]):
                 best = res
         except cv2.error as e:
-            raise MarkerError(f"full lens-model calibration failed ({e.err}); use --lens "
-                              f"simple or --intrinsics") from None
+            raise MarkerError(f"full lens-model calibration failed ({e.err}); use the simple "
+                              f"lens model or give the camera intrinsics") from None
     rms, K, dist, _, _, std_int, _, per_view = best
     f = 0.5 * (K[0, 0] + K[1, 1])
     std = np.asarray(std_int).ravel()
@@ -875,8 +875,8 @@ def process_raw_photos(files: list[Path], config: RectifyConfig,
     if intrinsics is None:
         if len(candidates) < config.min_calibration_photos:
             raise MarkerError(f"only {len(candidates)} photo(s) with enough markers; "
-                              f"calibration needs {config.min_calibration_photos} (or pass "
-                              f"--intrinsics)")
+                              f"calibration needs {config.min_calibration_photos} (or give the "
+                              f"camera intrinsics)")
         calib_set = list(candidates)
         while True:
             calib = calibrate([p.det for p in calib_set], ref[0], ref[1], config.size,

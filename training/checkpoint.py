@@ -28,135 +28,25 @@ import os
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import torch
 
 from mgan_runtime.errors import CheckpointError, ModelError
 
+from .ckptfile import (  # noqa: F401 (re-exported: they lived here before)
+    FORMAT,
+    FORMAT_VERSION,
+    check_plain,
+    check_state_dict,
+    describe_mismatch,
+    first_line,
+    load_torch_file,
+    package_version,
+    validate_latents,
+)
 from .networks import DiscriminatorConfig, Generator, GeneratorConfig
 
 log = logging.getLogger(__name__)
-
-FORMAT = "mgan-checkpoint"
-FORMAT_VERSION = 1
-_PLAIN = (str, int, float, bool, type(None), torch.Tensor)
-
-
-def _first_line(exc: BaseException, limit: int = 200) -> str:
-    text = str(exc).strip().splitlines()
-    msg = text[0] if text else type(exc).__name__
-    return msg if len(msg) <= limit else msg[: limit - 3] + "..."
-
-
-def load_torch_file(path: str | os.PathLike, what: str = "checkpoint") -> Any:
-    """``torch.load`` on the CPU (``map_location="cpu"``, ``weights_only=True``).
-
-    Files saved from CUDA tensors load on a machine without a GPU.
-
-    Args:
-        path: file to read.
-        what: word used in error messages ("checkpoint", "latent file", ...).
-
-    Returns:
-        The unpickled object (plain containers and tensors only).
-
-    Raises:
-        CheckpointError: missing, unreadable, truncated, or not a plain torch file.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise CheckpointError(f"{p}: no such {what} file")
-    try:
-        return torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises RuntimeError, UnpicklingError, EOFError, ...
-        raise CheckpointError(f"{p}: cannot read {what} (truncated, corrupt or not a plain torch "
-                              f"file): {_first_line(exc)}") from exc
-
-
-def _check_plain(obj: Any, where: str) -> None:
-    if isinstance(obj, Mapping):
-        for k, v in obj.items():
-            if not isinstance(k, (str, int)):
-                raise CheckpointError(f"{where}: key {k!r} is not a str or int")
-            _check_plain(v, f"{where}.{k}")
-    elif isinstance(obj, (list, tuple)):
-        for i, v in enumerate(obj):
-            _check_plain(v, f"{where}[{i}]")
-    elif not isinstance(obj, _PLAIN):
-        raise CheckpointError(f"{where}: {type(obj).__name__} is not a plain type "
-                              "(allowed: dict, list, tuple, str, int, float, bool, None, tensor)")
-
-
-def validate_latents(latents: Any, config: GeneratorConfig, source: str) -> dict:
-    """Check a ``latents`` dict against a generator config.
-
-    Args:
-        latents: ``{name: {"w_plus": [N, num_ws, w_dim], "noise": [num_layers x [N, 1, r, r]]}}``.
-        config: the generator's config.
-        source: file name or label for error messages.
-
-    Returns:
-        The same dict with float32, detached, contiguous CPU tensors.
-
-    Raises:
-        CheckpointError: on any wrong name, type or shape.
-    """
-    if not isinstance(latents, Mapping):
-        raise CheckpointError(f"{source}: latents must be a dict, got {type(latents).__name__}")
-    out = {}
-    for name, lat in latents.items():
-        where = f"{source}: latent {name!r}"
-        if not isinstance(name, str) or not name:
-            raise CheckpointError(f"{source}: latent names must be non-empty str, got {name!r}")
-        if not isinstance(lat, Mapping) or set(lat) != {"w_plus", "noise"}:
-            raise CheckpointError(f"{where} must be a dict with keys 'w_plus' and 'noise'")
-        w = lat["w_plus"]
-        if (not isinstance(w, torch.Tensor) or w.ndim != 3
-                or tuple(w.shape[1:]) != (config.num_ws, config.w_dim)):
-            found = list(w.shape) if isinstance(w, torch.Tensor) else type(w).__name__
-            raise CheckpointError(f"{where}: w_plus must be [N, {config.num_ws}, {config.w_dim}], "
-                                  f"got {found}")
-        n = w.shape[0]
-        noise = lat["noise"]
-        if not isinstance(noise, (list, tuple)) or len(noise) != config.num_layers:
-            found = len(noise) if isinstance(noise, (list, tuple)) else type(noise).__name__
-            raise CheckpointError(f"{where}: noise must be a list of {config.num_layers} tensors, "
-                                  f"got {found}")
-        for i, (nz, shape) in enumerate(zip(noise, config.noise_shapes)):
-            want = (n,) + shape[1:]
-            if not isinstance(nz, torch.Tensor) or tuple(nz.shape) != want:
-                found = list(nz.shape) if isinstance(nz, torch.Tensor) else type(nz).__name__
-                raise CheckpointError(f"{where}: noise[{i}] must be {list(want)}, got {found}")
-        out[name] = {
-            "w_plus": w.detach().to("cpu", torch.float32).contiguous(),
-            "noise": [nz.detach().to("cpu", torch.float32).contiguous() for nz in noise],
-        }
-    return out
-
-
-def check_state_dict(state: Any, expected: Mapping[str, torch.Tensor], source: str, what: str) -> None:
-    """Raise :class:`CheckpointError` unless ``state`` has exactly the keys and shapes of ``expected``."""
-    if not isinstance(state, Mapping):
-        raise CheckpointError(f"{source}: {what} must be a state dict, got {type(state).__name__}")
-    missing = [k for k in expected if k not in state]
-    extra = [k for k in state if k not in expected]
-    bad = [f"{k} (expected {list(expected[k].shape)}, found "
-           f"{list(state[k].shape) if isinstance(state[k], torch.Tensor) else type(state[k]).__name__})"
-           for k in expected if k in state
-           and (not isinstance(state[k], torch.Tensor) or state[k].shape != expected[k].shape)]
-    if missing or extra or bad:
-        raise CheckpointError(f"{source}: {what} is of another architecture than its config: "
-                              + _describe_mismatch(missing, extra, bad))
-
-
-def _describe_mismatch(missing: list, extra: list, bad: list, show: int = 3) -> str:
-    def part(label, items):
-        more = f", ... ({len(items) - show} more)" if len(items) > show else ""
-        return f"{len(items)} {label} ({', '.join(map(str, items[:show]))}{more})"
-    parts = [part(label, items) for label, items in
-             (("missing", missing), ("unexpected", extra), ("misshaped", bad)) if items]
-    return "; ".join(parts)
 
 
 def build_checkpoint(
@@ -203,7 +93,7 @@ def build_checkpoint(
     ckpt = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "package_version": _package_version(),
+        "package_version": package_version(),
         "G_config": G.config.to_dict(),
         "D_config": d_config,
         "G": g_state,
@@ -215,13 +105,9 @@ def build_checkpoint(
         "training_options": dict(training_options or {}),
         "latents": validate_latents(latents or {}, G.config, "checkpoint"),
     }
-    _check_plain(ckpt, "checkpoint")
+    check_plain(ckpt, "checkpoint")
     return ckpt
 
-
-def _package_version() -> str:
-    from . import __version__
-    return __version__
 
 
 def write_checkpoint(path: str | os.PathLike, checkpoint: Mapping) -> Path:
@@ -240,7 +126,7 @@ def write_checkpoint(path: str | os.PathLike, checkpoint: Mapping) -> Path:
     """
     if not isinstance(checkpoint, Mapping) or checkpoint.get("format") != FORMAT:
         raise CheckpointError(f"not a {FORMAT} dict")
-    _check_plain(checkpoint, "checkpoint")
+    check_plain(checkpoint, "checkpoint")
     dest = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
     try:
@@ -277,7 +163,7 @@ def _validate_ours(ckpt: dict, source: str) -> dict:
         g_config = GeneratorConfig.from_dict(ckpt.get("G_config"))
         d_config = None if ckpt.get("D_config") is None else DiscriminatorConfig.from_dict(ckpt["D_config"])
     except (ModelError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{source}: bad network config: {_first_line(exc)}") from exc
+        raise CheckpointError(f"{source}: bad network config: {first_line(exc)}") from exc
     expected = _expected_generator_state(g_config)
     for key in ("G", "G_ema"):
         if ckpt.get(key) is not None:

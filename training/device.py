@@ -23,11 +23,11 @@ def resolve_device(device: str = "auto") -> torch.device:
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError):
-        raise MganError(f"--device must be auto, cpu or cuda[:N], found {device!r}") from None
+        raise MganError(f"device must be auto, cpu or cuda[:N], found {device!r}") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise MganError("--device cuda: no CUDA device is available (use --device cpu)")
+        raise MganError("device cuda: no CUDA device is available (use the CPU)")
     if dev.type not in ("cpu", "cuda"):
-        raise MganError(f"--device must be auto, cpu or cuda[:N], found {device!r}")
+        raise MganError(f"device must be auto, cpu or cuda[:N], found {device!r}")
     return dev
 
 

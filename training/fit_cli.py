@@ -62,7 +62,6 @@ import numpy as np
 
 from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture, find_capture_json, load_capture
-from mgan_runtime.cli import clamps_extra, image_grid, view_metrics
 from mgan_runtime.cliutil import (
     ArgParser,
     parse_cli,
@@ -73,9 +72,10 @@ from mgan_runtime.cliutil import (
 )
 from mgan_runtime.errors import CaptureError, MganError, ModelError
 from mgan_runtime.fileio import atomic_write_bytes, jsonable, read_json, write_image, write_json
-from mgan_runtime.latent import Latent, noise_name, save_latent
+from mgan_runtime.latent import Latent, clamps_extra, noise_name, save_latent
 from mgan_runtime.mapio import load_maps, maps_to_images, save_maps
 from mgan_runtime.outputs import begin_incomplete, check_target, files_under, finish_incomplete
+from mgan_runtime.preview import image_grid, view_metrics
 from mgan_runtime.render import render_flash as np_render
 from mgan_runtime.sysinfo import cpu_info
 

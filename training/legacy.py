@@ -48,12 +48,13 @@ import torch
 from mgan_runtime.errors import CheckpointError
 from mgan_runtime.fileio import sha256_file
 
-from .checkpoint import (
+from .ckptfile import (
     FORMAT,
     FORMAT_VERSION,
-    _describe_mismatch,
-    _package_version,
+    describe_mismatch,
     load_torch_file,
+    package_version,
+    validate_latents,
 )
 from .networks import GeneratorConfig, fir_kernel_2d
 
@@ -172,7 +173,7 @@ def convert_official_state_dict(
     if missing or extra or bad:
         raise CheckpointError(f"{source}: not the authors' MaterialGAN generator "
                               f"({config.resolution} px, {config.img_channels} channels, "
-                              f"{len(table)} tensors): " + _describe_mismatch(missing, extra, bad))
+                              f"{len(table)} tensors): " + describe_mismatch(missing, extra, bad))
     if nonfinite:
         raise CheckpointError(f"{source}: {len(nonfinite)} tensor(s) hold NaN or Inf: "
                               + ", ".join(nonfinite[:3]))
@@ -211,7 +212,6 @@ def official_checkpoint(
     Raises:
         CheckpointError: see :func:`convert_official_state_dict`.
     """
-    from .checkpoint import validate_latents
     config = OFFICIAL_CONFIG
     state = convert_official_state_dict(state_dict, source=source, config=config)
     lat = dict(latents or {})
@@ -225,7 +225,7 @@ def official_checkpoint(
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
-        "package_version": _package_version(),
+        "package_version": package_version(),
         "G_config": config.to_dict(),
         "D_config": None,
         "G": state,
@@ -306,7 +306,7 @@ def import_official(
             given without the other.
     """
     if (latent_const is None) != (noise_const is None):
-        raise CheckpointError("the low-roughness latent needs both --latent-const and --noise-const")
+        raise CheckpointError("the low-roughness latent needs both latent_const and noise_const")
     config = OFFICIAL_CONFIG
     paths = {"generator": generator_path, "latent_avg": latent_avg,
              "latent_const": latent_const, "noise_const": noise_const}

@@ -404,7 +404,7 @@ def init_distributed(device: str | None = None) -> tuple[DistInfo, torch.device]
     local = int(os.environ.get("LOCAL_RANK", "0"))
     use_cuda = torch.cuda.is_available() if device is None else device.startswith("cuda")
     if use_cuda and not torch.cuda.is_available():
-        raise MganError("--device cuda: no CUDA device is available")
+        raise MganError("device cuda: no CUDA device is available")
     dev = torch.device("cuda", local % max(torch.cuda.device_count(), 1)) if use_cuda else torch.device("cpu")
     if use_cuda:
         torch.cuda.set_device(dev)
@@ -481,11 +481,11 @@ def open_dataset(spec: str, resolution: int, seed: int = 0):
     spec = str(spec).strip()
     try:
         if not spec:
-            raise DataError("--data: empty dataset spec")
+            raise DataError("dataset: empty spec")
         if spec.startswith("mix:"):
             parts = [p.strip() for p in spec[4:].split(",") if p.strip()]
             if not parts:
-                raise DataError("--data mix: expected mix:SPEC,SPEC (for example mix:procedural,DIR)")
+                raise DataError("dataset mix: expected mix:SPEC,SPEC (for example mix:procedural,DIR)")
             return D.MixedDataset([open_dataset(p, resolution, seed + 1 + i) for i, p in enumerate(parts)],
                                   seed=seed)
         if spec == "procedural":
@@ -493,11 +493,11 @@ def open_dataset(spec: str, resolution: int, seed: int = 0):
         if spec.startswith("deschaintre:"):
             return D.DeschaintreDataset(spec[len("deschaintre:"):], resolution, seed)
         if not Path(spec).is_dir():
-            raise DataError(f"--data {spec}: not 'procedural', 'deschaintre:DIR', 'mix:A,B' or an "
+            raise DataError(f"dataset {spec}: not 'procedural', 'deschaintre:DIR', 'mix:A,B' or an "
                             f"existing folder")
         return D.MapFolderDataset(spec, resolution, seed)
     except ValueError as e:  # bad resolution or weights
-        raise DataError(f"--data {spec}: {e}") from None
+        raise DataError(f"dataset {spec}: {e}") from None
 
 
 def dataset_name(spec: str) -> str:
@@ -523,7 +523,7 @@ def batch_iterator(dataset, batch_total: int, info: DistInfo, start_step: int = 
     """
     from . import data as D
     if batch_total % info.world_size:
-        raise MganError(f"--batch {batch_total} is not divisible by the {info.world_size} processes")
+        raise MganError(f"batch {batch_total} is not divisible by the {info.world_size} processes")
     per_rank = batch_total // info.world_size
     chunk = 1 << 20
     k = int(start_step)
@@ -558,8 +558,8 @@ def map_sheet(maps: np.ndarray | torch.Tensor, image_size: float = SAMPLE_IMAGE_
     Returns:
         float32 ``[3, H, W]`` in [0, 1].
     """
-    from mgan_runtime.cli import image_grid
     from mgan_runtime.mapio import tex_strip
+    from mgan_runtime.preview import image_grid
     t = torch.as_tensor(maps).detach().float().cpu()
     pos = torch.tensor(views, dtype=torch.float32)
     rows = []
@@ -618,7 +618,7 @@ class Trainer:
         self.dist = dist_info
         self.device = torch.device(device)
         if config.batch % dist_info.world_size:
-            raise MganError(f"--batch {config.batch} is not divisible by the "
+            raise MganError(f"batch {config.batch} is not divisible by the "
                             f"{dist_info.world_size} processes")
         self.batch_per_rank = config.batch // dist_info.world_size
         g = min(D_config.mbstd_group_size, self.batch_per_rank)

@@ -401,9 +401,9 @@ def load_feature_extractor(
     found = find_vgg_weights(path, environ)
     if found is None:
         if not fallback:
-            raise ModelError(f"no VGG-19 weights: pass --vgg FILE, set {ENV_VAR}, or put "
+            raise ModelError(f"no VGG-19 weights: give a weights file, set {ENV_VAR}, or put "
                              f"{TORCHVISION_FILE} in torch hub's checkpoints folder")
-        log.warning("no VGG-19 weights found (--vgg, %s, torch hub cache): using the "
+        log.warning("no VGG-19 weights found (weights file, %s, torch hub cache): using the "
                     "weight-free pyramid feature loss instead", ENV_VAR)
         return PyramidFeatures()
     state, layout = load_vgg_state(found)
