@@ -3,6 +3,7 @@
     mgan-capture frame --size 10 --out frame.png          # or frame.pdf; --paper a4|letter|a3
     mgan-capture RAW_DIR --size 10.7 --depth 0.1 --out CAPTURE_DIR [--intrinsics FILE]
                  [--flash-offset X,Y[,Z]] [--resolution 1024] [--crop 0.64] [--lens simple]
+    mgan-capture capture frame --size 10.7 ...             # a RAW_DIR named like the sub-command
 
 ``--size`` is the side of the printed marker square in cm: from the outer (left) edge of tag 0
 to the outer (right) edge of tag 4, measured on the print. ``--depth`` is how far the material
@@ -25,7 +26,7 @@ from pathlib import Path
 
 from . import markers as MK
 from . import rectify as RC
-from .cliutil import ArgParser, parse_cli, progress_bar, run_cli, setup_logging
+from .cliutil import ArgParser, parse_cli, progress_bar, run_cli, setup_logging, split_command
 from .errors import MarkerError
 
 log = logging.getLogger(__name__)
@@ -46,8 +47,8 @@ def _floats(text: str, what: str, counts=(2, 3)) -> tuple:
 
 def _frame_parser() -> argparse.ArgumentParser:
     p = ArgParser(prog=f"{PROG} frame",
-                description="Write a print-ready page with the 16-tag AprilTag 36h11 frame "
-                            "(the authors' layout) and a 10 cm ruler to check the print scale.")
+                  description="Write a print-ready page with the 16-tag AprilTag 36h11 frame "
+                              "(the authors' layout) and a 10 cm ruler to check the print scale.")
     p.add_argument("--size", type=float, required=True,
                    help="side of the marker square (outer tag edges), cm")
     p.add_argument("--out", required=True, help="output file, .png (300 dpi tagged) or .pdf")
@@ -61,13 +62,15 @@ def _frame_parser() -> argparse.ArgumentParser:
 
 def _capture_parser() -> argparse.ArgumentParser:
     p = ArgParser(prog=PROG,
-                description="Calibrate raw flash photos of a sample inside the printed marker "
-                            "frame and write a rectified capture folder. "
-                            f"'{PROG} frame --help' makes the frame.",
-                epilog="A wrong --size cannot be detected from the photos (scale ambiguity): "
-                       "camera positions and image_size scale with it, which leaves every "
-                       "direction unchanged and acts like a light power off by the squared "
-                       "ratio. Measure the printed square.")
+                  description="Calibrate raw flash photos of a sample inside the printed marker "
+                              "frame and write a rectified capture folder. "
+                              f"'{PROG} frame --help' makes the frame.",
+                  epilog="A wrong --size cannot be detected from the photos (scale ambiguity): "
+                         "camera positions and image_size scale with it, which leaves every "
+                         "direction unchanged and acts like a light power off by the squared "
+                         f"ratio. Measure the printed square. A photo folder called 'frame': "
+                         f"name the default command, '{PROG} capture frame ...', or write "
+                         f"'./frame'.")
     p.add_argument("raw_dir", metavar="RAW_DIR", help="folder of JPEG/PNG/TIFF photos, taken "
                    "with the flash; used in name order")
     p.add_argument("--size", type=float, required=True,
@@ -189,9 +192,9 @@ def capture_command(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``mgan-capture``."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] == "frame":
-        args = parse_cli(PROG, _frame_parser(), argv[1:])
+    command, argv = split_command(sys.argv[1:] if argv is None else argv, ("frame",), "capture")
+    if command == "frame":
+        args = parse_cli(PROG, _frame_parser(), argv)
         body = frame_command
     else:
         args = parse_cli(PROG, _capture_parser(), argv)

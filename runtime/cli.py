@@ -8,6 +8,7 @@
     mgan-render morph A.npz B.npz --model BUNDLE --steps 9 --out OUT
     mgan-render vary LATENT.npz --model BUNDLE --seeds 0-7 --keep coarse|fine --out OUT
     mgan-render refine LATENT.npz --capture DIR --out OUT
+    mgan-render render sample --views grid3x3 --out OUT     a SOURCE named like a sub-command
 
 SOURCE is any map input that :func:`mgan_runtime.mapio.load_maps` reads, or a latent.npz
 (decoded with ``--model``, or its stored maps when no model is given). Renders at capture
@@ -47,7 +48,7 @@ from .cli_common import (  # noqa: F401
     video_target,
     write_video_file,
 )
-from .cliutil import run_cli, setup_logging
+from .cliutil import run_cli, setup_logging, split_command
 from .errors import MganError
 from .fileio import resize, write_image, write_json
 from .latent import Latent, clamps_extra, latent_clamps, load_latent  # noqa: F401
@@ -77,7 +78,9 @@ def _render_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG, description="Render a material (maps or latent.npz) at a capture's views or "
         "at synthetic flash views. Sub-commands: " + ", ".join(SUBCOMMANDS) +
-        " (mgan-render SUB --help).")
+        " (mgan-render SUB --help).",
+        epilog="A SOURCE named like a sub-command (a maps folder called 'sample'): name the "
+        "default command, 'mgan-render render sample ...', or write the path as './sample'.")
     p.add_argument("source", help="maps (folder, tex.png strip, 2x2 grid, Deschaintre 5-tile "
                    "PNG, PBR folder, .npy/.npz) or a latent.npz")
     p.add_argument("--out", help="output folder: missing, empty, or an earlier mgan-render "
@@ -363,13 +366,13 @@ def _html_only(args, maps, clamps, image_size, power, views, latent, model, t0, 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``mgan-render``."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in SUBCOMMANDS:
+    command, argv = split_command(sys.argv[1:] if argv is None else argv, SUBCOMMANDS, "render")
+    if command != "render":
         from . import cli_latent
-        parser = cli_latent.parser(argv[0])
-        args = parser.parse_args(argv[1:])
+        parser = cli_latent.parser(command)
+        args = parser.parse_args(argv)
         setup_logging(args.verbose, quiet=args.quiet or not args.verbose)
-        return run_cli(f"{PROG} {argv[0]}", lambda: cli_latent.COMMANDS[argv[0]](args))
+        return run_cli(f"{PROG} {command}", lambda: cli_latent.COMMANDS[command](args))
     parser = _render_parser()
     args = parser.parse_args(argv)
     setup_logging(args.verbose, quiet=args.quiet or not args.verbose)

@@ -19,6 +19,20 @@ class ArgParser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
+def split_command(argv: Sequence[str], commands: Sequence[str],
+                  default: str) -> tuple[str, list[str]]:
+    """``(command, its arguments)`` of a tool with a default command and named sub-commands.
+
+    The first argument picks a sub-command when it is one of ``commands`` or ``default``;
+    anything else is the default command's first argument. Naming the default command is the
+    explicit form that reaches a path spelled like a sub-command (``prog DEFAULT sample``).
+    """
+    argv = list(argv)
+    if argv and (argv[0] == default or argv[0] in commands):
+        return argv[0], argv[1:]
+    return default, argv
+
+
 def parse_cli(prog: str, parser: argparse.ArgumentParser,
               argv: Sequence[str] | None) -> argparse.Namespace | int:
     """``parser.parse_args(argv)``, or the exit status where there is nothing to run: 2 after a

@@ -454,3 +454,16 @@ def test_cli_errors_write_nothing(png_dir, tmp_path, capsys):
     assert rc == 2 and "is the input" in stderr
     rc, _, stderr = run_cli(["frame", "--size", 30, "--out", tmp_path / "f.png"], capsys)
     assert rc == 2 and "does not fit" in stderr and not (tmp_path / "f.png").exists()
+
+
+def test_a_photo_folder_named_like_the_frame_sub_command(tmp_path, monkeypatch, capsys):
+    """'frame' is the sub-command; 'capture frame' (and './frame') is a photo folder."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "frame").mkdir()
+    for argv in (["capture", "frame"], ["./frame"]):
+        rc, _, err = run_cli([*argv, "--size", SIZE, "--depth", 0, "--out", "cap"], capsys)
+        assert rc == 2 and "no photos" in err, err       # read as the (empty) photo folder
+    rc, _, err = run_cli(["frame", "--size", 10, "--out", "f.png"], capsys)
+    assert rc == 0 and (tmp_path / "f.png").is_file(), err
+    rc, out, _ = run_cli(["--help"], capsys)
+    assert rc == 0 and "mgan-capture capture frame" in " ".join(out.split())

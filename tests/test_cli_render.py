@@ -110,3 +110,22 @@ def test_mismatched_capture_is_rejected(tmp_path):
     r = run_cli(EXAMPLE / "maps", "--capture", cap, "--out", tmp_path / "out")
     assert r.returncode == 2 and "1 rows but there are 9 images" in r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_a_source_named_like_a_sub_command(tmp_path, monkeypatch, capsys):
+    """'sample' is the sub-command; 'render sample' (and './sample') is a maps folder of that
+    name, as --help says."""
+    import shutil
+    monkeypatch.chdir(tmp_path)
+    shutil.copytree(EXAMPLE / "maps", "sample")
+    args = ["--views", "grid3x3", "--resolution", "32", "-q"]
+    assert main(["render", "sample", *args, "--out", "a"]) == 0
+    assert main(["./sample", *args, "--out", "b"]) == 0
+    assert sorted(p.name for p in (tmp_path / "a").glob("0*.png")) == \
+        sorted(p.name for p in (tmp_path / "b").glob("0*.png")) != []
+    with pytest.raises(SystemExit) as e:          # argparse --help of the sample sub-command
+        main(["sample", "--help"])
+    assert e.value.code == 0 and "mgan-render sample" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "mgan-render render sample" in " ".join(capsys.readouterr().out.split())
