@@ -360,7 +360,8 @@ def test_per_pixel_baseline_improves_the_fit():
 
 
 def _nan_renders_after(monkeypatch, calls: int) -> None:
-    """Make ``F.render_views`` return NaN from its call ``calls + 1`` on."""
+    """Make the latent fit's ``render_views`` return NaN from its call ``calls + 1`` on."""
+    from mgan_training.fit import latent_fit
     real, count = F.render_views, [0]
 
     def flaky(maps, views, clamps):
@@ -368,7 +369,7 @@ def _nan_renders_after(monkeypatch, calls: int) -> None:
         out = real(maps, views, clamps)
         return out * float("nan") if count[0] > calls else out
 
-    monkeypatch.setattr(F, "render_views", flaky)
+    monkeypatch.setattr(latent_fit, "render_views", flaky)
 
 
 def test_nan_stops_and_keeps_the_best(gen, target, monkeypatch):

@@ -1,0 +1,180 @@
+"""What the fit minimizes: renders of the views, the pixel and feature loss, the map images and errors."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from mgan_runtime import maps as M
+from mgan_runtime.fileio import resize
+from mgan_runtime.mapio import maps_to_images
+
+from ..device import (
+    model_copy,
+    precision_dtype,
+)
+from ..render import normal_from_xy, render_flash
+from ..vgg import DEFAULT_FEATURE_WEIGHTS
+from .config import MAP_NAMES, Views
+from .engine import _t
+
+
+def map_images(maps: torch.Tensor) -> list[torch.Tensor]:
+    """The four encoded map images of ``[S, 9, H, W]`` maps (already clamped), each ``[S, 3, H, W]``
+    in [0, 1]: albedo, normal ``(n + 1) / 2``, roughness (grey, 3 channels), specular."""
+    enc = (maps + 1) * 0.5
+    n = normal_from_xy(maps[:, M.NORMAL])
+    return [enc[:, M.ALBEDO], (n + 1) * 0.5, enc[:, M.ROUGHNESS].expand(-1, 3, -1, -1),
+            enc[:, M.SPECULAR]]
+
+
+def map_rmse(pred: np.ndarray, target: np.ndarray) -> dict:
+    """RMSE of the four encoded map images (albedo, normal (n+1)/2, roughness, specular).
+
+    Args:
+        pred, target: ``[9, H, W]`` maps in [-1, 1] (resized to the target's size if needed).
+
+    Returns:
+        ``{"albedo", "normal", "roughness", "specular", "mean"}`` (mean of the four).
+    """
+    pred = M.check_maps(pred, "predicted maps").reshape(9, *np.shape(pred)[-2:])
+    target = M.check_maps(target, "target maps").reshape(9, *np.shape(target)[-2:])
+    if pred.shape != target.shape:
+        pred = np.clip(resize(pred, target.shape[1:]), -1, 1)
+    a, b = maps_to_images(pred), maps_to_images(target)
+    out = {k: float(np.sqrt(np.mean((a[k].astype(np.float64) - b[k]) ** 2))) for k in MAP_NAMES}
+    out["mean"] = float(np.mean([out[k] for k in MAP_NAMES]))
+    return out
+
+
+def upsample_maps(maps: np.ndarray, resolution: int) -> np.ndarray:
+    """Resize maps ``[9, H, W]`` to ``[9, R, R]`` (Lanczos, as the newer code), clipped to [-1, 1]."""
+    maps = M.check_maps(maps).reshape(9, *np.shape(maps)[-2:])
+    if maps.shape[1] == resolution and maps.shape[2] == resolution:
+        return maps.copy()
+    return np.clip(resize(maps, (resolution, resolution)), -1.0, 1.0).astype(np.float32)
+
+
+def render_views(maps: torch.Tensor, views: Views, clamps: M.Clamps) -> torch.Tensor:
+    """Render ``S`` materials ``[S, 9, R, R]`` at every view: ``[S * V, 3, R, R]`` (start-major)."""
+    s, v = maps.shape[0], len(views)
+    if s > 1:
+        maps = maps.repeat_interleave(v, 0)
+    return render_flash(maps, None, None, views.light_power, views.image_size, clamps=clamps,
+                        geometry=views.geometry(s))
+
+
+class _SquaredDistance(torch.autograd.Function):
+    """Per start ``s``: ``sum((f[s·V:(s+1)·V] - t)²)`` in float32, for features ``f [S·V, ...]``
+    and constant targets ``t [V, ...]``, with the backward ``2 g (f - t)`` in ``f``'s own memory
+    layout. (``mse_loss`` on slices was measured 3-7x slower on channels_last bf16 tensors:
+    its backward and the slices' zero-filled gradients come back NCHW, and adding them to the
+    channels_last gradients is slow.)"""
+
+    @staticmethod
+    def forward(ctx, f, t, s):
+        v = t.shape[0]
+        if s == 1:
+            d = f - t
+        else:
+            d = torch.empty_like(f)
+            for i in range(s):
+                torch.sub(f[i * v:(i + 1) * v], t, out=d[i * v:(i + 1) * v])
+        ctx.save_for_backward(d)
+        ctx.s = s
+        return torch.stack([torch.linalg.vector_norm(d[i * v:(i + 1) * v], dtype=torch.float32).square()
+                            for i in range(s)])
+
+    @staticmethod
+    def backward(ctx, g):
+        (d,) = ctx.saved_tensors
+        scale = (2 * g).to(d.dtype)
+        if ctx.s == 1:
+            return d * scale[0], None, None
+        v = d.shape[0] // ctx.s
+        out = torch.empty_like(d)
+        for i in range(ctx.s):
+            torch.mul(d[i * v:(i + 1) * v], scale[i], out=out[i * v:(i + 1) * v])
+        return out, None, None
+
+
+def squared_distance(f: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``[S]`` float32 sums ``sum((f_s - t)²)`` of features ``f [S·V, ...]`` against ``t [V, ...]``."""
+    return _SquaredDistance.apply(f, t.detach(), f.shape[0] // t.shape[0])
+
+
+class FitLoss:
+    """``lambda1 · pixel MSE + lambda2 · feature loss`` against fixed photos (module docstring).
+
+    The photos' features are computed once, at construction.
+
+    Args:
+        views: the photos to match.
+        extractor: :mod:`mgan_training.vgg` extractor, or None for the pixel loss alone.
+        pixel_weight, feature_weight: lambda1 and lambda2 (None: the extractor's default).
+        precision: "bf16" runs the extractor in bf16 (a copy).
+        channels_last: feed the extractor channels_last tensors.
+    """
+
+    def __init__(self, views: Views, extractor: nn.Module | None, pixel_weight: float = 1.0,
+                 feature_weight: float | None = None, precision: str = "fp32",
+                 channels_last: bool = False):
+        self.views = views
+        self.device = views.images.device
+        self.dtype = precision_dtype(precision)
+        self.channels_last = channels_last
+        self.pixel_weight = float(pixel_weight)
+        if extractor is not None and feature_weight is None:
+            feature_weight = DEFAULT_FEATURE_WEIGHTS.get(getattr(extractor, "kind", ""), 0.1)
+        self.feature_weight = float(feature_weight or 0.0)
+        self.extractor = None
+        self.kind = getattr(extractor, "kind", "none")
+        self.targets: list[torch.Tensor] = []
+        self.numel = 1
+        if extractor is not None and self.feature_weight > 0:
+            self.extractor = model_copy(extractor.to(self.device), precision, channels_last)
+            with torch.no_grad():
+                self.targets = [t.detach() for t in self._features(views.images)]
+            self.numel = sum(int(t.numel()) for t in self.targets)
+
+    def _features(self, images: torch.Tensor) -> list[torch.Tensor]:
+        images = images.to(self.dtype)
+        if self.channels_last:
+            images = images.contiguous(memory_format=torch.channels_last)
+        return self.extractor(images)
+
+    def __call__(self, renders: torch.Tensor, layer_weights: Sequence[float]):
+        """Loss of ``S`` renders at the views.
+
+        Args:
+            renders: ``[S * V, 3, R, R]`` start-major.
+            layer_weights: the four feature-layer weights.
+
+        Returns:
+            ``(total, pixel, feature)``, each ``[S]``.
+        """
+        v = len(self.views)
+        s = renders.shape[0] // v
+        photos = self.views.images
+        pixel = (renders.reshape(s, v, *photos.shape[1:]) - photos).square().mean(dim=(1, 2, 3, 4))
+        if self.extractor is None:
+            return self.pixel_weight * pixel, pixel, torch.zeros_like(pixel)
+        feature = torch.zeros_like(pixel)
+        for w, f, t in zip(layer_weights, self._features(renders), self.targets):
+            if w == 0:
+                continue
+            d = squared_distance(f, t)
+            feature = feature + (float(w) ** 2) * d
+        feature = feature / self.numel
+        return self.pixel_weight * pixel + self.feature_weight * feature, pixel, feature
+
+
+@torch.no_grad()
+def image_loss(maps: np.ndarray, views: Views, clamps: M.Clamps = M.PAPER_CLAMPS) -> float:
+    """Pixel MSE (gamma space) of maps ``[9, R, R]`` rendered at ``views``."""
+    m = _t(M.check_maps(maps).reshape(1, 9, *np.shape(maps)[-2:]), views.images.device)
+    r = render_views(m, views, clamps)
+    return float((r - views.images).square().mean())
