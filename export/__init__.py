@@ -1,6 +1,6 @@
 """mgan_export: ONNX export of MaterialGAN generators into a model bundle."""
 
-__version__ = "0.1.0"
+from ._version import __version__
 
 __all__ = ["__version__", "export_bundle", "ExportOptions"]
 

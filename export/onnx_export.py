@@ -69,7 +69,7 @@ from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint,
 from mgan_training.digest import weights_digest
 from mgan_training.networks import Generator, GeneratorConfig
 
-from . import __version__
+from ._version import __version__
 
 log = logging.getLogger(__name__)
 

@@ -363,7 +363,6 @@ def _html_only(args, maps, clamps, image_size, power, views, latent, model, t0, 
     return 0
 
 
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``mgan-render``."""
     command, argv = split_command(sys.argv[1:] if argv is None else argv, SUBCOMMANDS, "render")

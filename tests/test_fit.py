@@ -529,7 +529,8 @@ def test_cli_bad_input_one_line_exit_2(files, tmp_path, capsys, monkeypatch, cas
         extra += ["--vgg", tmp_path / "vgg.pth"]
     elif case == "no_default_model":
         monkeypatch.chdir(tmp_path)
-        monkeypatch.setattr(fit_cli, "REPO_ROOT", tmp_path)
+        from mgan_training.fit import inputs
+        monkeypatch.setattr(inputs, "REPO_ROOT", tmp_path)
         extra = []
     elif case == "default_model_untrained":
         (tmp_path / "models" / "default").mkdir(parents=True)

@@ -239,10 +239,11 @@ def test_noise_fields_normalized_and_streaked():
 
 
 def test_module_does_not_import_torch():
-    path = REPO / "training" / "procedural.py"
+    path = REPO / "training" / "procedural"      # the package alone, not mgan_training's init
     code = (
         "import importlib.util, sys\n"
-        f"spec = importlib.util.spec_from_file_location('proc', r'{path}')\n"
+        f"spec = importlib.util.spec_from_file_location('proc', r'{path / '__init__.py'}', "
+        f"submodule_search_locations=[r'{path}'])\n"
         "m = importlib.util.module_from_spec(spec); sys.modules['proc'] = m\n"
         "spec.loader.exec_module(m)\n"
         "m.sample_material(32, 0)\n"

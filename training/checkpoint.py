@@ -205,9 +205,9 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     obj = load_torch_file(path)
     if isinstance(obj, Mapping) and obj.get("format") == FORMAT:
         return _validate_ours(dict(obj), source)
-    from . import legacy
-    if legacy.is_official_state_dict(obj):
-        return _validate_ours(legacy.official_checkpoint(obj, source=source), source)
+    from .legacy import is_official_state_dict, official_checkpoint
+    if is_official_state_dict(obj):
+        return _validate_ours(official_checkpoint(obj, source=source), source)
     if isinstance(obj, Mapping) and "format" in obj:
         raise CheckpointError(f"{source}: unknown checkpoint format {obj['format']!r} "
                               f"(expected {FORMAT!r} or the authors' materialgan.pth)")

@@ -143,5 +143,5 @@ def describe_mismatch(missing: list, extra: list, bad: list, show: int = 3) -> s
 
 
 def package_version() -> str:
-    from . import __version__
+    from ._version import __version__
     return __version__

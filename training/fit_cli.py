@@ -45,10 +45,8 @@ current iteration, writes everything and exits 130 (``--resume`` continues).
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import logging
-import math
 import os
 import signal
 import sys
@@ -61,108 +59,44 @@ from pathlib import Path
 import numpy as np
 
 from mgan_runtime import maps as M
-from mgan_runtime.capture import Capture, find_capture_json, load_capture
+from mgan_runtime.capture import Capture, load_capture
 from mgan_runtime.cliutil import (
-    ArgParser,
     parse_cli,
-    parse_index_list,
     progress_bar,
     run_cli,
     setup_logging,
 )
-from mgan_runtime.errors import CaptureError, MganError, ModelError
-from mgan_runtime.fileio import atomic_write_bytes, jsonable, read_json, write_image, write_json
-from mgan_runtime.latent import Latent, clamps_extra, noise_name, save_latent
-from mgan_runtime.mapio import load_maps, maps_to_images, save_maps
+from mgan_runtime.errors import CaptureError, MganError
+from mgan_runtime.fileio import jsonable, read_json, write_image, write_json
+from mgan_runtime.latent import Latent, clamps_extra, save_latent
+from mgan_runtime.mapio import load_maps, maps_to_images
 from mgan_runtime.outputs import begin_incomplete, check_target, files_under, finish_incomplete
-from mgan_runtime.preview import image_grid, view_metrics
-from mgan_runtime.render import render_flash as np_render
+from mgan_runtime.preview import image_grid
 from mgan_runtime.sysinfo import cpu_info
+
+# the inputs and the fit-state file live in the fit package; their names stay importable here
+from .fit.inputs import (  # noqa: F401
+    DEFAULT_MODEL,
+    MAX_VIEWS,
+    REPO_ROOT,
+    TRAINING_STATE,
+    capture_name,
+    expand_captures,
+    is_capture,
+    resolve_model_path,
+    select_views,
+)
+from .fit.outputs import evaluate, summary_image, write_maps  # noqa: F401
+from .fit.state import STATE_FILE, load_state, save_state, state_provenance  # noqa: F401
+from .fit_args import CLAMP_PRESETS, PROG, build_parser, check_args, clamps_of  # noqa: F401
 
 log = logging.getLogger(__name__)
 
-PROG = "mgan-fit"
-DEFAULT_MODEL = Path("models") / "default"
-REPO_ROOT = Path(__file__).resolve().parents[1]
-CLAMP_PRESETS = M.CLAMP_PRESETS           # re-exported (the --clamps names)
-MAX_VIEWS = 25
 REPORT_FORMAT = "mgan-fit-report"
-STATE_FILE = "fit_state.npz"
-
-
-def _parser() -> argparse.ArgumentParser:
-    p = ArgParser(prog=PROG, description="Fit SVBRDF maps to flash photos through the MaterialGAN "
-                "generator (or per pixel), write latent, maps, renders and a report.")
-    p.add_argument("captures", nargs="*", metavar="CAPTURE",
-                   help="capture folders (or their JSON), or parent folders of captures")
-    p.add_argument("--out", required=True, help="output folder (one sub-folder per capture)")
-    p.add_argument("--model", help=f"checkpoint file or folder (default {DEFAULT_MODEL}/)")
-    g = p.add_argument_group("views")
-    g.add_argument("--views", help="views to fit, e.g. 0-6 (default: all not held out)")
-    g.add_argument("--holdout", help="views only evaluated, e.g. 7,8")
-    g.add_argument("--resolution", type=int, help="working resolution (default: the model's; "
-                   "256 with --prior none)")
-    g = p.add_argument_group("optimization")
-    g.add_argument("--prior", choices=("gan", "none"), default="gan",
-                   help="gan: optimize the latent (default); none: the maps per pixel")
-    g.add_argument("--iters", type=int, default=2000, help="iterations (default 2000)")
-    g.add_argument("--strategy", type=int, choices=(1, 2, 3), default=3,
-                   help="1: W+ only; 2: W+ and noise jointly; 3: alternate 10/10 (default)")
-    g.add_argument("--optimizer", choices=("adam", "sign"), default="adam",
-                   help="adam: persistent Adam (default); sign: the authors' re-created Adam")
-    g.add_argument("--lr", type=float, help="learning rate (default 0.02; 0.01 per pixel)")
-    g.add_argument("--init", choices=("auto", "mean", "low_roughness"), default="auto",
-                   help="start: both and keep the better (default), or one of them")
-    g.add_argument("--select-iters", type=int, default=80,
-                   help="warm-up iterations of the two starts (default 80)")
-    g.add_argument("--init-maps", metavar="MAPS", help="start from these maps (any load_maps "
-                   "input; '{capture}' is replaced by the capture name): embedded first")
-    g.add_argument("--embed", metavar="MAPS", help="only embed MAPS into W, W+ and W+N and "
-                   "report the map RMSE of each")
-    g.add_argument("--embed-iters", type=int, default=300,
-                   help="iterations per latent space of the embedding (default 300)")
-    g.add_argument("--refine", type=int, default=0, metavar="N",
-                   help="per-pixel post-refinement iterations after the fit (default 0)")
-    g.add_argument("--out-res", type=int, choices=(512, 1024),
-                   help="continue per-pixel refinement at 512 (and 1024) from upsampled maps")
-    g.add_argument("--out-res-iters", type=int, default=20,
-                   help="refinement iterations per doubling of --out-res (default 20)")
-    g = p.add_argument_group("loss")
-    g.add_argument("--vgg", help="VGG-19 weights (vgg19-dcbb9e9d.pth or vgg_conv.pt; default "
-                   "$MGAN_VGG, then torch hub's cache; without: a weight-free fallback)")
-    g.add_argument("--vgg-pool", choices=("max", "avg"), default="max", help="VGG pooling")
-    g.add_argument("--pixel-weight", type=float, default=1.0, help="lambda1 (default 1)")
-    g.add_argument("--feature-weight", type=float,
-                   help="lambda2 (default per feature source; 0 turns the feature loss off)")
-    g.add_argument("--clamps", choices=sorted(CLAMP_PRESETS), default="paper",
-                   help="value ranges (paper: roughness [-0.3, 1]; new: [-0.5, 0.5])")
-    g.add_argument("--roughness-clamp", metavar="LO,HI", help="roughness range, overrides --clamps")
-    g = p.add_argument_group("run")
-    g.add_argument("--device", default="auto", help="auto (default), cpu or cuda[:N]")
-    g.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
-                   help="bf16 copies of generator and VGG (auto: bf16 only on hardware with "
-                   "native bf16 and where a short measurement in this process finds it faster; "
-                   "the choice and its reason are logged and go into report.json)")
-    g.add_argument("--no-channels-last", dest="channels_last", action="store_false",
-                   help="NCHW networks instead of channels_last copies (slower on CPU)")
-    g.add_argument("--threads", default="auto",
-                   help="CPU threads of torch; auto (default): the cores not busy now, measured "
-                   "over 0.3 s (on a shared CPU, threads waiting on each other were measured "
-                   "3-5x slower than one thread)")
-    g.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    g.add_argument("--save-every", type=int, default=100,
-                   help="save the best latent every N iterations (default 100)")
-    g.add_argument("--resume", action="store_true", help="continue the fits found in OUT (refused "
-                   "when they were made with another model, views or loss settings)")
-    g.add_argument("--force", action="store_true", help="replace earlier mgan-fit results found "
-                   "in OUT (never a capture or a folder mgan-fit did not write)")
-    g.add_argument("-q", "--quiet", action="store_true", help="only errors")
-    g.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
-    return p
 
 
 # ---------------------------------------------------------------------------------------------
-# Inputs
+# Jobs
 
 
 @dataclass
@@ -178,232 +112,6 @@ class _Job:
     mode: str = "new"            # what outputs.check_target said: new, replace or resume
     init_maps: np.ndarray | None = None   # --init-maps, read before any work
     provenance: dict | None = None        # what the saved state was made with (--resume)
-
-
-def _is_capture(path: Path) -> bool:
-    if path.is_file():
-        return path.suffix.lower() == ".json"
-    return path.is_dir() and ((path / "camera_pos.txt").is_file()
-                              or find_capture_json(path) is not None)
-
-
-def expand_captures(paths: Sequence[str]) -> list[Path]:
-    """Capture folders from the command line: captures as given, parents expanded (sorted)."""
-    out = []
-    for raw in paths:
-        p = Path(raw)
-        if _is_capture(p):
-            out.append(p)
-        elif p.is_dir():
-            subs = [q for q in sorted(p.iterdir()) if q.is_dir() and _is_capture(q)]
-            if not subs:
-                raise CaptureError(f"{p}: not a capture folder (no camera_pos.txt or calibration "
-                                   f"JSON) and no capture folders inside")
-            out.extend(subs)
-        else:
-            raise CaptureError(f"{p}: capture folder not found")
-    return out
-
-
-def _capture_name(path: Path) -> str:
-    return (path.parent if path.is_file() else path).resolve().name
-
-
-def select_views(num: int, views: str | None, holdout: str | None, where: str) -> tuple[list, list]:
-    """Fitted and held-out view indices of a capture with ``num`` images (see module docstring)."""
-    if num > MAX_VIEWS:
-        raise CaptureError(f"{where}: {num} images; at most {MAX_VIEWS} views are supported")
-    hold = parse_index_list(holdout, "--holdout") if holdout else []
-    fit = parse_index_list(views, "--views") if views else [i for i in range(num) if i not in hold]
-    for label, idx in (("--views", fit), ("--holdout", hold)):
-        bad = [i for i in idx if not 0 <= i < num]
-        if bad:
-            raise CaptureError(f"{where}: {label} indices {bad} out of range: the capture has "
-                               f"{num} image{'s' if num != 1 else ''} (0-{num - 1})")
-        if len(set(idx)) != len(idx):
-            raise CaptureError(f"{where}: {label} lists a view twice")
-    both = sorted(set(fit) & set(hold))
-    if both:
-        raise CaptureError(f"{where}: views {both} are both fitted and held out")
-    if not fit:
-        raise CaptureError(f"{where}: the holdout leaves no view to fit ({num} image"
-                           f"{'s' if num != 1 else ''}, holdout {hold})")
-    return fit, hold
-
-
-TRAINING_STATE = "training-state.pt"   # an unfinished run's state (scripts/train_default.sh)
-
-
-def _how_to_get_a_model() -> str:
-    return (f"pass --model CKPT, import the authors' weights with `mgan-import materialgan.pth "
-            f"--out {DEFAULT_MODEL}/model.pt`, or train one with `mgan-train`")
-
-
-def resolve_model_path(arg: str | None) -> Path:
-    """The checkpoint file of ``--model`` (a file or a folder), default ``models/default/``.
-
-    In a folder: ``model.pt``, ``checkpoint.pt`` or ``latest.pt``, else the newest
-    ``network-snapshot-*.pt``, else its only ``*.pt`` / ``*.pth``. The training state of an
-    unfinished run (``training-state.pt``) is never picked on its own.
-    """
-    if arg is None:
-        candidates = [DEFAULT_MODEL, REPO_ROOT / DEFAULT_MODEL]
-        found = next((c for c in candidates if c.is_dir()), None)
-        if found is None:
-            raise ModelError(f"no model at {DEFAULT_MODEL}/ (the default model is not there): "
-                             + _how_to_get_a_model())
-        path = found
-    else:
-        path = Path(arg)
-    if path.is_file():
-        return path
-    if not path.is_dir():
-        raise ModelError(f"{path}: model checkpoint not found")
-    for name in ("model.pt", "checkpoint.pt", "latest.pt"):
-        if (path / name).is_file():
-            return path / name
-    from .train import snapshot_kimg
-    snaps = sorted((k, p.name, p) for p in path.glob("network-snapshot-*.pt")
-                   if (k := snapshot_kimg(p)) is not None)   # by kimg, not by name
-    if snaps:
-        return snaps[-1][2]
-    files = sorted(f for f in list(path.glob("*.pt")) + list(path.glob("*.pth")) if f.name != TRAINING_STATE)
-    if len(files) == 1:
-        return files[0]
-    if not files:
-        state = " (only the training state of an unfinished run, " + TRAINING_STATE + \
-            ": pass it as --model to use it anyway)" if (path / TRAINING_STATE).is_file() else ""
-        what = "the default model is not trained yet" if arg is None else "no checkpoint (*.pt)"
-        raise ModelError(f"{path}: {what}{state}; " + _how_to_get_a_model())
-    raise ModelError(f"{path}: several checkpoints ({', '.join(f.name for f in files[:4])}): "
-                     f"pass --model FILE")
-
-
-def _clamps(args) -> M.Clamps:
-    c = CLAMP_PRESETS[args.clamps]
-    if args.roughness_clamp:
-        try:
-            lo, hi = (float(v) for v in args.roughness_clamp.split(","))
-        except ValueError:
-            raise MganError(f"--roughness-clamp: expected LO,HI such as -0.3,1, found "
-                            f"{args.roughness_clamp!r}") from None
-        if not (-1 <= lo < hi <= 1):
-            raise MganError(f"--roughness-clamp: need -1 <= LO < HI <= 1, found {lo}, {hi}")
-        c = M.Clamps(c.albedo, c.normal, (lo, hi), c.specular)
-    return c
-
-
-def _check_args(args) -> None:
-    if args.iters < 1:
-        raise MganError(f"--iters must be >= 1, found {args.iters}")
-    for name in ("refine", "out_res_iters", "embed_iters"):
-        if getattr(args, name) < 0:
-            raise MganError(f"--{name.replace('_', '-')} must be >= 0")
-    if args.save_every < 1:
-        raise MganError("--save-every must be >= 1")
-    if args.select_iters < 1:
-        raise MganError("--select-iters must be >= 1")
-    if args.lr is not None and not args.lr > 0:
-        raise MganError(f"--lr must be > 0, found {args.lr}")
-    if args.resume and args.force:
-        raise MganError("give --resume or --force, not both")
-    for name in ("pixel_weight", "feature_weight"):
-        v = getattr(args, name)
-        if v is not None and not (math.isfinite(v) and v >= 0):
-            raise MganError(f"--{name.replace('_', '-')} must be a finite number >= 0, found {v}")
-    if args.pixel_weight == 0 and args.feature_weight == 0:
-        raise MganError("--pixel-weight 0 and --feature-weight 0 leave nothing to optimize")
-    if args.embed and args.captures:
-        raise MganError("--embed takes maps, not captures: leave the captures out")
-    if not args.embed and not args.captures:
-        raise MganError("give one or more capture folders (or --embed MAPS)")
-    if args.resolution is not None and (args.resolution < 16 or args.resolution % 16):
-        raise MganError(f"--resolution must be a multiple of 16, found {args.resolution}")
-
-
-def _load_state(path: Path) -> dict:
-    from .fit import FitState
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-        meta = json.loads(str(data["meta"]))
-        k = len(meta["noise_shapes"])
-        return FitState(
-            iteration=int(meta["iteration"]), stage=meta["stage"], rows=list(meta["rows"]),
-            w_plus=data["w_plus"], noise=[data[noise_name(i)] for i in range(k)],
-            optimizer={key[4:]: v for key, v in data.items() if key.startswith("opt.")},
-            best_w_plus=data["best_w_plus"],
-            best_noise=[data["best_" + noise_name(i)] for i in range(k)],
-            best_loss=[math.inf if x is None else float(x) for x in meta["best_loss"]],
-            best_iteration=meta["best_iteration"],
-            history=meta["history"], selection=meta["selection"], config=meta["config"])
-    except MganError:
-        raise
-    except Exception as e:
-        raise MganError(f"{path}: cannot read the saved fit state ({type(e).__name__}: {e}); "
-                        f"start over with --force") from None
-
-
-def _state_provenance(path: Path) -> dict | None:
-    """The ``provenance`` record of a saved fit state (None in states of older versions)."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return json.loads(str(z["meta"])).get("provenance")
-    except Exception:
-        return None
-
-
-def _save_state(path: Path, state, provenance: dict | None = None) -> None:
-    meta = {"iteration": state.iteration, "stage": state.stage, "rows": state.rows,
-            "provenance": provenance,
-            "best_loss": [x if math.isfinite(x) else None for x in state.best_loss],
-            "best_iteration": state.best_iteration, "history": state.history,
-            "selection": state.selection, "config": state.config,
-            "noise_shapes": [list(n.shape) for n in state.noise]}
-    arrays = {"meta": np.array(json.dumps(meta)), "w_plus": state.w_plus,
-              "best_w_plus": state.best_w_plus}
-    for i, (n, b) in enumerate(zip(state.noise, state.best_noise)):
-        arrays[noise_name(i)] = n
-        arrays["best_" + noise_name(i)] = b
-    for k, v in state.optimizer.items():
-        arrays[f"opt.{k}"] = v
-    buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    atomic_write_bytes(path, buf.getvalue())
-
-
-# ---------------------------------------------------------------------------------------------
-# Outputs
-
-
-def summary_image(maps: np.ndarray, photos: np.ndarray, renders: np.ndarray, held: Sequence[bool],
-                  loss: Sequence[float], per_row: int = 9,
-                  names: Sequence[str] | None = None) -> np.ndarray:
-    """Named maps and the loss plot (axes, ticks), then rows "photos" / "renders" of every view
-    with view names; held-out renders tagged "held out" in the picture and framed:
-    float32 ``[3, H, W]`` (:func:`mgan_runtime.figures.fit_summary`)."""
-    from mgan_runtime.figures import fit_summary
-    return fit_summary(maps_to_images(maps), photos, renders, held, loss, names=names,
-                       per_row=per_row)
-
-
-def evaluate(maps: np.ndarray, capture: Capture, fit_idx, hold_idx, clamps) -> tuple[np.ndarray, dict]:
-    """Render maps at every view of a capture (numpy renderer): ``(renders, metrics)``."""
-    renders = np_render(maps, capture.camera_pos, capture.light_pos, capture.light_power,
-                        capture.image_size, clamps=clamps)
-    out = {}
-    for role, idx in (("fitted", fit_idx), ("holdout", hold_idx)):
-        if idx:
-            out[role] = view_metrics(capture.images[idx], renders[idx], [capture.names[i] for i in idx])
-    return renders, out
-
-
-def _write_maps(folder: Path, maps: np.ndarray, both: bool = True) -> None:
-    if both:
-        save_maps(folder, maps, bits=8)
-        save_maps(folder / "16bit", maps, bits=16)
-    else:
-        save_maps(folder, maps, bits=16)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -517,7 +225,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
             save_latent(out / "latent.npz", _latent_record(
                 ctx, job, code, maps, state.best_loss[k],
                 {"fit_iterations": state.iteration, "best_iteration": state.best_iteration[k]}))
-            _save_state(out / STATE_FILE, state, _provenance(ctx, job))
+            save_state(out / STATE_FILE, state, _provenance(ctx, job))
 
         def callback(it, info):
             bar.update(1)
@@ -603,8 +311,8 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
     if latent_maps is not None and len(report["stages"]) > 1:
         _, metrics_latent = evaluate(latent_maps, job.capture, job.fit_idx, job.hold_idx, ctx.clamps)
         report["metrics_latent"] = metrics_latent
-        _write_maps(out / "maps_latent", latent_maps, both=False)
-    _write_maps(out / "maps", maps)
+        write_maps(out / "maps_latent", latent_maps, both=False)
+    write_maps(out / "maps", maps)
     held = [i in job.hold_idx for i in range(capture_final.num_views)]
     for i, name in enumerate(capture_final.names):
         if i not in job.fit_idx and i not in job.hold_idx:
@@ -695,7 +403,7 @@ def _embed_only(ctx: _Context) -> int:
     begin_incomplete(out, PROG, ctx.embed_mode)
     rows = [list(maps_to_images(target).values())]
     for r in res:
-        _write_maps(out / f"maps_{r.space.replace('+', 'plus')}", r.maps, both=False)
+        write_maps(out / f"maps_{r.space.replace('+', 'plus')}", r.maps, both=False)
         rows.append(list(maps_to_images(r.maps).values()))
     save_latent(out / "latent.npz", _latent_record(ctx, None, res[-1].latent, res[-1].maps,
                                                    res[-1].loss, {"space": res[-1].space}))
@@ -796,7 +504,7 @@ def _prepare_jobs(args, resolution: int) -> list[_Job]:
                             f"overwritten; choose another --out")
     jobs, names = [], {}
     for p in paths:
-        name = _capture_name(p)
+        name = capture_name(p)
         if name in names:
             raise CaptureError(f"two captures are named {name!r} ({names[name]} and {p}): fit them "
                                f"into different --out folders")
@@ -818,8 +526,8 @@ def _prepare_jobs(args, resolution: int) -> list[_Job]:
         if args.resume:
             state_file = out / STATE_FILE
             if args.prior == "gan" and state_file.is_file():
-                job.resume = _load_state(state_file)
-                job.provenance = _state_provenance(state_file)
+                job.resume = load_state(state_file)
+                job.provenance = state_provenance(state_file)
                 rep = out / "report.json"
                 if rep.is_file():
                     prev = read_json(rep, MganError)
@@ -830,8 +538,8 @@ def _prepare_jobs(args, resolution: int) -> list[_Job]:
 
 
 def _run(args) -> int:
-    _check_args(args)
-    clamps = _clamps(args)
+    check_args(args)
+    clamps = clamps_of(args)
     import torch
 
     from . import fit as F
@@ -959,7 +667,7 @@ class _sigint_to:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``mgan-fit``; returns the exit status (0; 2 on bad input or NaN; 130 on
     Ctrl-C)."""
-    args = parse_cli(PROG, _parser(), list(sys.argv[1:] if argv is None else argv))
+    args = parse_cli(PROG, build_parser(), list(sys.argv[1:] if argv is None else argv))
     if isinstance(args, int):
         return args
     setup_logging(args.verbose, args.quiet or not args.verbose)

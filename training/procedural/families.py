@@ -1,289 +1,32 @@
-"""Procedural SVBRDF synthesizer: physically coherent random materials for training.
-
-Every family builds a height field in centimetres over a patch of random physical width, and
-derives the normals from it (:func:`normals_from_height`), so relief and shading agree at any
-resolution. Albedo, roughness and specular are made from the same structure: grout and mortar
-are recessed, rougher and (through a cavity term) darker; scratches raise the roughness and cut
-grooves; metals have a near-black diffuse albedo and a coloured Schlick F0 from a table of
-measured metals; dielectrics have a grey F0 of 0.02-0.06. The result is encoded with
-:func:`mgan_runtime.maps.encode` into the 9-channel map tensor (float32 ``[9, S, S]`` in
-[-1, 1]).
-
-Noise comes from random spectra shaped in the Fourier domain (one inverse FFT per field, several
-fields per call), anisotropic where a family needs streaks; cellular patterns from OpenCV's
-labelled distance transform. Everything draws from the ``np.random.Generator`` it is given: the
-same seed gives the same bytes. This module imports numpy and OpenCV only (no torch), so data
-workers and tools can use it cheaply. The materials are not tileable.
-
-Pixel coordinates inside this module are image coordinates (column right, row down); only
-:func:`normals_from_height` converts to the maps' frame (+y up).
-"""
+"""One builder per material family (tiles, bricks, wood, stone, metals, fabric, leather, plaster, paint)."""
 
 from __future__ import annotations
 
-import colorsys
-import logging
 import math
-from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from mgan_runtime import maps as M
-
-log = logging.getLogger(__name__)
-
-FAMILIES = (
-    "tiles",
-    "bricks",
-    "wood",
-    "stone",
-    "noise",
-    "scratched_metal",
-    "brushed_metal",
-    "fabric",
-    "leather",
-    "plaster",
-    "paint",
+from .fields import (
+    _blur,
+    _cavity,
+    _cell_table,
+    _chw,
+    _coords,
+    _grid,
+    _hsv,
+    _label_values,
+    _Layers,
+    _lerp,
+    _noise,
+    _scratch_mask,
+    _smoothstep,
+    _transpose,
+    _vary,
+    _voronoi,
+    noise_fields,
 )
-METAL_FAMILIES = ("scratched_metal", "brushed_metal")          # metal everywhere
-MIXED_FAMILIES = ("paint",)                                     # paint chipped off metal, maybe
-DIELECTRIC_FAMILIES = tuple(f for f in FAMILIES if f not in METAL_FAMILIES + MIXED_FAMILIES)
-
-# Schlick F0 (linear RGB) of polished metals, rounded from published measurements.
-METAL_F0 = {
-    "silver": (0.97, 0.96, 0.91),
-    "aluminium": (0.91, 0.92, 0.92),
-    "iron": (0.56, 0.57, 0.58),
-    "steel": (0.63, 0.62, 0.60),
-    "chromium": (0.55, 0.56, 0.55),
-    "nickel": (0.66, 0.61, 0.53),
-    "titanium": (0.54, 0.50, 0.45),
-    "copper": (0.95, 0.64, 0.54),
-    "gold": (1.00, 0.71, 0.29),
-    "brass": (0.91, 0.78, 0.42),
-    "bronze": (0.80, 0.60, 0.40),
-    "zinc": (0.66, 0.68, 0.70),
-}
-_COMMON_METALS = ("aluminium", "steel", "iron", "chromium", "nickel", "zinc")  # drawn 2x as often
-
-
-@dataclass(frozen=True)
-class Material:
-    """One synthesized material with the intermediate fields it was made from.
-
-    Attributes:
-        family: the family name (one of :data:`FAMILIES`).
-        maps: float32 ``[9, S, S]`` in [-1, 1], the map tensor.
-        height: float32 ``[S, S]`` height field in cm the normals were derived from.
-        width_cm: physical width of the patch (cm); the pixel pitch is ``width_cm / S``.
-        masks: named float32 ``[S, S]`` masks in [0, 1] (``"grout"``, ``"scratch"``, ...).
-        params: the scalar choices made (variant, metal, direction, ...), for tests and logs.
-    """
-
-    family: str
-    maps: np.ndarray
-    height: np.ndarray
-    width_cm: float
-    masks: dict = field(default_factory=dict)
-    params: dict = field(default_factory=dict)
-
-
-# --------------------------------------------------------------------------------------------
-# Building blocks
-
-
-def normals_from_height(height_cm: np.ndarray, pitch_cm: float, strength: float = 1.0
-                        ) -> np.ndarray:
-    """Unit normals of a height field.
-
-    Args:
-        height_cm: float ``[S, S]`` height in cm (image rows downwards).
-        pitch_cm: pixel size in cm (patch width / S), so slopes are physical.
-        strength: multiplier of the slopes (1 is the true relief).
-
-    Returns:
-        float32 ``[3, S, S]`` unit normals in the maps frame (+x right, +y up, z > 0).
-    """
-    h = np.asarray(height_cm, np.float32)
-    scale = strength / (8.0 * pitch_cm)                      # Sobel 3x3 sums to 8 x derivative
-    dx = cv2.Sobel(h, cv2.CV_32F, 1, 0, ksize=3, scale=scale, borderType=cv2.BORDER_REFLECT)
-    drow = cv2.Sobel(h, cv2.CV_32F, 0, 1, ksize=3, scale=scale, borderType=cv2.BORDER_REFLECT)
-    # n ~ (-dh/dx, -dh/dy, 1) with y up = -row: -dh/dy = +dh/drow
-    inv = 1.0 / np.sqrt(dx * dx + drow * drow + 1.0)
-    return np.stack([-dx * inv, drow * inv, inv]).astype(np.float32)
-
-
-def noise_fields(rng: np.random.Generator, size: int, count: int = 1, *, slope: float = 1.5,
-                 fmin: float = 1.0, fmax: float | None = None, streak_angle: float | None = None,
-                 streak_sigma: float = 2.0) -> np.ndarray:
-    """Gaussian random fields with a power-law spectrum (fractal noise), one inverse FFT each.
-
-    Frequencies are in cycles per patch, so a field has the same look at every resolution.
-
-    Args:
-        rng: the random generator.
-        size: side S in pixels.
-        count: number of independent fields.
-        slope: amplitude falls as f^-slope (1: rough, 2: smooth).
-        fmin: frequencies below this get the amplitude of ``fmin`` (sets the largest blobs).
-        fmax: soft cut-off (Gaussian) in cycles per patch; ``None`` keeps all up to Nyquist.
-        streak_angle: if set, the field is streaked along this direction (radians, image
-            coordinates: 0 along +column, pi/2 along +row): frequencies along it are damped.
-        streak_sigma: width of that damping, cycles per patch (small: long streaks).
-
-    Returns:
-        float32 ``[count, S, S]``, each field with zero mean and unit standard deviation.
-    """
-    fr = (np.fft.fftfreq(size) * size).astype(np.float32)[:, None]      # [S, 1]
-    fc = (np.fft.rfftfreq(size) * size).astype(np.float32)[None, :]     # [1, S/2+1]
-    f = np.sqrt(fr * fr + fc * fc)
-    amp = np.maximum(f, fmin) ** np.float32(-slope)
-    amp[0, 0] = 0.0
-    if fmax is not None:
-        amp *= np.exp(-(f / np.float32(fmax)) ** 2)
-    if streak_angle is not None:
-        along = fc * np.float32(math.cos(streak_angle)) + fr * np.float32(math.sin(streak_angle))
-        amp *= np.exp(-(along / np.float32(streak_sigma)) ** 2)
-    # random spectrum as interleaved float32 pairs (no complex128 detour); uniform coefficients
-    # are 6x cheaper to draw than normal ones, and the field is Gaussian anyway (a sum of
-    # many independent terms)
-    pairs = rng.random((count, size, size // 2 + 1, 2), dtype=np.float32)
-    pairs -= np.float32(0.5)
-    spec = pairs.view(np.complex64)[..., 0]
-    spec *= amp
-    out = np.fft.irfft2(spec, s=(size, size)).astype(np.float32, copy=False)
-    out -= out.mean(axis=(1, 2), keepdims=True)
-    out /= out.std(axis=(1, 2), keepdims=True) + np.float32(1e-12)
-    return out
-
-
-def _smoothstep(e0, e1, x):
-    t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
-    return t * t * (3.0 - 2.0 * t)
-
-
-def _blur(img: np.ndarray, sigma_px: float) -> np.ndarray:
-    if sigma_px <= 0.05:
-        return img
-    return cv2.GaussianBlur(img, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
-
-
-def _cavity(h: np.ndarray, sigma_px: float) -> np.ndarray:
-    """Local concavity in [-1, 1]-ish: negative in crevices, positive on ridges."""
-    c = h - _blur(h, sigma_px)
-    return c / (np.abs(c).max() + 1e-12)
-
-
-def _hsv(rng: np.random.Generator, h, s, v) -> np.ndarray:
-    """A random colour, linear RGB float32 ``[3]``; each of h, s, v is a (lo, hi) range."""
-    hh = rng.uniform(*h) % 1.0
-    rgb = colorsys.hsv_to_rgb(hh, rng.uniform(*s), rng.uniform(*v))
-    return M.srgb_to_linear(np.array(rgb, np.float32))
-
-
-def _vary(color: np.ndarray, rng: np.random.Generator, n: int, value: float, tint: float
-          ) -> np.ndarray:
-    """``n`` variations ``[n, 3]`` of a linear colour: brightness +-value, per-channel +-tint."""
-    v = 1.0 + value * rng.uniform(-1, 1, (n, 1))
-    t = 1.0 + tint * rng.uniform(-1, 1, (n, 3))
-    return np.clip(color[None] * v * t, 0.0, 1.0).astype(np.float32)
-
-
-def _lerp(a, b, t):
-    return a + (b - a) * t
-
-
-def _chw(color: np.ndarray, field_: np.ndarray) -> np.ndarray:
-    """Colour ``[3]`` times a scalar field ``[S, S]`` -> ``[3, S, S]``."""
-    return color.reshape(3, 1, 1) * field_[None]
-
-
-def _coords(size: int, width_cm: float):
-    """Pixel-centre positions in cm: x ``[1, S]`` along columns, y ``[S, 1]`` along rows."""
-    t = ((np.arange(size, dtype=np.float32) + 0.5) / size * width_cm)
-    return t[None, :], t[:, None]
-
-
-def _dielectric_f0(rng: np.random.Generator, lo: float = 0.02, hi: float = 0.06) -> float:
-    return float(rng.uniform(lo, hi))
-
-
-def _metal_f0(rng: np.random.Generator) -> tuple[str, np.ndarray]:
-    names = list(METAL_F0) + list(_COMMON_METALS)
-    name = names[int(rng.integers(len(names)))]
-    f0 = np.array(METAL_F0[name], np.float32) * rng.uniform(0.9, 1.02)
-    f0 = f0 * (1.0 + 0.03 * rng.uniform(-1, 1, 3))              # small tint spread
-    return name, np.clip(f0, 0.2, 1.0).astype(np.float32)
-
-
-@dataclass
-class _Layers:
-    """What a family function returns (private working record, linear quantities)."""
-
-    albedo: np.ndarray        # [3, S, S] linear diffuse albedo
-    height: np.ndarray        # [S, S] cm
-    rough: np.ndarray         # [S, S] linear roughness rho
-    spec: np.ndarray          # [3, S, S] or [S, S] (grey) linear F0
-    width_cm: float
-    strength: float = 1.0
-    masks: dict = field(default_factory=dict)
-    params: dict = field(default_factory=dict)
-
-
-def _cell_table(rng, ids_r, ids_c, k):
-    """Random values ``[..., k]`` per cell of integer ids (rows, columns)."""
-    r0, c0 = int(ids_r.min()), int(ids_c.min())
-    table = rng.random((int(ids_r.max()) - r0 + 1, int(ids_c.max()) - c0 + 1, k),
-                       dtype=np.float32)
-    return table[ids_r - r0, ids_c - c0]
-
-
-def _grid(size, width_cm, cell_w, cell_h, row_offsets, warp):
-    """Running-bond grid: per-pixel distance to the nearest cell edge (cm) and cell ids.
-
-    ``row_offsets[row % len]`` is the horizontal shift of each row in cell widths; ``warp`` is
-    ``(dx, dy)`` in cm added to the coordinates (irregular laying).
-    """
-    x, y = _coords(size, width_cm)
-    x = x + warp[0]
-    y = y + warp[1]
-    v = y / np.float32(cell_h)
-    fv = v - np.floor(v)
-    row = np.floor(v).astype(np.int32)
-    u = x / np.float32(cell_w) + row_offsets[row % len(row_offsets)]
-    fu = u - np.floor(u)
-    col = np.floor(u).astype(np.int32)
-    d = np.minimum(np.minimum(fu, 1 - fu) * np.float32(cell_w),
-                   np.minimum(fv, 1 - fv) * np.float32(cell_h))
-    return d, row, col, fu, fv
-
-
-def _voronoi(size: int, points: np.ndarray):
-    """Labels of the nearest seed ``[S, S]`` int32 and distance (px) to the nearest cell edge.
-
-    Args:
-        points: float ``[K, 2]`` seed positions (column, row) in pixels.
-    """
-    seeds = np.full((size, size), 255, np.uint8)
-    pts = np.clip(np.round(points).astype(np.int32), 0, size - 1)
-    seeds[pts[:, 1], pts[:, 0]] = 0
-    _, labels = cv2.distanceTransformWithLabels(seeds, cv2.DIST_L2, 5,
-                                                labelType=cv2.DIST_LABEL_PIXEL)
-    edge = np.zeros((size, size), np.uint8)
-    edge[:, 1:] |= labels[:, 1:] != labels[:, :-1]
-    edge[1:, :] |= labels[1:, :] != labels[:-1, :]
-    dist = cv2.distanceTransform(np.where(edge > 0, 0, 255).astype(np.uint8), cv2.DIST_L2, 5)
-    return labels.astype(np.int32), dist.astype(np.float32)
-
-
-def _label_values(rng, labels, k):
-    table = rng.random((int(labels.max()) + 1, k), dtype=np.float32)
-    return table[labels]
-
-
-# --------------------------------------------------------------------------------------------
-# Families (each returns _Layers)
+from .materials import _dielectric_f0, _metal_f0
 
 
 def _tiles(rng: np.random.Generator, S: int, bricks: bool = False) -> _Layers:
@@ -458,16 +201,6 @@ def _wood(rng: np.random.Generator, S: int) -> _Layers:
     return layers
 
 
-def _transpose(L: _Layers) -> None:
-    """Mirror the fields across the diagonal (before normals are derived, so it stays exact)."""
-    L.albedo = np.ascontiguousarray(np.swapaxes(L.albedo, -1, -2))
-    L.height = np.ascontiguousarray(L.height.T)
-    L.rough = np.ascontiguousarray(np.swapaxes(L.rough, -1, -2))
-    L.spec = np.ascontiguousarray(np.swapaxes(L.spec, -1, -2))
-    L.masks = {k: np.ascontiguousarray(v.T) for k, v in L.masks.items()}
-    L.params["transposed"] = True
-
-
 def _stone(rng: np.random.Generator, S: int) -> _Layers:
     variant = str(rng.choice(["marble", "granite", "rock", "cobbles"]))
     masks = {}
@@ -557,43 +290,6 @@ def _stone(rng: np.random.Generator, S: int) -> _Layers:
     spec = np.broadcast_to(np.float32(_dielectric_f0(rng, 0.03, 0.055)), (S, S))
     return _Layers(albedo.astype(np.float32), height.astype(np.float32), rough, spec, width,
                    rng.uniform(0.7, 1.3), masks=masks, params={"variant": variant})
-
-
-def _noise(rng: np.random.Generator, S: int) -> _Layers:
-    width = rng.uniform(5.0, 60.0)
-    n = noise_fields(rng, S, 4, slope=rng.uniform(0.8, 2.2), fmin=rng.uniform(1.0, 6.0))
-    corr = rng.uniform(-1, 1)
-    t = _smoothstep(-1.5, 1.5, corr * n[0] + (1 - abs(corr)) * n[1])
-    k = int(rng.integers(2, 4))
-    cols = np.stack([_hsv(rng, (0, 1), (0, 0.8), (0.05, 0.9)) for _ in range(k)])
-    pos = t * (k - 1)
-    i0 = np.clip(np.floor(pos).astype(np.int32), 0, k - 2)
-    w = (pos - np.floor(pos))[..., None]
-    w = np.where((pos >= k - 1)[..., None], 1.0, w).astype(np.float32)
-    albedo = np.transpose(cols[i0] * (1 - w) + cols[i0 + 1] * w, (2, 0, 1))
-    height = n[0] * rng.uniform(0.0, 0.05) * width / 10
-    rough = np.clip(rng.uniform(0.2, 0.8) + rng.uniform(-0.3, 0.3) * n[2]
-                    + rng.uniform(-0.2, 0.2) * (t - 0.5), 0.1, 1.0)
-    f0 = _dielectric_f0(rng)
-    spec = np.float32(f0) * (1.0 + 0.1 * np.clip(n[3], -2, 2))
-    return _Layers(albedo.astype(np.float32), height.astype(np.float32), rough,
-                   np.clip(spec, 0.02, 0.06), width, rng.uniform(0.5, 1.5))
-
-
-def _scratch_mask(rng, S, count, direction, spread, max_len):
-    """Float ``[S, S]`` mask of anti-aliased random line scratches."""
-    canvas = np.zeros((S, S), np.uint8)
-    sub = 4                                                     # fixed-point bits of cv2.line
-    for _ in range(count):
-        ang = direction + rng.normal(0, spread) if direction is not None \
-            else rng.uniform(0, math.pi)
-        length = rng.uniform(0.05, 1.0) ** 2 * max_len * S
-        cx, cy = rng.uniform(-0.1, 1.1, 2) * S
-        dx, dy = math.cos(ang) * length / 2, math.sin(ang) * length / 2
-        p0 = (int((cx - dx) * (1 << sub)), int((cy - dy) * (1 << sub)))
-        p1 = (int((cx + dx) * (1 << sub)), int((cy + dy) * (1 << sub)))
-        cv2.line(canvas, p0, p1, int(rng.integers(30, 200)), 1, cv2.LINE_AA, sub)
-    return canvas.astype(np.float32) / 255.0
 
 
 def _scratched_metal(rng: np.random.Generator, S: int) -> _Layers:
@@ -832,83 +528,3 @@ _BUILDERS = {
     "plaster": _plaster,
     "paint": _paint,
 }
-
-
-# --------------------------------------------------------------------------------------------
-# Public API
-
-
-def synthesize_material(family: str, size: int, rng: np.random.Generator) -> Material:
-    """Synthesize one material of a family, keeping its height field and masks.
-
-    Args:
-        family: one of :data:`FAMILIES`.
-        size: side S in pixels (>= 16).
-        rng: the random generator; the result depends on it only.
-
-    Returns:
-        :class:`Material` with ``maps`` float32 ``[9, S, S]`` in [-1, 1].
-
-    Raises:
-        ValueError: unknown family or size below 16.
-    """
-    if family not in _BUILDERS:
-        raise ValueError(f"unknown procedural family {family!r}; expected one of {FAMILIES}")
-    if int(size) != size or size < 16:
-        raise ValueError(f"procedural size must be an integer >= 16, found {size}")
-    size = int(size)
-    L = _BUILDERS[family](rng, size)
-    f32 = np.float32
-    L.albedo, L.height, L.rough = (np.asarray(a, f32) for a in (L.albedo, L.height, L.rough))
-    L.spec = np.asarray(L.spec, f32)
-    pitch = L.width_cm / size
-    normal = normals_from_height(L.height, pitch, L.strength)             # [3, S, S]
-    spec = L.spec if L.spec.ndim == 3 else np.broadcast_to(L.spec[None], (3, size, size))
-    maps = M.encode(np.clip(L.albedo, 0.0, 1.0),
-                    normal,
-                    np.clip(L.rough, 0.0, 1.0)[None],
-                    np.clip(spec, 0.0, 1.0))                              # [9, S, S]
-    params = dict(L.params, strength=float(L.strength))
-    return Material(family=family, maps=np.ascontiguousarray(maps, np.float32),
-                    height=np.ascontiguousarray(L.height, np.float32),
-                    width_cm=float(L.width_cm), masks=L.masks, params=params)
-
-
-def synthesize(family: str, size: int, rng: np.random.Generator) -> np.ndarray:
-    """Synthesize one material of a family.
-
-    Args:
-        family: one of :data:`FAMILIES`.
-        size: side S in pixels (>= 16).
-        rng: the random generator; the result depends on it only.
-
-    Returns:
-        float32 ``[9, S, S]`` in [-1, 1] (the maps contract of ``mgan_runtime.maps``).
-    """
-    return synthesize_material(family, size, rng).maps
-
-
-def choose_family(rng: np.random.Generator, families=None) -> str:
-    """Draw a family name uniformly from ``families`` (default :data:`FAMILIES`)."""
-    fams = tuple(FAMILIES if families is None else families)
-    unknown = [f for f in fams if f not in _BUILDERS]
-    if not fams or unknown:
-        raise ValueError(f"procedural families: expected a non-empty subset of {FAMILIES}, "
-                         f"found {list(fams)}")
-    return fams[int(rng.integers(len(fams)))]
-
-
-def sample_material(size: int, seed, family: str | None = None) -> np.ndarray:
-    """The material of a seed: same seed, same bytes.
-
-    Args:
-        size: side S in pixels.
-        seed: an int, a sequence of ints or a ``np.random.SeedSequence``.
-        family: a family name, or ``None`` to draw one from the seed.
-
-    Returns:
-        float32 ``[9, S, S]`` in [-1, 1].
-    """
-    rng = np.random.default_rng(seed)
-    fam = choose_family(rng) if family is None else family
-    return synthesize(fam, size, rng)

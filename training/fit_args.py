@@ -1,0 +1,127 @@
+"""mgan-fit's command line: its parser and the checks of the arguments before anything runs."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from mgan_runtime import maps as M
+from mgan_runtime.cliutil import ArgParser
+from mgan_runtime.errors import MganError
+
+from .fit.inputs import DEFAULT_MODEL
+
+PROG = "mgan-fit"
+CLAMP_PRESETS = M.CLAMP_PRESETS
+
+def build_parser() -> argparse.ArgumentParser:
+    p = ArgParser(prog=PROG, description="Fit SVBRDF maps to flash photos through the MaterialGAN "
+                "generator (or per pixel), write latent, maps, renders and a report.")
+    p.add_argument("captures", nargs="*", metavar="CAPTURE",
+                   help="capture folders (or their JSON), or parent folders of captures")
+    p.add_argument("--out", required=True, help="output folder (one sub-folder per capture)")
+    p.add_argument("--model", help=f"checkpoint file or folder (default {DEFAULT_MODEL}/)")
+    g = p.add_argument_group("views")
+    g.add_argument("--views", help="views to fit, e.g. 0-6 (default: all not held out)")
+    g.add_argument("--holdout", help="views only evaluated, e.g. 7,8")
+    g.add_argument("--resolution", type=int, help="working resolution (default: the model's; "
+                   "256 with --prior none)")
+    g = p.add_argument_group("optimization")
+    g.add_argument("--prior", choices=("gan", "none"), default="gan",
+                   help="gan: optimize the latent (default); none: the maps per pixel")
+    g.add_argument("--iters", type=int, default=2000, help="iterations (default 2000)")
+    g.add_argument("--strategy", type=int, choices=(1, 2, 3), default=3,
+                   help="1: W+ only; 2: W+ and noise jointly; 3: alternate 10/10 (default)")
+    g.add_argument("--optimizer", choices=("adam", "sign"), default="adam",
+                   help="adam: persistent Adam (default); sign: the authors' re-created Adam")
+    g.add_argument("--lr", type=float, help="learning rate (default 0.02; 0.01 per pixel)")
+    g.add_argument("--init", choices=("auto", "mean", "low_roughness"), default="auto",
+                   help="start: both and keep the better (default), or one of them")
+    g.add_argument("--select-iters", type=int, default=80,
+                   help="warm-up iterations of the two starts (default 80)")
+    g.add_argument("--init-maps", metavar="MAPS", help="start from these maps (any load_maps "
+                   "input; '{capture}' is replaced by the capture name): embedded first")
+    g.add_argument("--embed", metavar="MAPS", help="only embed MAPS into W, W+ and W+N and "
+                   "report the map RMSE of each")
+    g.add_argument("--embed-iters", type=int, default=300,
+                   help="iterations per latent space of the embedding (default 300)")
+    g.add_argument("--refine", type=int, default=0, metavar="N",
+                   help="per-pixel post-refinement iterations after the fit (default 0)")
+    g.add_argument("--out-res", type=int, choices=(512, 1024),
+                   help="continue per-pixel refinement at 512 (and 1024) from upsampled maps")
+    g.add_argument("--out-res-iters", type=int, default=20,
+                   help="refinement iterations per doubling of --out-res (default 20)")
+    g = p.add_argument_group("loss")
+    g.add_argument("--vgg", help="VGG-19 weights (vgg19-dcbb9e9d.pth or vgg_conv.pt; default "
+                   "$MGAN_VGG, then torch hub's cache; without: a weight-free fallback)")
+    g.add_argument("--vgg-pool", choices=("max", "avg"), default="max", help="VGG pooling")
+    g.add_argument("--pixel-weight", type=float, default=1.0, help="lambda1 (default 1)")
+    g.add_argument("--feature-weight", type=float,
+                   help="lambda2 (default per feature source; 0 turns the feature loss off)")
+    g.add_argument("--clamps", choices=sorted(CLAMP_PRESETS), default="paper",
+                   help="value ranges (paper: roughness [-0.3, 1]; new: [-0.5, 0.5])")
+    g.add_argument("--roughness-clamp", metavar="LO,HI", help="roughness range, overrides --clamps")
+    g = p.add_argument_group("run")
+    g.add_argument("--device", default="auto", help="auto (default), cpu or cuda[:N]")
+    g.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                   help="bf16 copies of generator and VGG (auto: bf16 only on hardware with "
+                   "native bf16 and where a short measurement in this process finds it faster; "
+                   "the choice and its reason are logged and go into report.json)")
+    g.add_argument("--no-channels-last", dest="channels_last", action="store_false",
+                   help="NCHW networks instead of channels_last copies (slower on CPU)")
+    g.add_argument("--threads", default="auto",
+                   help="CPU threads of torch; auto (default): the cores not busy now, measured "
+                   "over 0.3 s (on a shared CPU, threads waiting on each other were measured "
+                   "3-5x slower than one thread)")
+    g.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    g.add_argument("--save-every", type=int, default=100,
+                   help="save the best latent every N iterations (default 100)")
+    g.add_argument("--resume", action="store_true", help="continue the fits found in OUT (refused "
+                   "when they were made with another model, views or loss settings)")
+    g.add_argument("--force", action="store_true", help="replace earlier mgan-fit results found "
+                   "in OUT (never a capture or a folder mgan-fit did not write)")
+    g.add_argument("-q", "--quiet", action="store_true", help="only errors")
+    g.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    return p
+
+
+def clamps_of(args) -> M.Clamps:
+    c = CLAMP_PRESETS[args.clamps]
+    if args.roughness_clamp:
+        try:
+            lo, hi = (float(v) for v in args.roughness_clamp.split(","))
+        except ValueError:
+            raise MganError(f"--roughness-clamp: expected LO,HI such as -0.3,1, found "
+                            f"{args.roughness_clamp!r}") from None
+        if not (-1 <= lo < hi <= 1):
+            raise MganError(f"--roughness-clamp: need -1 <= LO < HI <= 1, found {lo}, {hi}")
+        c = M.Clamps(c.albedo, c.normal, (lo, hi), c.specular)
+    return c
+
+
+def check_args(args) -> None:
+    if args.iters < 1:
+        raise MganError(f"--iters must be >= 1, found {args.iters}")
+    for name in ("refine", "out_res_iters", "embed_iters"):
+        if getattr(args, name) < 0:
+            raise MganError(f"--{name.replace('_', '-')} must be >= 0")
+    if args.save_every < 1:
+        raise MganError("--save-every must be >= 1")
+    if args.select_iters < 1:
+        raise MganError("--select-iters must be >= 1")
+    if args.lr is not None and not args.lr > 0:
+        raise MganError(f"--lr must be > 0, found {args.lr}")
+    if args.resume and args.force:
+        raise MganError("give --resume or --force, not both")
+    for name in ("pixel_weight", "feature_weight"):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise MganError(f"--{name.replace('_', '-')} must be a finite number >= 0, found {v}")
+    if args.pixel_weight == 0 and args.feature_weight == 0:
+        raise MganError("--pixel-weight 0 and --feature-weight 0 leave nothing to optimize")
+    if args.embed and args.captures:
+        raise MganError("--embed takes maps, not captures: leave the captures out")
+    if not args.embed and not args.captures:
+        raise MganError("give one or more capture folders (or --embed MAPS)")
+    if args.resolution is not None and (args.resolution < 16 or args.resolution % 16):
+        raise MganError(f"--resolution must be a multiple of 16, found {args.resolution}")
