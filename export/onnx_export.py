@@ -25,10 +25,9 @@ How it is made:
   :meth:`mgan_runtime.model.Model.load` as a final check, then renamed into place. On any
   error nothing is left behind.
 
-Speed (``bench/runtime.py``): folding the styles of a fixed latent into constant weights
-("baked" synthesis) and a polyphase rewrite of the up-sampling convolutions were measured and
-did not make onnxruntime faster on CPU (the convolutions dominate), so the bundle has the one
-plain unfused graph.
+The bundle has the one plain unfused graph: folding the styles of a fixed latent into
+constant weights ("baked" synthesis) and a polyphase rewrite of the up-sampling convolutions do
+not make onnxruntime faster on a CPU, where the convolutions dominate (``bench/runtime.py``).
 """
 
 from __future__ import annotations

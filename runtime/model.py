@@ -273,11 +273,10 @@ class SessionOptions:
 
     @classmethod
     def for_model(cls, synthesis_bytes: int) -> SessionOptions:
-        """The measured choice (``bench/runtime.py --cli``, 2-core CPU): for a small graph
-        (the default bundle, 0.48 M parameters) one thread and basic optimization (session
-        creation plus one synthesis 33 ms vs 116 ms with the defaults under load); for larger
-        ones onnxruntime's thread count and full optimization; never spin-waiting (threads that
-        spin on a shared CPU were measured slower)."""
+        """For a small graph (up to :data:`SMALL_GRAPH_BYTES`, such as the default bundle) one
+        thread and basic optimization; for larger ones onnxruntime's thread count and full
+        optimization; never spin-waiting. The choice comes from ``bench/runtime.py --cli``
+        (numbers in the README's "Measured choices")."""
         if synthesis_bytes <= SMALL_GRAPH_BYTES:
             return cls(threads=1, graph_optimization="basic", spinning=False)
         return cls(threads=0, graph_optimization="all", spinning=False)

@@ -42,7 +42,7 @@ def cpu_flags() -> set[str]:
 
 def cpu_has_native_bf16() -> bool:
     """Whether the CPU computes bf16 in hardware (AMX-BF16 or AVX512-BF16). Without them, bf16
-    convolutions are emulated and were measured 15x slower than fp32 (AMD EPYC, AVX2)."""
+    convolutions are emulated, many times slower than fp32."""
     return bool(cpu_flags() & set(NATIVE_BF16_FLAGS))
 
 

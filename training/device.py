@@ -44,7 +44,7 @@ def choose_precision(precision: str, device: torch.device, resolution: int = 256
                      probe=None) -> tuple[str, str]:
     """``(precision, reason)``: "auto" becomes bf16 only where it is native and, given a
     :func:`precision_probe`, measured at least :data:`BF16_MIN_SPEEDUP` times faster in this
-    process; fp32 everywhere else (emulated bf16 was measured 15x slower on an AVX2-only CPU)."""
+    process; fp32 everywhere else (emulated bf16 is many times slower)."""
     if precision != "auto":
         if precision not in PRECISIONS:
             raise MganError(f"precision must be auto, fp32 or bf16, found {precision!r}")

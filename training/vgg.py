@@ -37,14 +37,10 @@ term with the same four slots, so that the paper's per-phase layer weights keep 
 * slot 2: the band ``g2 - up(g3)`` at 1/4 resolution;
 * slot 3: the band ``g3 - up(g4)`` at 1/8 resolution.
 
-Its effect was measured with ``bench/fit_quality.py --study fallback`` (200 iterations, views
-0-6 fitted, 7-8 held out). Latent fits of a small random generator to three targets in its
-range: held-out RMSE 0.0567 without a feature term, 0.0557 with the pyramid at weight 0.5
-(-2 %), 0.0578 at 5, 0.0581 at 20; map RMSE 0.0848, 0.0844, 0.0820, 0.0811. Per-pixel fits of
-the bundled metalplates006 at 64 px: held-out RMSE 0.2512, 0.2509, 0.2516, 0.2478. So the
-fallback is a mild regularizer, nowhere near a substitute for VGG's perceptual features; its
-default weight (:data:`DEFAULT_FEATURE_WEIGHTS` ``["pyramid"]``) is 0.5, the best held-out
-value above.
+The fallback is a mild regularizer, nowhere near a substitute for VGG's perceptual features;
+its default weight (:data:`DEFAULT_FEATURE_WEIGHTS` ``["pyramid"]``) is 0.5, the best held-out
+value of ``bench/fit_quality.py --study fallback`` (its numbers are in the README's "Measured
+choices").
 
 Each extractor is called on ``[N, 3, H, W]`` images and returns a list of four tensors
 ``[N, C_l, H_l, W_l]``; ``kind`` names it ("vgg19-torchvision", "vgg19-caffe", "pyramid") and

@@ -29,9 +29,8 @@ two latents for ``select_iterations`` iterations (Adam and the sign step are ele
 this is exactly two independent runs). On a CUDA device they are one batch of two latents (one
 generator, render and VGG pass for both); on the CPU, and when a batch runs out of memory, they
 are evaluated one after the other inside each iteration, with the same result and one
-optimizer step (on this CPU a batch of two took 7.8 s per iteration against 2 x 3.3 s).
-The start whose pixel loss, averaged over the last ``select_window`` iterations, is lower is
-kept and continues with its
+optimizer step (on a CPU that is faster than a batch of two). The start whose pixel loss,
+averaged over the last ``select_window`` iterations, is lower is kept and continues with its
 optimizer state: the authors compared one noisy last-iteration value and threw the warm-up away
 (reference section 8, item 8). The warm-up counts towards ``iterations``.
 
@@ -54,9 +53,9 @@ fit's maps with the pixel loss only it is the paper's post-refinement, and after
 Precision: ``precision="bf16"`` runs the generator and the feature network in bfloat16, on
 bf16 copies of their weights (the caller's modules are not changed); W+, noise, the optimizer
 state, the renderer and the pixel loss stay float32, and the feature differences are summed in
-float32. bf16 weights were measured faster than autocast, which re-casts every weight at every
-call; channels_last copies of both networks (``channels_last=True``, the default) were measured
-about 2x faster than NCHW on this CPU (``bench/fit_speed.py``).
+float32. bf16 weights are used rather than autocast, which re-casts every weight at every
+call; ``channels_last=True`` (the default) runs both networks on channels_last copies
+(``bench/fit_speed.py`` compares the layouts).
 """
 
 from __future__ import annotations

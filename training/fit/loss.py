@@ -70,9 +70,9 @@ def render_views(maps: torch.Tensor, views: Views, clamps: M.Clamps) -> torch.Te
 class _SquaredDistance(torch.autograd.Function):
     """Per start ``s``: ``sum((f[s·V:(s+1)·V] - t)²)`` in float32, for features ``f [S·V, ...]``
     and constant targets ``t [V, ...]``, with the backward ``2 g (f - t)`` in ``f``'s own memory
-    layout. (``mse_loss`` on slices was measured 3-7x slower on channels_last bf16 tensors:
-    its backward and the slices' zero-filled gradients come back NCHW, and adding them to the
-    channels_last gradients is slow.)"""
+    layout. (``mse_loss`` on slices is slower on channels_last bf16 tensors: its backward and
+    the slices' zero-filled gradients come back NCHW, and adding them to the channels_last
+    gradients is slow.)"""
 
     @staticmethod
     def forward(ctx, f, t, s):
