@@ -26,6 +26,7 @@ from ..networks import (
     Generator,
     GeneratorConfig,
 )
+from . import losses as L
 from .config import (
     _PHASE_D_MAIN,
     _PHASE_G_MAIN,
@@ -36,20 +37,6 @@ from .config import (
 )
 from .dataset import batch_iterator
 from .distributed import DistInfo, _all_reduce_mean, _broadcast_module, check_consistency
-from .losses import (
-    _seed_of,
-    d_loss_logistic,
-    ema_beta,
-    ema_update,
-    g_loss_nonsat,
-    lazy_adam_params,
-    mixing_cutoffs,
-    path_length_penalty,
-    path_lengths,
-    r1_penalty,
-    style_mix,
-    torch_rng,
-)
 from .outputs import (
     _append_jsonl,
     _arch,
@@ -112,7 +99,7 @@ class Trainer:
         self.pl_batch = max(1, self.batch_per_rank // config.pl_batch_shrink)
         # Same weights on every rank: the init draws from the seed (and rank 0 broadcasts).
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(_seed_of(config.seed, 101))
+            torch.manual_seed(L._seed_of(config.seed, 101))
             self.G = Generator(G_config)
             self.D = Discriminator(D_config)
             self.G_ema = Generator(G_config)
@@ -123,8 +110,8 @@ class Trainer:
         if config.channels_last:
             for m in (self.G, self.D, self.G_ema):
                 m.to(memory_format=torch.channels_last)
-        lr_g, betas_g = lazy_adam_params(config.lr_g, config.betas, config.pl_interval)
-        lr_d, betas_d = lazy_adam_params(config.lr_d, config.betas, config.r1_interval)
+        lr_g, betas_g = L.lazy_adam_params(config.lr_g, config.betas, config.pl_interval)
+        lr_d, betas_d = L.lazy_adam_params(config.lr_d, config.betas, config.r1_interval)
         self.G_opt = torch.optim.Adam(self.G.parameters(), lr=lr_g, betas=betas_g, eps=config.adam_eps)
         self.D_opt = torch.optim.Adam(self.D.parameters(), lr=lr_d, betas=betas_d, eps=config.adam_eps)
         self.pl_mean = torch.zeros([], device=self.device)
@@ -189,8 +176,9 @@ class Trainer:
         if ck.get("G_opt") is None or ck.get("D_opt") is None:
             log.warning("%s: no optimizer state; Adam starts afresh", source)
         # Adam keeps the lr in its state dict: use the configured (possibly changed) one.
-        lr_g, betas_g = lazy_adam_params(self.config.lr_g, self.config.betas, self.config.pl_interval)
-        lr_d, betas_d = lazy_adam_params(self.config.lr_d, self.config.betas, self.config.r1_interval)
+        cfg_t = self.config
+        lr_g, betas_g = L.lazy_adam_params(cfg_t.lr_g, cfg_t.betas, cfg_t.pl_interval)
+        lr_d, betas_d = L.lazy_adam_params(cfg_t.lr_d, cfg_t.betas, cfg_t.r1_interval)
         for opt, lr, betas in ((self.G_opt, lr_g, betas_g), (self.D_opt, lr_d, betas_d)):
             for gr in opt.param_groups:
                 gr["lr"], gr["betas"] = lr, betas
@@ -227,11 +215,11 @@ class Trainer:
         return x.contiguous(memory_format=torch.channels_last) if self.config.channels_last else x
 
     def _draw(self, phase: int, n: int) -> dict:
-        g = torch_rng(self.device, self.config.seed, self.dist.rank, self.batch_idx, phase)
+        g = L.torch_rng(self.device, self.config.seed, self.dist.rank, self.batch_idx, phase)
         cfg = self.G.config
         z = torch.randn(n, cfg.z_dim, generator=g, device=self.device)
         z2 = torch.randn(n, cfg.z_dim, generator=g, device=self.device)
-        cutoff = mixing_cutoffs(n, cfg.num_ws, self.config.style_mixing_prob, g, self.device)
+        cutoff = L.mixing_cutoffs(n, cfg.num_ws, self.config.style_mixing_prob, g, self.device)
         noise = self.G.make_noise(n, "random", generator=g, device=self.device)
         return {"z": z, "z2": z2, "cutoff": cutoff, "noise": noise, "generator": g}
 
@@ -248,7 +236,7 @@ class Trainer:
         w_plus = w[:, None, :].repeat(1, num_ws, 1)
         if self.config.style_mixing_prob > 0:  # no .any() test: it would sync a GPU every call
             w2 = G.mapping(draw["z2"])[:, None, :].expand(-1, num_ws, -1)
-            w_plus = style_mix(w_plus, w2, draw["cutoff"])
+            w_plus = L.style_mix(w_plus, w2, draw["cutoff"])
         maps = G.synthesis(w_plus, draw["noise"], fused_modconv=self.config.fused_modconv)
         if self.config.channels_last:
             maps = maps.contiguous(memory_format=torch.channels_last)
@@ -279,7 +267,7 @@ class Trainer:
         with self._autocast():
             maps, _, w = self.run_G(draw)
             logits = self.D(maps)
-        loss = g_loss_nonsat(logits)
+        loss = L.g_loss_nonsat(logits)
         self.G_opt.zero_grad(set_to_none=True)
         loss.backward()
         self._sync_grads(self.G)
@@ -295,9 +283,10 @@ class Trainer:
         maps, w_plus, _ = self.run_G(draw)
         h, w = maps.shape[-2:]
         pl_noise = torch.randn(maps.shape, generator=draw["generator"], device=self.device) / math.sqrt(h * w)
-        lengths = path_lengths(maps, w_plus, pl_noise)
+        lengths = L.path_lengths(maps, w_plus, pl_noise)
         batch_mean = _all_reduce_mean(lengths.detach().mean().clone(), self.dist)
-        penalty, self.pl_mean = path_length_penalty(lengths, self.pl_mean, self.config.pl_decay, batch_mean)
+        penalty, self.pl_mean = L.path_length_penalty(lengths, self.pl_mean, self.config.pl_decay,
+                                                      batch_mean)
         loss = penalty.mean() * (self.config.pl_weight * self.config.pl_interval)
         self.G_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -314,7 +303,7 @@ class Trainer:
                 fake, _, _ = self.run_G(draw)
             fake_logits = self.D(fake.detach())
             real_logits = self.D(real)
-        loss = d_loss_logistic(real_logits, fake_logits)
+        loss = L.d_loss_logistic(real_logits, fake_logits)
         self.D_opt.zero_grad(set_to_none=True)
         loss.backward()
         self._sync_grads(self.D)
@@ -324,7 +313,7 @@ class Trainer:
     def _d_reg(self, real: torch.Tensor) -> dict:
         self.G.requires_grad_(False)
         self.D.requires_grad_(True)
-        r1 = r1_penalty(self.D, real)
+        r1 = L.r1_penalty(self.D, real)
         loss = r1.mean() * (self.config.r1_gamma / 2 * self.config.r1_interval)
         self.D_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -354,8 +343,8 @@ class Trainer:
             stats.update(self._d_reg(real))
         self.G.requires_grad_(False)
         self.D.requires_grad_(False)
-        beta = ema_beta(cfg.batch, cfg.ema_kimg, self.cur_nimg, cfg.ema_rampup)
-        ema_update(self.G_ema, self.G, beta)
+        beta = L.ema_beta(cfg.batch, cfg.ema_kimg, self.cur_nimg, cfg.ema_rampup)
+        L.ema_update(self.G_ema, self.G, beta)
         self.cur_nimg += cfg.batch
         self.batch_idx += 1
         return stats
@@ -393,7 +382,7 @@ class Trainer:
 
     def sample_latents(self) -> dict:
         """Fixed latents of the sample grids: z ``[S, z_dim]`` and noise, from the seed."""
-        g = torch_rng("cpu", self.config.seed, _STREAM_SAMPLES)
+        g = L.torch_rng("cpu", self.config.seed, _STREAM_SAMPLES)
         cfg = self.G.config
         z = torch.randn(self.config.num_samples, cfg.z_dim, generator=g)
         noise = make_noise_cpu(cfg, self.config.num_samples, g)
@@ -548,7 +537,7 @@ class Trainer:
             stats[k] = s / n if n else None
         stats["lr_g"] = self.G_opt.param_groups[0]["lr"]
         stats["lr_d"] = self.D_opt.param_groups[0]["lr"]
-        stats["ema_beta"] = ema_beta(self.config.batch, self.config.ema_kimg, self.cur_nimg,
+        stats["ema_beta"] = L.ema_beta(self.config.batch, self.config.ema_kimg, self.cur_nimg,
                                      self.config.ema_rampup)
         stats["mem_cpu_peak_gb"] = round(_peak_rss_gb(), 3)
         if self.device.type == "cuda":
