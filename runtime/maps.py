@@ -171,8 +171,19 @@ def normal_z2(r2: np.ndarray) -> np.ndarray:
     return np.maximum(1 - r2, NORMAL_Z2_MIN)
 
 
+def normal_from_xy(xy: np.ndarray) -> np.ndarray:
+    """Unit normal ``[..., 3, H, W]`` from the encoded x, y channels ``[..., 2, H, W]``:
+    ``normalize(x, y, sqrt(normal_z2(x^2 + y^2)))``."""
+    x = xy[..., 0:1, :, :]
+    y = xy[..., 1:2, :, :]
+    z = np.sqrt(normal_z2(x * x + y * y))
+    n = np.concatenate([x, y, z], axis=-3)
+    return n / np.linalg.norm(n, axis=-3, keepdims=True)
+
+
 def normal_parts(x: np.ndarray, y: np.ndarray):
-    """The normal decoding, with what the renderer's backward pass reuses.
+    """:func:`normal_from_xy` with what the renderer's backward pass reuses (the same normal
+    to float rounding: it scales by ``1 / |(x, y, z)|`` instead of dividing by the norm).
 
     Args:
         x, y: the encoded normal channels, ``[..., 1, H, W]`` each.
@@ -186,12 +197,6 @@ def normal_parts(x: np.ndarray, y: np.ndarray):
     z = np.sqrt(z2)
     inv_len = 1 / np.sqrt(r2 + z2)
     return x * inv_len, y * inv_len, z * inv_len, z, inv_len
-
-
-def normal_from_xy(xy: np.ndarray) -> np.ndarray:
-    """Unit normal ``[..., 3, H, W]`` from the encoded x, y channels ``[..., 2, H, W]``."""
-    nx, ny, nz, _, _ = normal_parts(xy[..., 0:1, :, :], xy[..., 1:2, :, :])
-    return np.concatenate([nx, ny, nz], axis=-3)
 
 
 def decode(maps: np.ndarray, clamps: Clamps | None = FULL_RANGE) -> DecodedMaps:

@@ -115,7 +115,7 @@ def test_shared_normal_decoder_parts_and_torch_twin(rng):
     xy = _normal_xy(rng)
     n = M.normal_from_xy(xy)
     nx, ny, nz, z, inv_len = M.normal_parts(xy[0:1], xy[1:2])
-    np.testing.assert_array_equal(n, np.concatenate([nx, ny, nz]))
+    np.testing.assert_allclose(np.concatenate([nx, ny, nz]), n, atol=1e-12)
     np.testing.assert_allclose(np.linalg.norm(n, axis=0), 1, atol=1e-12)
     np.testing.assert_allclose(z ** 2, M.normal_z2(xy[0:1] ** 2 + xy[1:2] ** 2), rtol=1e-12)
     np.testing.assert_allclose(n[:2] / n[2:], xy / z, rtol=1e-10)    # direction (x, y, z)
