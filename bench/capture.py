@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+
 from mgan_runtime.sysinfo import cpu_info
 
 
@@ -38,6 +39,7 @@ def _material(rng: np.random.Generator, res: int) -> np.ndarray:
 
 def main(argv=None) -> int:
     import cv2
+
     from mgan_runtime import rectify as RC
     from mgan_runtime.render import render_flash
 

@@ -44,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture, grid_views, load_capture
 from mgan_runtime.errors import MganError
@@ -208,8 +209,8 @@ def save_sheet(path: Path, maps: list[np.ndarray], cap: Capture) -> None:
     """Rows: the held-out photos (left blank under the map columns), then per material its
     maps and its renders of the held-out views (same order as the JSON's methods; with ground
     truth first for synthetic materials)."""
-    from mgan_runtime.cli import image_grid
     from mgan_runtime.mapio import maps_to_images
+    from mgan_runtime.preview import image_grid
     hold = cap.select(HOLDOUT)
     blank = np.ones_like(hold.images[0])
     rows = [[blank] * 4 + list(hold.images)]
@@ -314,7 +315,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", help="checkpoint (default models/default/)")
     p.add_argument("--iters", type=int, default=2000)
-    p.add_argument("--procedural", type=int, default=11, help="procedural materials (default: one per family)")
+    p.add_argument("--procedural", type=int, default=11,
+                   help="procedural materials (default: one per family)")
     p.add_argument("--library", help="comma-separated source/material of the shared library "
                    "(default: the fit-quality rows of models/default/HELDOUT.csv)")
     p.add_argument("--vgg", help="VGG-19 weights (else MGAN_VGG, hub cache, or the fallback)")

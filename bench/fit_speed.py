@@ -46,6 +46,8 @@ import time
 
 import numpy as np
 import torch
+from torch import nn
+
 from mgan_runtime.capture import Capture, grid_views
 from mgan_runtime.sysinfo import cpu_has_native_bf16, cpu_info, free_cores
 from mgan_training.fit import (
@@ -59,7 +61,6 @@ from mgan_training.fit import (
 from mgan_training.networks import Generator, GeneratorConfig
 from mgan_training.render import clamp_maps, render_flash
 from mgan_training.vgg import VGG19_CONVS, VGGFeatures, load_vgg_state, random_vgg_state
-from torch import nn
 
 CONFIGS = {
     "fp32": dict(precision="fp32", channels_last=False),

@@ -21,6 +21,7 @@ import platform
 import time
 
 import numpy as np
+
 from mgan_runtime.sysinfo import cpu_info
 
 
@@ -33,6 +34,7 @@ def _sync(device):
 def measure(config_name, batch, variants, iters, warmup, device):
     """Phase times (median seconds) of each variant (precision, channels_last)."""
     import torch
+
     from mgan_training import train as T
 
     G_cfg, D_cfg, base = T.CONFIGS[config_name]

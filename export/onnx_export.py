@@ -25,10 +25,9 @@ How it is made:
   :meth:`mgan_runtime.model.Model.load` as a final check, then renamed into place. On any
   error nothing is left behind.
 
-Speed (``bench/runtime.py``): folding the styles of a fixed latent into constant weights
-("baked" synthesis) and a polyphase rewrite of the up-sampling convolutions were measured and
-did not make onnxruntime faster on CPU (the convolutions dominate), so the bundle has the one
-plain unfused graph.
+The bundle has the one plain unfused graph: folding the styles of a fixed latent into
+constant weights ("baked" synthesis) and a polyphase rewrite of the up-sampling convolutions do
+not make onnxruntime faster on a CPU, where the convolutions dominate (``bench/runtime.py``).
 """
 
 from __future__ import annotations
@@ -44,9 +43,10 @@ import subprocess
 import tempfile
 import time
 import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -55,14 +55,20 @@ from torch import nn
 from mgan_runtime import maps as M
 from mgan_runtime.errors import CheckpointError, ModelError
 from mgan_runtime.latent import noise_name
-from mgan_runtime.model import (BUNDLE_FORMAT, BUNDLE_VERSION, MANIFEST, graph_digest,
-                                manifest_digest, sha256_file)
+from mgan_runtime.model import (
+    BUNDLE_FORMAT,
+    BUNDLE_VERSION,
+    MANIFEST,
+    graph_digest,
+    manifest_digest,
+    sha256_file,
+)
 from mgan_runtime.outputs import check_target, owner, staged_output
 from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint, validate_latents
 from mgan_training.digest import weights_digest
 from mgan_training.networks import Generator, GeneratorConfig
 
-from . import __version__
+from ._version import __version__
 
 log = logging.getLogger(__name__)
 
@@ -176,6 +182,7 @@ def _git_commit() -> str | None:
 def _producer(opset: int) -> dict:
     import onnx
     import onnxruntime as ort
+
     import mgan_runtime
     import mgan_training
     return {"mgan_export": __version__, "mgan_training": getattr(mgan_training, "__version__", ""),
@@ -393,8 +400,8 @@ def bundle_files(folder: Path) -> list[str] | None:
 def _prepare_out(out_dir: Path, force: bool, inputs=()) -> str:
     if out_dir.exists() or out_dir.is_symlink():
         if not force:
-            raise ModelError(f"{out_dir}: already exists (pass force=True / --force to "
-                             "replace it)")
+            raise ModelError(f"{out_dir}: already exists (replacing it needs "
+                             "force=True)")
         if not out_dir.is_dir() or (any(out_dir.iterdir()) and bundle_files(out_dir) is None
                                     and owner(out_dir) is None):
             raise ModelError(f"{out_dir}: exists and is not a model bundle; not replacing it")

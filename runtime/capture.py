@@ -30,6 +30,7 @@ from .fileio import IMAGE_EXTENSIONS, read_image, read_json, resize, write_image
 log = logging.getLogger(__name__)
 
 DEFAULT_LIGHT_POWER = 1500.0  # the official "smartphone flash" intensity, per RGB channel
+PREVIEW_IMAGE_SIZE = 6.848    # cm: material width of synthetic views and sheets (the authors' captures)
 
 
 @dataclass
@@ -80,7 +81,7 @@ class Capture:
     def resolution(self) -> int:
         return int(self.images.shape[-1])
 
-    def select(self, indices) -> "Capture":
+    def select(self, indices) -> Capture:
         """A capture with only the views ``indices`` (in that order)."""
         idx = [int(i) for i in indices]
         bad = [i for i in idx if not 0 <= i < self.num_views]

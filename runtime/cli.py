@@ -8,6 +8,7 @@
     mgan-render morph A.npz B.npz --model BUNDLE --steps 9 --out OUT
     mgan-render vary LATENT.npz --model BUNDLE --seeds 0-7 --keep coarse|fine --out OUT
     mgan-render refine LATENT.npz --capture DIR --out OUT
+    mgan-render render sample --views grid3x3 --out OUT     a SOURCE named like a sub-command
 
 SOURCE is any map input that :func:`mgan_runtime.mapio.load_maps` reads, or a latent.npz
 (decoded with ``--model``, or its stored maps when no model is given). Renders at capture
@@ -27,164 +28,46 @@ from pathlib import Path
 import numpy as np
 
 from . import maps as M
-from .capture import DEFAULT_LIGHT_POWER, Capture, grid_views, load_capture, orbit_views, \
-    save_capture
-from .cliutil import run_cli, setup_logging
-from .errors import MganError, ModelError
+from .capture import (
+    DEFAULT_LIGHT_POWER,
+    PREVIEW_IMAGE_SIZE,
+    Capture,
+    grid_views,
+    load_capture,
+    orbit_views,
+    save_capture,
+)
+
+# the names marked noqa: F401 lived here before: they stay importable from here
+from .cli_common import (  # noqa: F401
+    add_force,
+    is_latent_file,
+    latent_maps,
+    load_model,
+    single_material,
+    video_target,
+    write_video_file,
+)
+from .cliutil import run_cli, setup_logging, split_command
+from .errors import MganError
 from .fileio import resize, write_image, write_json
-from .latent import Latent, load_latent
-from .mapio import load_maps, maps_to_images, save_maps
-from .metrics import rmse, ssim
+from .latent import Latent, clamps_extra, latent_clamps, load_latent  # noqa: F401
+from .mapio import load_maps, save_maps
 from .outputs import check_new_file, check_target, staged_output
+from .preview import (  # noqa: F401
+    PREVIEW_VIEW,
+    image_grid,
+    material_row,
+    relight_positions,
+    view_metrics,
+)
 from .render import render_flash
 
 log = logging.getLogger(__name__)
 
 PROG = "mgan-render"
-CLAMP_PRESETS = {"paper": M.PAPER_CLAMPS, "new": M.NEW_CODE_CLAMPS, "full": M.FULL_RANGE}
+CLAMP_PRESETS = M.CLAMP_PRESETS           # re-exported (the --clamps names)
 SUBCOMMANDS = ("sample", "morph", "vary", "refine")
-PREVIEW_VIEW = ((0.0, 0.0, 16.0),)      # the flash of contact sheets: centred, 16 cm above
-
-
-# --------------------------------------------------------------------------------------------
-# Pictures and metrics
-
-
-def image_grid(rows: list[list[np.ndarray]], pad: int = 4, fill: float = 1.0) -> np.ndarray:
-    """Tile ``[3, H, W]`` images into one ``[3, H', W']`` picture (rows of equal-size tiles)."""
-    h, w = rows[0][0].shape[1:]
-    ncol = max(len(r) for r in rows)
-    out = np.full((3, len(rows) * (h + pad) - pad, ncol * (w + pad) - pad), fill, np.float32)
-    for i, row in enumerate(rows):
-        for j, img in enumerate(row):
-            if img.shape[1:] != (h, w):
-                img = resize(img, (h, w))
-            out[:, i * (h + pad):i * (h + pad) + h, j * (w + pad):j * (w + pad) + w] = img
-    return out
-
-
-def material_row(maps: np.ndarray, image_size: float, clamps: M.Clamps,
-                 views=PREVIEW_VIEW, light_power: float = DEFAULT_LIGHT_POWER) -> list:
-    """[albedo, normal, roughness, specular, flash render(s)] tiles of one material."""
-    imgs = maps_to_images(maps, clamps)
-    pos = np.asarray(views, np.float64)
-    renders = render_flash(maps, pos, pos, light_power, image_size, clamps=clamps)
-    return [imgs[k] for k in ("albedo", "normal", "roughness", "specular")] + list(renders)
-
-
-def view_metrics(photos: np.ndarray, renders: np.ndarray, names: list[str]) -> dict:
-    """Per-view RMSE and SSIM in gamma space, and their means."""
-    views = [{"view": n, "rmse": rmse(p, r), "ssim": ssim(p, r)}
-             for n, p, r in zip(names, photos, renders)]
-    return {
-        "space": "gamma-encoded [0, 1] (photo / 255 vs clamp(L, 1e-6, 1)^(1/2.2))",
-        "views": views,
-        "mean_rmse": float(np.mean([v["rmse"] for v in views])),
-        "mean_ssim": float(np.mean([v["ssim"] for v in views])),
-    }
-
-
-def relight_positions(num: int, distance: float, radius: float) -> np.ndarray:
-    """A flash path for relighting videos: a circle that spirals in to the centre and out."""
-    t = np.linspace(0.0, 1.0, num, endpoint=False)
-    r = radius * (0.35 + 0.65 * np.abs(np.cos(np.pi * t)))
-    a = 2.0 * np.pi * 2.0 * t
-    return np.stack([r * np.cos(a), r * np.sin(a), np.full(num, distance)], 1)
-
-
-# --------------------------------------------------------------------------------------------
-# Sources: maps or latents
-
-
-def _is_latent_file(path: Path) -> bool:
-    """An .npz that holds ``format``: a latent (an unreadable .npz is reported by the reader
-    that gets it, naming the file)."""
-    if path.suffix.lower() != ".npz" or not path.is_file():
-        return False
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return "format" in z.files and str(z["format"]) == "mgan-latent"
-    except Exception:
-        return False
-
-
-def video_target(out: Path, value: str, what: str = "--video") -> tuple[Path | None, Path | None]:
-    """Where a video goes, checked before anything is written: ``(path inside OUT relative to
-    it, None)`` for a relative name, which must stay inside OUT, or ``(None, absolute path)``
-    for an explicit absolute one outside OUT (its folder must exist; it must not)."""
-    from .video import VIDEO_EXTENSIONS
-    p = Path(value)
-    if p.suffix.lower() not in VIDEO_EXTENSIONS:
-        raise MganError(f"{what} {value}: expected a file name ending in "
-                        f"{', '.join(VIDEO_EXTENSIONS)}")
-    if p.is_absolute():
-        here = out.resolve()
-        target = Path(os.path.abspath(p))
-        if here in target.parents:
-            return target.relative_to(here), None
-        return None, check_new_file(target, what)
-    rel = Path(os.path.normpath(p))
-    if rel.parts[:1] == ("..",) or rel == Path("."):
-        raise MganError(f"{what} {value}: a relative name must stay inside OUT ({out}); give "
-                        f"an absolute path to write the video elsewhere")
-    return rel, None
-
-
-def add_force(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--force", action="store_true",
-                   help="replace OUT when it holds an earlier output of this same command "
-                   "(only then; files it did not write are never deleted)")
-
-
-def load_model(path: str | None, required: bool = True):
-    """The model bundle of ``--model`` (or ``MGAN_MODEL``); ``None`` when absent and allowed."""
-    path = path or os.environ.get("MGAN_MODEL")
-    if not path:
-        if required:
-            raise ModelError("this needs a model bundle: give --model BUNDLE (made by "
-                             "mgan-export) or set MGAN_MODEL")
-        return None
-    from .model import Model
-    return Model.load(path)
-
-
-def latent_maps(lat: Latent, model, where: str) -> np.ndarray:
-    """Maps ``[N, 9, R, R]`` of a latent: its stored maps when they are authoritative (a
-    refined latent: the maps are no longer what W+ decodes to), else decoded by the model,
-    else the stored maps."""
-    if model is not None:
-        model.check_latent(lat, where)
-    if lat.maps is not None and bool(lat.extra.get("refined", False)):
-        log.info("%s: refined latent, using its stored maps", where)
-        return lat.maps.astype(np.float32)
-    if model is not None:                 # clamped once, as the latent was fitted
-        return model.decode_latent(lat, latent_clamps(lat, model))
-    if lat.maps is not None:
-        log.info("%s: no --model given, using the maps stored in the latent", where)
-        return lat.maps.astype(np.float32)
-    raise ModelError(f"{where}: has no stored maps; give --model BUNDLE to decode it")
-
-
-def latent_clamps(lat: Latent, model) -> M.Clamps:
-    """The clamps of a latent's maps: those recorded in the latent (the fit's), else the
-    model's, else none beyond the valid range (stored maps were clamped when they were made)."""
-    if "clamps" in lat.extra:
-        from .latent import stored_clamps
-        return stored_clamps(lat.extra)
-    if model is not None:
-        return model.clamps
-    return M.FULL_RANGE
-
-
-def clamps_extra(clamps: M.Clamps) -> dict:
-    """The ``extra`` entry that records clamps in a latent.npz."""
-    import json
-    return {"clamps": np.array(json.dumps(clamps.to_dict()))}
-
-
-def single_material(lat: Latent, where: str) -> None:
-    if lat.batch != 1:
-        raise MganError(f"{where}: holds {lat.batch} materials; this command takes one")
 
 
 # --------------------------------------------------------------------------------------------
@@ -195,7 +78,9 @@ def _render_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog=PROG, description="Render a material (maps or latent.npz) at a capture's views or "
         "at synthetic flash views. Sub-commands: " + ", ".join(SUBCOMMANDS) +
-        " (mgan-render SUB --help).")
+        " (mgan-render SUB --help).",
+        epilog="A SOURCE named like a sub-command (a maps folder called 'sample'): name the "
+        "default command, 'mgan-render render sample ...', or write the path as './sample'.")
     p.add_argument("source", help="maps (folder, tex.png strip, 2x2 grid, Deschaintre 5-tile "
                    "PNG, PBR folder, .npy/.npz) or a latent.npz")
     p.add_argument("--out", help="output folder: missing, empty, or an earlier mgan-render "
@@ -214,7 +99,8 @@ def _render_parser() -> argparse.ArgumentParser:
                    help="synthetic collocated flash views (novel views when a capture or a "
                    "latent's geometry gives the main views)")
     g.add_argument("--image-size", type=float, default=None,
-                   help="material width in cm for --views (default: the capture's, else 6.848)")
+                   help="material width in cm for --views (default: the capture's, else "
+                        f"{PREVIEW_IMAGE_SIZE})")
     g.add_argument("--distance", type=float, default=16.0,
                    help="flash height above the material in cm for --views (default 16)")
     g.add_argument("--spacing", type=float, default=3.0,
@@ -283,7 +169,7 @@ def render_command(args: argparse.Namespace) -> int:
     # the viewer page: inside OUT (staged with it), a new .html file, or a folder of its own
     # under the same rule as OUT; all checked before any work
     html = _html_target(Path(args.html), out, args.force, inputs) if args.html else None
-    if _is_latent_file(source):
+    if is_latent_file(source):
         latent = load_latent(source)
         single_material(latent, str(source))
         model = load_model(args.model, required=latent.maps is None)
@@ -310,7 +196,7 @@ def render_command(args: argparse.Namespace) -> int:
                       latent.light_power if latent.light_power is not None
                       else np.full(3, DEFAULT_LIGHT_POWER), latent.image_size,
                       source=f"{source} (fitted views)")
-    size = args.image_size or (cap.image_size if cap is not None else 6.848)
+    size = args.image_size or (cap.image_size if cap is not None else PREVIEW_IMAGE_SIZE)
     power = np.full(3, args.light_power) if args.light_power else \
         (cap.light_power if cap is not None else np.full(3, DEFAULT_LIGHT_POWER))
     synthetic = None
@@ -363,7 +249,7 @@ def render_command(args: argparse.Namespace) -> int:
         written = _write_render(tmp, args, maps, clamps, cap, photos, renders, metrics, novel,
                                 latent, res)
         if frames is not None:
-            got = _write_video(tmp / video_rel if video_rel else video_abs, frames)
+            got = write_video_file(tmp / video_rel if video_rel else video_abs, frames)
             written.append(str(out / got.relative_to(tmp)) if video_rel else str(got))
         if html_in_out:          # the page is part of OUT: staged with it
             got = _write_html(args, maps, clamps, cap.image_size, cap.light_power, html_views,
@@ -465,7 +351,8 @@ def _write_html(args, maps, clamps, image_size, power, views, latent, model, met
     title = src.stem if src.is_file() else src.name
     if title in ("maps", "maps16", "16bit", "maps_latent", "latent") and src.parent.name:
         title = f"{src.parent.name}/{title}"          # out/<capture>/maps: name the capture
-    return write_viewer(target if target is not None else args.html, maps, image_size=image_size, light_power=power,
+    return write_viewer(target if target is not None else args.html, maps, image_size=image_size,
+                        light_power=power,
                         views=views, clamps=clamps, title=title, source=str(args.source),
                         info=info)
 
@@ -524,23 +411,15 @@ def _html_only(args, html, maps, clamps, image_size, power, views, latent, model
     return 0
 
 
-def _write_video(path: Path, frames) -> Path:
-    from .video import write_video
-    got = write_video(path, frames)
-    if got != path:
-        log.warning("wrote PNG frames to %s instead of %s", got, path.name)
-    return got
-
-
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``mgan-render``."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in SUBCOMMANDS:
+    command, argv = split_command(sys.argv[1:] if argv is None else argv, SUBCOMMANDS, "render")
+    if command != "render":
         from . import cli_latent
-        parser = cli_latent.parser(argv[0])
-        args = parser.parse_args(argv[1:])
+        parser = cli_latent.parser(command)
+        args = parser.parse_args(argv)
         setup_logging(args.verbose, quiet=args.quiet or not args.verbose)
-        return run_cli(f"{PROG} {argv[0]}", lambda: cli_latent.COMMANDS[argv[0]](args))
+        return run_cli(f"{PROG} {command}", lambda: cli_latent.COMMANDS[command](args))
     parser = _render_parser()
     args = parser.parse_args(argv)
     setup_logging(args.verbose, quiet=args.quiet or not args.verbose)

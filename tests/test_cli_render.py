@@ -7,12 +7,13 @@ import sys
 import numpy as np
 import pytest
 
-from helpers import REPO, YELLOW_BOX
+from mgan_runtime import maps as M
 from mgan_runtime.capture import load_capture
 from mgan_runtime.cli import main
-from mgan_runtime import maps as M
 from mgan_runtime.fileio import read_image, write_image
 from mgan_runtime.mapio import load_maps
+
+from helpers import MATERIALS, REPO, YELLOW_BOX, needs_shared
 
 EXAMPLE = REPO / "examples" / "metalplates006"
 
@@ -32,7 +33,7 @@ def test_rerender_the_bundled_example(tmp_path, capsys):
 
 def test_synthetic_grid_capture_round_trip(tmp_path):
     out = tmp_path / "syn"
-    src = REPO.parent / "shared/data/materials/ambientcg/Metal012"
+    src = MATERIALS / "ambientcg/Metal012"
     assert main([str(src), "--resolution", "64", "--views", "grid3x3", "--image-size",
                  "6.848", "--distance", "16", "--out", str(out), "--save-capture", "-q"]) == 0
     cap = load_capture(out, 64)
@@ -57,6 +58,7 @@ def test_synthetic_grid_capture_round_trip(tmp_path):
     assert json.loads((again / "metrics.json").read_text())["mean_rmse"] < 0.003
 
 
+@needs_shared(YELLOW_BOX)
 def test_real_capture_metrics_are_reported(tmp_path):
     """A grey flat material against yellow_box: a large, finite error per view."""
     maps = np.zeros((9, 32, 32), np.float32)
@@ -108,3 +110,22 @@ def test_mismatched_capture_is_rejected(tmp_path):
     r = run_cli(EXAMPLE / "maps", "--capture", cap, "--out", tmp_path / "out")
     assert r.returncode == 2 and "1 rows but there are 9 images" in r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_a_source_named_like_a_sub_command(tmp_path, monkeypatch, capsys):
+    """'sample' is the sub-command; 'render sample' (and './sample') is a maps folder of that
+    name, as --help says."""
+    import shutil
+    monkeypatch.chdir(tmp_path)
+    shutil.copytree(EXAMPLE / "maps", "sample")
+    args = ["--views", "grid3x3", "--resolution", "32", "-q"]
+    assert main(["render", "sample", *args, "--out", "a"]) == 0
+    assert main(["./sample", *args, "--out", "b"]) == 0
+    assert sorted(p.name for p in (tmp_path / "a").glob("0*.png")) == \
+        sorted(p.name for p in (tmp_path / "b").glob("0*.png")) != []
+    with pytest.raises(SystemExit) as e:          # argparse --help of the sample sub-command
+        main(["sample", "--help"])
+    assert e.value.code == 0 and "mgan-render sample" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "mgan-render render sample" in " ".join(capsys.readouterr().out.split())

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import torch
 
-from helpers import REPO
 from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture, grid_views, load_capture, save_capture
 from mgan_runtime.errors import MganError, ModelError
@@ -27,6 +26,8 @@ from mgan_training import vgg as V
 from mgan_training.checkpoint import save_checkpoint
 from mgan_training.networks import TOY_CONFIG, toy_generator
 from mgan_training.render import render_flash
+
+from helpers import REPO
 
 EXAMPLE = REPO / "examples" / "metalplates006"
 SMALL = TOY_CONFIG
@@ -359,7 +360,8 @@ def test_per_pixel_baseline_improves_the_fit():
 
 
 def _nan_renders_after(monkeypatch, calls: int) -> None:
-    """Make ``F.render_views`` return NaN from its call ``calls + 1`` on."""
+    """Make the latent fit's ``render_views`` return NaN from its call ``calls + 1`` on."""
+    from mgan_training.fit import latent_fit
     real, count = F.render_views, [0]
 
     def flaky(maps, views, clamps):
@@ -367,7 +369,7 @@ def _nan_renders_after(monkeypatch, calls: int) -> None:
         out = real(maps, views, clamps)
         return out * float("nan") if count[0] > calls else out
 
-    monkeypatch.setattr(F, "render_views", flaky)
+    monkeypatch.setattr(latent_fit, "render_views", flaky)
 
 
 def test_nan_stops_and_keeps_the_best(gen, target, monkeypatch):
@@ -527,7 +529,8 @@ def test_cli_bad_input_one_line_exit_2(files, tmp_path, capsys, monkeypatch, cas
         extra += ["--vgg", tmp_path / "vgg.pth"]
     elif case == "no_default_model":
         monkeypatch.chdir(tmp_path)
-        monkeypatch.setattr(fit_cli, "REPO_ROOT", tmp_path)
+        from mgan_training.fit import inputs
+        monkeypatch.setattr(inputs, "REPO_ROOT", tmp_path)
         extra = []
     elif case == "default_model_untrained":
         (tmp_path / "models" / "default").mkdir(parents=True)
@@ -648,7 +651,8 @@ def test_bench_fit_quality_smoke(files, tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1")
     res = subprocess.run([sys.executable, str(REPO / "bench" / "fit_quality.py"), "--model",
                           str(files["ckpt"]), "--iters", "2", "--procedural", "11", "--library",
-                          "ambientcg/Metal012,polyhaven/denim_fabric", "--threads", "1"], capture_output=True, text=True,
+                          "ambientcg/Metal012,polyhaven/denim_fabric", "--threads", "1"],
+                         capture_output=True, text=True,
                          timeout=300, env=env)
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)

@@ -33,21 +33,22 @@ import csv
 import logging
 import math
 import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import cv2
 import numpy as np
 
 from mgan_runtime import maps as M
 from mgan_runtime.errors import DataError, MganError
+from mgan_runtime.fileio import IMAGE_EXTENSIONS
 
 from . import procedural
 
 log = logging.getLogger(__name__)
 
-MAP_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".exr")
+MAP_SUFFIXES = IMAGE_EXTENSIONS
 ARRAY_SUFFIXES = (".npy", ".npz")
 
 
