@@ -50,3 +50,23 @@ def yellow_box_geometry():
     d = json.loads((YELLOW_BOX / "optim_latent_256.json").read_text())
     return (np.array(d["camera_pos"]), np.array(d["light_pos"]),
             np.array(d["light_pow"], float), float(d["im_size"]))
+
+
+def toy_fit_inputs(root: Path) -> dict:
+    """A toy checkpoint (``ckpt``) and a 9-view 32 px synthetic capture of its mean material
+    (``capture``, 16-bit, the 3x3 grid) under ``root``: tiny inputs for mgan-fit runs."""
+    import torch
+
+    from mgan_runtime.capture import Capture, grid_views, save_capture
+    from mgan_training.checkpoint import save_checkpoint
+    from mgan_training.networks import toy_generator
+    from mgan_training.render import render_flash
+    G = toy_generator()
+    ckpt = save_checkpoint(root / "toy.pt", G=G)
+    pos = grid_views()
+    with torch.no_grad():
+        maps = G.synthesis(G.w_avg.reshape(1, 1, -1).expand(1, G.config.num_ws, -1),
+                           G.make_noise(1, "zero"))
+        imgs = render_flash(maps, pos, pos, [1500.0] * 3, 6.848).numpy()
+    cap = save_capture(root / "cap", Capture(imgs, pos, pos, [1500.0] * 3, 6.848), bits=16)
+    return {"ckpt": ckpt, "capture": cap, "root": root}

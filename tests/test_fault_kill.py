@@ -37,21 +37,9 @@ ENV = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
 
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory):
-    torch = pytest.importorskip("torch")
-    from mgan_runtime.capture import Capture, grid_views, save_capture
-    from mgan_training.checkpoint import save_checkpoint
-    from mgan_training.networks import toy_generator
-    from mgan_training.render import render_flash
-    root = tmp_path_factory.mktemp("kill")
-    G = toy_generator()
-    ckpt = save_checkpoint(root / "toy.pt", G=G)
-    pos = grid_views()
-    with torch.no_grad():
-        maps = G.synthesis(G.w_avg.reshape(1, 1, -1).expand(1, G.config.num_ws, -1),
-                           G.make_noise(1, "zero"))
-        imgs = render_flash(maps, pos, pos, [1500.0] * 3, 6.848).numpy()
-    cap = save_capture(root / "cap", Capture(imgs, pos, pos, [1500.0] * 3, 6.848), bits=16)
-    return {"ckpt": ckpt, "capture": cap}
+    pytest.importorskip("torch")
+    from helpers import toy_fit_inputs
+    return toy_fit_inputs(tmp_path_factory.mktemp("kill"))
 
 
 def _fit_cmd(inp, out):

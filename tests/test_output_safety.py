@@ -158,22 +158,14 @@ def test_4_capture_never_writes_into_the_raw_photos(tmp_path, capsys):
 @pytest.fixture(scope="module")
 def toy(tmp_path_factory):
     """A toy checkpoint and a 32 px synthetic capture for mgan-fit."""
-    torch = pytest.importorskip("torch")
-    from mgan_runtime.capture import Capture, grid_views
+    pytest.importorskip("torch")
     from mgan_training.checkpoint import save_checkpoint
     from mgan_training.networks import toy_generator
-    from mgan_training.render import render_flash
-    root = tmp_path_factory.mktemp("toy")
-    G = toy_generator()
-    ckpt = save_checkpoint(root / "toy.pt", G=G)
-    other = save_checkpoint(root / "other.pt", G=toy_generator(seed=7))
-    pos = grid_views()
-    with torch.no_grad():
-        maps = G.synthesis(G.w_avg.reshape(1, 1, -1).expand(1, G.config.num_ws, -1),
-                           G.make_noise(1, "zero"))
-        imgs = render_flash(maps, pos, pos, [1500.0] * 3, 6.848).numpy()
-    cap = save_capture(root / "cap", Capture(imgs, pos, pos, [1500.0] * 3, 6.848), bits=16)
-    return {"ckpt": ckpt, "other": other, "capture": cap, "root": root}
+
+    from helpers import toy_fit_inputs
+    inputs = toy_fit_inputs(tmp_path_factory.mktemp("toy"))
+    inputs["other"] = save_checkpoint(inputs["root"] / "other.pt", G=toy_generator(seed=7))
+    return inputs
 
 
 def fit(args, capsys):
