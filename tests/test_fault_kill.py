@@ -102,11 +102,13 @@ def kill_and_rerun(name, inp, root: Path, kills: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     counts = {"kills": 0, "after_kill": {"absent": 0, "incomplete": 0, "complete": 0},
               "finished_before_kill": 0, "rerun_ok": 0, "run_seconds": round(duration, 2)}
-    for i in range(3 * kills):          # runs that end before their kill are drawn again
+    # runs that end before their kill are checked and drawn again: enough draws that a machine
+    # faster than during the calibration run still gives ``kills`` real kills
+    for i in range(8 * kills):
         if counts["kills"] == kills:
             break
         out = root / f"{name}-{i:02d}"
-        delay = float(rng.uniform(0.0, 1.1 * duration))
+        delay = float(rng.uniform(0.0, duration))
         proc = subprocess.Popen(cmd(inp, out), env=ENV, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE)
         try:
