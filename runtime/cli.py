@@ -53,7 +53,7 @@ from .errors import MganError
 from .fileio import resize, write_image, write_json
 from .latent import Latent, clamps_extra, latent_clamps, load_latent  # noqa: F401
 from .mapio import load_maps, save_maps
-from .outputs import check_new_file, check_target, staged_output
+from .outputs import check_new_file, check_target, is_within, staged_output
 from .preview import (  # noqa: F401
     PREVIEW_VIEW,
     image_grid,
@@ -269,14 +269,6 @@ def render_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _is_within(path: Path, folder: Path) -> bool:
-    try:
-        path.resolve().relative_to(folder.resolve())
-        return True
-    except ValueError:
-        return False
-
-
 def _write_render(out: Path, args, maps, clamps, cap, photos, renders, metrics, novel, latent,
                   res) -> list[str]:
     written = []
@@ -361,7 +353,7 @@ def _html_target(path: Path, out: Path | None, force: bool, inputs) -> tuple:
     """Where ``--html`` goes, checked: ``("in_out", relative path inside OUT)``, ``("file",
     path)`` for a new ``.html`` file (with ``--force`` an earlier viewer page may be replaced)
     or ``("dir", folder, mode)`` for a folder under the rule of :func:`check_target`."""
-    if out is not None and _is_within(path, out):
+    if out is not None and is_within(path, out):
         rel = path.resolve().relative_to(out.resolve())
         if rel == Path("."):
             rel = Path("index.html")
@@ -370,13 +362,13 @@ def _html_target(path: Path, out: Path | None, force: bool, inputs) -> tuple:
         return ("in_out", rel)
     if path.suffix.lower() in (".html", ".htm"):
         for p in inputs:
-            if p and _is_within(path, Path(p)):
+            if p and is_within(path, Path(p)):
                 raise MganError(f"--html {path}: lies inside the input {p}")
-        if force and path.is_file() and _is_viewer_page(path):
+        if path.is_file() and _is_viewer_page(path):         # an earlier page: --force
+            if not force:
+                raise MganError(f"--html {path}: exists (an earlier viewer page): pass "
+                                f"--force to replace it or choose another name")
             return ("file", path)
-        if path.is_file() and _is_viewer_page(path):
-            raise MganError(f"--html {path}: exists (an earlier viewer page): pass --force to "
-                            f"replace it or choose another name")
         return ("file", check_new_file(path, "--html"))
     return ("dir", path, check_target(path, PROG, force=force, inputs=inputs, what="--html"))
 

@@ -98,8 +98,9 @@ def files_under(folder: str | os.PathLike) -> list[str]:
     return sorted(out)
 
 
-def _inside(a: Path, b: Path) -> bool:
-    """``a`` is ``b`` or lies inside it (resolved paths)."""
+def is_within(path: str | os.PathLike, folder: str | os.PathLike) -> bool:
+    """``path`` is ``folder`` or lies inside it (both resolved first)."""
+    a, b = Path(path).resolve(), Path(folder).resolve()
     return a == b or b in a.parents
 
 
@@ -135,7 +136,7 @@ def check_target(out: str | os.PathLike, command: str, *, force: bool = False,
             continue
         p = Path(p)
         src = p.resolve()
-        if _inside(src, here):
+        if is_within(src, here):
             which = "is" if src == here else "holds"
             raise error(f"{what} {out} {which} the input {p}: its files would be overwritten; "
                         f"choose another {what}")

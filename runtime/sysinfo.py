@@ -35,10 +35,13 @@ def _cpuinfo() -> dict:
     return info
 
 
+def _flags(info: dict) -> set[str]:
+    return set((info.get("flags") or info.get("Features") or "").split())
+
+
 def cpu_flags() -> set[str]:
     """The CPU's feature flags (``/proc/cpuinfo``), empty where they cannot be read."""
-    info = _cpuinfo()
-    return set((info.get("flags") or info.get("Features") or "").split())
+    return _flags(_cpuinfo())
 
 
 def cpu_has_native_bf16() -> bool:
@@ -68,8 +71,9 @@ def cpu_info() -> dict:
     """``{"model", "machine", "cores", "usable_cores", "isa"}``: the CPU model name,
     architecture, logical cores, the cores this process may use (:func:`usable_cores`) and
     which of :data:`ISA_FLAGS` it has (for benchmark output and reports)."""
-    model = _cpuinfo().get("model name") or platform.processor() or platform.machine()
-    flags = cpu_flags()
+    info = _cpuinfo()                               # /proc/cpuinfo read once
+    model = info.get("model name") or platform.processor() or platform.machine()
+    flags = _flags(info)
     return {"model": model, "machine": platform.machine(), "cores": os.cpu_count() or 1,
             "usable_cores": usable_cores(), "isa": [f for f in ISA_FLAGS if f in flags]}
 

@@ -39,11 +39,15 @@ def precision_probe(G: nn.Module, extractor: nn.Module | None, device: torch.dev
                     channels_last: bool = True, views: int = 2, repeats: int = 2):
     """A function ``probe(precision) -> seconds`` that times what dominates a fit iteration: the
     generator and the feature network, forward and backward to W+, at batch 1 and ``views``
-    images (best of ``repeats`` after one untimed call)."""
-    code = mean_latent(G)
-    noise = [n.to(device) for n in code.noise]
+    images (best of ``repeats`` after one untimed call). Nothing is computed until the probe
+    is called (``choose_precision`` calls it only where bf16 is native)."""
+    start = {}
 
     def probe(precision: str) -> float:
+        if not start:
+            start["code"] = mean_latent(G)
+            start["noise"] = [n.to(device) for n in start["code"].noise]
+        code, noise = start["code"], start["noise"]
         Gx = model_copy(G, precision, channels_last)
         Ex = model_copy(extractor, precision, channels_last) if extractor is not None else None
         best = math.inf
