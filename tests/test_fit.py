@@ -359,6 +359,72 @@ def test_per_pixel_baseline_improves_the_fit():
     assert rr.best_loss < 0.7 * F.image_loss(off, views)
 
 
+def test_feature_views_schedule_averages_to_the_exact_loss():
+    """--feature-views K: K views' features per iteration, in turn; over a cycle of V
+    iterations every view counts K times, so the mean is the exact feature loss."""
+    cap = load_capture(EXAMPLE, 32)
+    views = _views(cap, range(7))
+    g = torch.Generator().manual_seed(3)
+    renders = torch.rand((14, 3, 32, 32), generator=g)          # two starts x 7 views
+    lw = (0.25, 0.25, 0.25, 0.25)
+    exact = F.FitLoss(views, V.PyramidFeatures(), feature_weight=0.5)
+    cheap = F.FitLoss(views, V.PyramidFeatures(), feature_weight=0.5, feature_views=3)
+    assert cheap.feature_subset(0) == [0, 1, 2] and cheap.feature_subset(2) == [6, 0, 1]
+    t0, p0, f0 = exact(renders, lw)
+    parts = [cheap(renders, lw, i) for i in range(7)]
+    for _, p, _ in parts:
+        assert torch.allclose(p, p0)                               # the pixel loss: every view
+    f_mean = torch.stack([f for _, _, f in parts]).mean(0)
+    assert torch.allclose(f_mean, f0, rtol=1e-5), (f_mean, f0)
+    assert not torch.allclose(parts[0][2], parts[1][2])           # the subsets differ
+    # K >= V or 0: the exact loss
+    assert F.FitLoss(views, V.PyramidFeatures(), feature_views=7).feature_subset(5) is None
+    with pytest.raises(MganError):
+        F.FitConfig(feature_views=-1)
+
+
+def test_refinement_controls_prior_smooth_and_validation():
+    """The refinement controls of PixelFitConfig do what they say, on the example at 32 px."""
+    cap = load_capture(EXAMPLE, 32)
+    views, val = _views(cap, range(6)), _views(cap, [0])
+    gt = load_maps(EXAMPLE / "maps", 32)
+    off = np.clip(gt + 0.15, -1, 1)
+    base = dict(iterations=40, lr=0.02, feature_weight=0.0)
+    plain = F.fit_pixels(views, F.PixelFitConfig(**base), None, off)
+    # a strong pull toward the start keeps the maps near it
+    held = F.fit_pixels(views, F.PixelFitConfig(**base, prior_weight=100.0), None, off)
+    moved = [float(np.abs(r.maps - off).mean()) for r in (plain, held)]
+    assert moved[1] < 0.3 * moved[0], moved
+    # a residual 8x coarser: the change is a bilinear upsampling of a 4x4 grid, so smooth
+    smooth = F.fit_pixels(views, F.PixelFitConfig(**base, residual_scale=8), None, off)
+    d = smooth.maps - off
+    inner = (np.abs(off) < 0.99) & (np.abs(smooth.maps) < 0.99)   # no clamp in the way
+    rough = [float(np.abs(np.diff(x, axis=2))[inner[:, :, 1:] & inner[:, :, :-1]].mean())
+             for x in (d, plain.maps - off)]
+    assert rough[0] < 0.3 * rough[1], rough
+    assert smooth.best_loss < F.image_loss(off, views)
+    # validation on one of the fitted views: the refinement helps it and is kept
+    good = F.fit_pixels(views, F.PixelFitConfig(**base), None, off, validation=val)
+    v = good.validation
+    assert v["views"] == val.names and v["best_iteration"] > 0
+    assert v["best_mse"] < v["start_mse"] and v["history"][0][0] == 0
+    assert abs(F.image_loss(good.maps, val) - v["best_mse"]) < 1e-6
+    # validation photos of another material: every step hurts, so the start comes back as is
+    other = _views(cap, [6])
+    other.images = torch.flip(other.images, dims=[-1, -2])
+    bad = F.fit_pixels(views, F.PixelFitConfig(**base, validation_every=5, patience=10), None, off,
+                       validation=other)
+    assert bad.validation["best_iteration"] == 0
+    assert np.array_equal(bad.maps, np.maximum(np.minimum(
+        off, M.PAPER_CLAMPS.bounds()[1][:, None, None]), M.PAPER_CLAMPS.bounds()[0][:, None, None]))
+    assert bad.iterations <= 11 and "stopped early" in bad.message   # patience 10
+    with pytest.raises(MganError, match="validation photos"):
+        F.fit_pixels(views, F.PixelFitConfig(**base), None, off, validation=_views(load_capture(EXAMPLE, 16), [6]))
+    for bad_kw in ({"prior_weight": -1.0}, {"residual_scale": 0}, {"patience": -1}):
+        with pytest.raises(MganError):
+            F.PixelFitConfig(**bad_kw)
+
+
 def _nan_renders_after(monkeypatch, calls: int) -> None:
     """Make the latent fit's ``render_views`` return NaN from its call ``calls + 1`` on."""
     from mgan_training.fit import latent_fit

@@ -54,6 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("loss")
     g.add_argument("--vgg", help="VGG-19 weights (vgg19-dcbb9e9d.pth or vgg_conv.pt; default "
                    "$MGAN_VGG, then torch hub's cache; without: a weight-free fallback)")
+    g.add_argument("--feature-views", type=int, default=0, metavar="K",
+                   help="opt-in cheaper schedule of the latent fit: the feature loss on K views "
+                   "per iteration, in turn (the pixel loss stays on every view); default 0: "
+                   "every view, the exact loss")
     g.add_argument("--vgg-pool", choices=("max", "avg"), default="max", help="VGG pooling")
     g.add_argument("--pixel-weight", type=float, default=1.0, help="lambda1 (default 1)")
     g.add_argument("--feature-weight", type=float,
@@ -107,6 +111,8 @@ def check_args(args) -> None:
             raise MganError(f"--{name.replace('_', '-')} must be >= 0")
     if args.save_every < 1:
         raise MganError("--save-every must be >= 1")
+    if args.feature_views < 0:
+        raise MganError(f"--feature-views must be >= 0, found {args.feature_views}")
     if args.select_iters < 1:
         raise MganError("--select-iters must be >= 1")
     if args.lr is not None and not args.lr > 0:

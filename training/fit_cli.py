@@ -164,7 +164,7 @@ def _fit_config(ctx: _Context):
                      lr=a.lr if a.lr is not None else 0.02, pixel_weight=a.pixel_weight,
                      feature_weight=a.feature_weight, clamps=ctx.clamps, init=a.init,
                      select_iterations=a.select_iters, precision=ctx.precision,
-                     channels_last=a.channels_last, seed=a.seed)
+                     channels_last=a.channels_last, seed=a.seed, feature_views=a.feature_views)
 
 
 def _latent_record(ctx: _Context, job: _Job | None, code, maps, loss, extra) -> Latent:

@@ -84,6 +84,8 @@ class FitConfig:
     eps: float = 1e-8                      # Adam epsilon
     pixel_weight: float = 1.0              # lambda1, weight of the gamma-space pixel MSE
     feature_weight: float | None = None    # lambda2; None: the extractor's default (vgg.py)
+    feature_views: int = 0                 # 0: feature loss on every view (exact, the default);
+                                           # K: on K views per iteration, in turn (opt-in, cheaper)
     latent_layer_weights: tuple[float, ...] = (1 / 14, 1 / 14, 4 / 14, 8 / 14)  # W+ phase
     noise_layer_weights: tuple[float, ...] = (8 / 19, 8 / 19, 2 / 19, 1 / 19)   # noise phase
     joint_layer_weights: tuple[float, ...] = (0.125, 0.125, 0.125, 0.125)      # strategy 2
@@ -113,6 +115,7 @@ class FitConfig:
         if self.init not in INITS:
             raise MganError(f"FitConfig.init must be one of {INITS}, found {self.init!r}")
         _check_loss_weights("FitConfig", self.pixel_weight, self.feature_weight)
+        _positive_int("FitConfig.feature_views", self.feature_views, 0)
         for name in ("latent_layer_weights", "noise_layer_weights", "joint_layer_weights"):
             _check_layer_weights(f"FitConfig.{name}", getattr(self, name))
         _check_common(self, "FitConfig")
@@ -169,9 +172,21 @@ class PixelFitConfig:
     precision: str = "fp32"                # "fp32" or "bf16" feature network
     channels_last: bool = True             # channels_last feature network
     seed: int = 0                          # seed of the random start
+    # refinement controls (all off by default: the plain per-pixel fit)
+    prior_weight: float = 0.0              # weight of mean((maps - start)²): stay near the start
+    residual_scale: int = 1                # >1: optimize start + upsampled residual this much coarser
+    validation_every: int = 10             # with validation views: their pixel MSE every N iterations
+    patience: int = 0                      # with validation views: stop after N iterations without
+                                           # a better validation MSE (0: run all iterations)
 
     def __post_init__(self):
         _positive_int("PixelFitConfig.iterations", self.iterations, 0)
+        if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0):
+            raise MganError(f"PixelFitConfig.prior_weight must be a finite number >= 0, found "
+                            f"{self.prior_weight!r}")
+        _positive_int("PixelFitConfig.residual_scale", self.residual_scale)
+        _positive_int("PixelFitConfig.validation_every", self.validation_every)
+        _positive_int("PixelFitConfig.patience", self.patience, 0)
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise MganError(f"PixelFitConfig.lr must be > 0, found {self.lr!r}")
         if self.init not in ("random", "const"):
@@ -301,3 +316,5 @@ class PixelFitResult:
     seconds_per_iteration: float
     status: str
     message: str
+    validation: dict | None = None  # with validation views: names, start_mse, best_mse,
+                                    # best_iteration, history [[iteration, mse], ...]

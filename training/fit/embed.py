@@ -79,7 +79,7 @@ def embed_maps(
                 with torch.no_grad():
                     rows.w.copy_(code.w_plus.to(dev).mean(1, keepdim=True))
 
-            def objective(w_plus, noise, phase):
+            def objective(w_plus, noise, phase, it):
                 m = clamp_maps(_synth(Gx, w_plus, noise, cfg.fused_modconv), cfg.clamps)
                 err = sum((a - b).square().mean(dim=(1, 2, 3))
                           for a, b in zip(map_images(m), target_imgs)) / 4

@@ -209,7 +209,7 @@ def _optimize(rows: _LatentRows, objective, start: int, stop: int, *, strategy, 
         rows.opt.zero_grad(set_to_none=True)
         try:
             if batched or rows.size == 1:
-                total, pixel, feature = objective(rows.w_plus(), rows.noise_rows(), phase)
+                total, pixel, feature = objective(rows.w_plus(), rows.noise_rows(), phase, it)
                 # one host synchronization per iteration: the finite check and the records
                 stats = torch.stack([total, pixel, feature]).detach().double().cpu().numpy()
                 if not np.isfinite(stats[0]).all():
@@ -219,7 +219,7 @@ def _optimize(rows: _LatentRows, objective, start: int, stop: int, *, strategy, 
                 parts = []
                 for s in range(rows.size):
                     sl = slice(s, s + 1)
-                    t_s, p_s, f_s = objective(rows.w_plus(sl), rows.noise_rows(sl), phase)
+                    t_s, p_s, f_s = objective(rows.w_plus(sl), rows.noise_rows(sl), phase, it)
                     st = torch.stack([t_s, p_s, f_s]).detach().double().cpu().numpy()
                     if not np.isfinite(st[0]).all():
                         return "nan", it, batched, _nan_message(it, st[0], rows)

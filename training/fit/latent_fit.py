@@ -150,12 +150,12 @@ def fit_latent(
     device = views.images.device
     cfg = config
     loss_fn = FitLoss(views, extractor, cfg.pixel_weight, cfg.feature_weight, cfg.precision,
-                      cfg.channels_last)
+                      cfg.channels_last, feature_views=cfg.feature_views)
     Gx = model_copy(G, cfg.precision, cfg.channels_last)
 
-    def objective(w_plus, noise, phase):
+    def objective(w_plus, noise, phase, it):
         maps = _synth(Gx, w_plus, noise, cfg.fused_modconv)
-        return loss_fn(render_views(maps, views, cfg.clamps), layer_weights_of(cfg, phase))
+        return loss_fn(render_views(maps, views, cfg.clamps), layer_weights_of(cfg, phase), it)
 
     if resume is not None:
         _check_resume(resume, cfg)

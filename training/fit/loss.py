@@ -117,12 +117,20 @@ class FitLoss:
         pixel_weight, feature_weight: lambda1 and lambda2 (None: the extractor's default).
         precision: "bf16" runs the extractor in bf16 (a copy).
         channels_last: feed the extractor channels_last tensors.
+        feature_views: 0 (default): the feature loss of every view at every iteration (exact).
+            ``K`` < number of views: the feature loss of ``K`` views per iteration, taken in turn
+            (iteration ``i`` uses views ``i·K … i·K + K - 1`` modulo their number), scaled as the
+            mean over views, so that its expectation over a cycle is the exact loss; the pixel
+            loss always covers every view. The feature network then runs on ``K`` views instead
+            of all: the opt-in cheaper schedule of ``mgan-fit --feature-views``.
     """
 
     def __init__(self, views: Views, extractor: nn.Module | None, pixel_weight: float = 1.0,
                  feature_weight: float | None = None, precision: str = "fp32",
-                 channels_last: bool = False):
+                 channels_last: bool = False, feature_views: int = 0):
         self.views = views
+        n = len(views)
+        self.feature_views = int(feature_views) if 0 < int(feature_views) < n else 0
         self.device = views.images.device
         self.dtype = precision_dtype(precision)
         self.channels_last = channels_last
@@ -146,12 +154,20 @@ class FitLoss:
             images = images.contiguous(memory_format=torch.channels_last)
         return self.extractor(images)
 
-    def __call__(self, renders: torch.Tensor, layer_weights: Sequence[float]):
+    def feature_subset(self, iteration: int) -> list[int] | None:
+        """The views whose features count at ``iteration`` (None: all of them)."""
+        if not self.feature_views:
+            return None
+        n, k = len(self.views), self.feature_views
+        return [(iteration * k + j) % n for j in range(k)]
+
+    def __call__(self, renders: torch.Tensor, layer_weights: Sequence[float], iteration: int = 0):
         """Loss of ``S`` renders at the views.
 
         Args:
             renders: ``[S * V, 3, R, R]`` start-major.
             layer_weights: the four feature-layer weights.
+            iteration: selects the views of the feature loss with ``feature_views``.
 
         Returns:
             ``(total, pixel, feature)``, each ``[S]``.
@@ -162,13 +178,21 @@ class FitLoss:
         pixel = (renders.reshape(s, v, *photos.shape[1:]) - photos).square().mean(dim=(1, 2, 3, 4))
         if self.extractor is None:
             return self.pixel_weight * pixel, pixel, torch.zeros_like(pixel)
+        subset = self.feature_subset(iteration)
+        targets, numel = self.targets, self.numel
+        if subset is not None:
+            sel = torch.tensor([a * v + b for a in range(s) for b in subset], device=renders.device)
+            renders = renders.index_select(0, sel)
+            idx = torch.tensor(subset, device=renders.device)
+            targets = [t.index_select(0, idx) for t in self.targets]
+            numel = self.numel * len(subset) / v
         feature = torch.zeros_like(pixel)
-        for w, f, t in zip(layer_weights, self._features(renders), self.targets):
+        for w, f, t in zip(layer_weights, self._features(renders), targets):
             if w == 0:
                 continue
             d = squared_distance(f, t)
             feature = feature + (float(w) ** 2) * d
-        feature = feature / self.numel
+        feature = feature / numel
         return self.pixel_weight * pixel + self.feature_weight * feature, pixel, feature
 
 

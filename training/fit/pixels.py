@@ -14,7 +14,7 @@ from mgan_runtime.errors import MganError
 
 from .config import Callback, PixelFitConfig, PixelFitResult, Views
 from .engine import _aborted, _t
-from .loss import FitLoss, render_views
+from .loss import FitLoss, image_loss, render_views
 
 
 def pixel_start(resolution: int, init: str = "random", seed: int = 0) -> np.ndarray:
@@ -45,23 +45,33 @@ def fit_pixels(
     extractor: nn.Module | None = None,
     init_maps: np.ndarray | None = None,
     *,
+    validation: Views | None = None,
     callback: Callback | None = None,
     abort=None,
     stage: str = "pixels",
 ) -> PixelFitResult:
     """Optimize the maps directly (no generator): baseline, post-refinement, higher resolution.
 
+    The refinement controls of :class:`PixelFitConfig` (all off by default) keep a refinement
+    from fitting the views' noise: ``prior_weight`` pulls the maps toward the start,
+    ``residual_scale`` only lets a smooth residual change them, and ``validation`` views (photos
+    not in ``views``) choose the iterate: the maps kept are those of the lowest validation MSE,
+    the start included, so a refinement that does not help them returns the start unchanged.
+
     Args:
         views: photos and geometry; their resolution is the maps' resolution.
         config: :class:`PixelFitConfig` (``feature_weight=0`` for the pixel loss alone).
         extractor: feature network or None.
         init_maps: ``[9, R, R]`` start (default :func:`pixel_start` of ``config.init``).
+        validation: views only evaluated (same resolution), every ``config.validation_every``
+            iterations; with ``config.patience`` the fit stops once they stop improving.
         callback: ``callback(iteration, info)``; a true return value stops.
         abort: flag checked before every iteration.
         stage: label passed to the callback.
 
     Returns:
-        :class:`PixelFitResult` with the best maps seen (lowest pixel MSE).
+        :class:`PixelFitResult` with the best maps seen (lowest pixel MSE, or lowest validation
+        MSE with ``validation``).
     """
     cfg = config
     dev = views.images.device
@@ -71,12 +81,34 @@ def fit_pixels(
     if start.shape[1:] != (res, res):
         raise MganError(f"per-pixel fit: the maps are {start.shape[2]}x{start.shape[1]} but the "
                         f"photos are {res}x{res}")
+    if validation is not None and validation.resolution != res:
+        raise MganError(f"per-pixel fit: the validation photos are {validation.resolution} px, "
+                        f"the fitted ones {res} px")
     lo, hi = (torch.as_tensor(b, device=dev).reshape(1, 9, 1, 1) for b in cfg.clamps.bounds())
-    x = torch.maximum(torch.minimum(_t(start, dev)[None], hi), lo).requires_grad_(True)
+    x0 = torch.maximum(torch.minimum(_t(start, dev)[None], hi), lo)
+    scale = int(cfg.residual_scale)
+    if scale == 1:
+        x = x0.clone().requires_grad_(True)
+
+        def current():
+            return x
+    else:
+        coarse = max(1, -(-res // scale))
+        x = torch.zeros((1, 9, coarse, coarse), device=dev, requires_grad=True)
+
+        def current():
+            up = torch.nn.functional.interpolate(x, size=(res, res), mode="bilinear",
+                                                 align_corners=False)
+            return torch.maximum(torch.minimum(x0 + up, hi), lo)
     opt = torch.optim.Adam([x], lr=cfg.lr, betas=tuple(cfg.betas))
     loss_fn = FitLoss(views, extractor, cfg.pixel_weight, cfg.feature_weight, cfg.precision,
                       cfg.channels_last)
-    best, best_loss, best_it = x.detach().clone(), math.inf, -1
+    prior_w = float(cfg.prior_weight)
+    best, best_loss, best_it = x0.clone(), math.inf, -1
+    val = None
+    if validation is not None:
+        val = {"views": list(validation.names), "history": [], "best_mse": math.inf,
+               "best_iteration": -1}
     hist = {"loss": [], "pixel": [], "feature": []}
     status, message = "done", ""
     t0 = time.perf_counter()
@@ -85,7 +117,24 @@ def fit_pixels(
         if _aborted(abort):
             status, message = "stopped", "stopped by the abort flag"
             break
-        total, pixel, feature = loss_fn(render_views(x, views, cfg.clamps), cfg.layer_weights)
+        maps = current()
+        if val is not None and it % cfg.validation_every == 0:
+            with torch.no_grad():
+                v = float((render_views(maps, validation, cfg.clamps) - validation.images)
+                          .square().mean())
+            val["history"].append([it, v])
+            if it == 0:
+                val["start_mse"] = v
+            if v < val["best_mse"]:
+                val["best_mse"], val["best_iteration"] = v, it
+                best.copy_(maps.detach())
+            elif cfg.patience and it - val["best_iteration"] >= cfg.patience:
+                message = (f"stopped early at iteration {it}: the validation MSE was last "
+                           f"better at iteration {val['best_iteration']}")
+                break
+        total, pixel, feature = loss_fn(render_views(maps, views, cfg.clamps), cfg.layer_weights)
+        if prior_w > 0:
+            total = total + prior_w * (maps - x0).square().mean()
         stats = torch.cat([total, pixel, feature]).detach().double().cpu().numpy()  # one sync
         if not np.isfinite(stats[0]):
             status = "nan"
@@ -98,12 +147,14 @@ def fit_pixels(
         hist["feature"].append(float(stats[2]))
         if p < best_loss:
             best_loss, best_it = p, it
-            best.copy_(x.detach())
+            if val is None:
+                best.copy_(maps.detach())
         opt.zero_grad(set_to_none=True)
         total.sum().backward()
         opt.step()
-        with torch.no_grad():
-            x.copy_(torch.maximum(torch.minimum(x, hi), lo))
+        if scale == 1:
+            with torch.no_grad():
+                x.copy_(torch.maximum(torch.minimum(x, hi), lo))
         if callback is not None and callback(it, {"stage": stage, "loss": [hist["loss"][-1]],
                                                   "pixel": [p], "best_loss": best_loss,
                                                   "iterations": cfg.iterations}):
@@ -112,11 +163,28 @@ def fit_pixels(
             break
     else:
         it = cfg.iterations
+        if val is not None and status == "done":   # the last iterate is a candidate too
+            with torch.no_grad():
+                maps = current()
+                v = float((render_views(maps, validation, cfg.clamps) - validation.images)
+                          .square().mean())
+            val["history"].append([it, v])
+            val.setdefault("start_mse", v)
+            if v < val["best_mse"]:
+                val["best_mse"], val["best_iteration"] = v, it
+                best.copy_(maps.detach())
     seconds = time.perf_counter() - t0
     ran = len(hist["loss"])
-    if status == "done":
+    if val is not None:
+        # the kept maps are the validation's choice: report their own pixel MSE on the views
+        best_it = val["best_iteration"]
+        best_loss = hist["pixel"][best_it] if 0 <= best_it < ran else image_loss(
+            best[0].cpu().numpy(), views, cfg.clamps)
+    if status == "done" and not message:
         message = f"{ran} iterations, best pixel MSE {best_loss:.6g} at iteration {best_it}"
+        if val is not None:
+            message += f" (chosen by the validation views {', '.join(val['views'])})"
     return PixelFitResult(maps=best[0].cpu().numpy(), history=hist, best_loss=best_loss,
                           best_iteration=best_it, iterations=ran, seconds=seconds,
                           seconds_per_iteration=seconds / max(ran, 1), status=status,
-                          message=message)
+                          message=message, validation=val)

@@ -1,0 +1,135 @@
+"""Which per-pixel refinement after the latent fit generalizes to views it was not fitted to;
+prints JSON.
+
+    python bench/refine_study.py --fits out/fit_real [--captures yellow_box,bath_tile]
+                                 [--iters 500] [--configs NAME,...] [--threads 1]
+
+Starts from the maps of finished default-pipeline fits (``bench/fit_real.py --methods gan``
+writes them to ``FITS/<capture>/gan/<capture>/maps``), refines them on views 0-6 of the shared
+real capture with each configuration below, and measures the held-out RMSE of views 7-8 (gamma
+space, the toolkit's numpy renderer, as ``mgan-fit``'s report). Nothing here looks at views 7-8
+to choose anything: the ``val-*`` configurations hold back one of the fitted views and keep the
+iterate where that view's error is lowest. ``trace`` is the held-out MSE every 25 iterations of
+the same run (for the table, not used by any choice), so where the held-out error turns is
+visible. The CPU model and ISA are printed with the results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+CAPTURES = REPO.parent / "shared" / "data" / "captures"
+sys.path.insert(0, str(REPO))
+
+FIT, HOLD = list(range(7)), [7, 8]
+
+# name -> (PixelFitConfig overrides, validation view among the fitted ones or None)
+CONFIGS = {
+    "plain": ({}, None),
+    "prior-0.1": ({"prior_weight": 0.1}, None),
+    "prior-1": ({"prior_weight": 1.0}, None),
+    "prior-10": ({"prior_weight": 10.0}, None),
+    "smooth-4": ({"residual_scale": 4}, None),
+    "smooth-8": ({"residual_scale": 8}, None),
+    "smooth-16": ({"residual_scale": 16}, None),
+    "val-last": ({}, "last"),
+    "val-last-smooth-8": ({"residual_scale": 8}, "last"),
+    "val-last-prior-1": ({"prior_weight": 1.0}, "last"),
+}
+
+
+def clipped_pixels(photos, renders, level: float = 0.98) -> dict:
+    """How the clipped pixels of the photos (any channel >= ``level``) weigh in the fit's pixel
+    loss, per role: their share of the pixels and of the squared error, and the mean signed
+    error there (render - photo: below 0, the fitted highlight stays below the clipped one)."""
+    import numpy as np
+
+    out = {}
+    for role, idx in (("fitted", FIT), ("holdout", HOLD)):
+        ph, re = photos[idx].astype(np.float64), renders[idx].astype(np.float64)
+        mask = np.broadcast_to((ph.max(axis=1, keepdims=True) >= level), ph.shape)
+        err = (re - ph) ** 2
+        out[role] = {"pixel_share": round(float(mask.mean()), 4),
+                     "error_share": round(float(err[mask].sum() / err.sum()), 4),
+                     "signed_error": round(float((re - ph)[mask].mean()), 4),
+                     "rmse_clipped": round(float(np.sqrt(err[mask].mean())), 4),
+                     "rmse_rest": round(float(np.sqrt(err[~mask].mean())), 4)}
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--fits", required=True, help="bench/fit_real.py --out folder")
+    p.add_argument("--captures", default="yellow_box,bath_tile")
+    p.add_argument("--iters", type=int, default=500)
+    p.add_argument("--lr", type=float, default=0.01)
+    p.add_argument("--configs", default=",".join(CONFIGS))
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args(argv)
+
+    import numpy as np
+    import torch
+
+    from mgan_runtime import maps as M
+    from mgan_runtime.capture import load_capture
+    from mgan_runtime.mapio import load_maps
+    from mgan_runtime.sysinfo import cpu_info
+    from mgan_training import fit as F
+    from mgan_training.fit.outputs import evaluate
+
+    torch.set_num_threads(args.threads)
+    clamps = M.PAPER_CLAMPS
+    rows = []
+    for name in args.captures.split(","):
+        cap_dir = CAPTURES / name
+        maps_dir = Path(args.fits) / name / "gan" / name / "maps"
+        if not cap_dir.is_dir() or not maps_dir.is_dir():
+            print(f"refine_study: {cap_dir} or {maps_dir} not found, skipped", file=sys.stderr)
+            continue
+        cap = load_capture(cap_dir, 256)
+        start = load_maps(maps_dir / "16bit" if (maps_dir / "16bit").is_dir() else maps_dir)
+        renders, m0 = evaluate(start, cap, FIT, HOLD, clamps)
+        row = {"capture": name, "latent": {"heldout_rmse": m0["holdout"]["mean_rmse"],
+                                           "fitted_rmse": m0["fitted"]["mean_rmse"]},
+               "clipped": clipped_pixels(cap.images, renders)}
+        hold_views = F.Views.from_capture(cap.select(HOLD))
+        for cname in args.configs.split(","):
+            over, val = CONFIGS[cname]
+            cfg = F.PixelFitConfig(iterations=args.iters, lr=args.lr, feature_weight=0.0,
+                                   clamps=clamps, **over)
+            fit = FIT if val is None else FIT[:-1]
+            views = F.Views.from_capture(cap.select(fit))
+            t0 = time.perf_counter()
+            if val is None:
+                # the held-out MSE through the run (a second, identical run: the first keeps the
+                # maps of the lowest fitted-view MSE, as mgan-fit does, the second only traces)
+                r = F.fit_pixels(views, cfg, None, start, stage=cname)
+                kept, chosen = r.maps, r.best_iteration
+                trace = F.fit_pixels(views, dataclasses.replace(cfg, validation_every=25), None,
+                                     start, validation=hold_views).validation["history"]
+            else:
+                vviews = F.Views.from_capture(cap.select([FIT[-1]]))
+                r = F.fit_pixels(views, cfg, None, start, validation=vviews, stage=cname)
+                trace = r.validation["history"]
+                kept, chosen = r.maps, r.best_iteration
+            _, m = evaluate(kept, cap, FIT, HOLD, clamps)
+            row[cname] = {"heldout_rmse": m["holdout"]["mean_rmse"],
+                          "fitted_rmse": m["fitted"]["mean_rmse"], "kept_iteration": chosen,
+                          "seconds": round(time.perf_counter() - t0, 1),
+                          "trace": [[i, round(float(np.sqrt(v)), 5)] for i, v in trace]}
+            print(json.dumps({"capture": name, cname: {k: v for k, v in row[cname].items()
+                                                       if k != "trace"}}), file=sys.stderr, flush=True)
+        rows.append(row)
+    print(json.dumps({"benchmark": "refine_study", "cpu": cpu_info(), "threads": args.threads,
+                      "iters": args.iters, "lr": args.lr, "results": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
