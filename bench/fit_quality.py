@@ -14,7 +14,8 @@ that the default model's training leaves out (``models/default/HELDOUT.csv``, ro
 positions, light power, image size). Each is fitted with views 0-6 and evaluated on views 7-8
 (held-out RMSE, gamma space) and on the maps (RMSE of albedo, normal (n+1)/2, roughness,
 specular), with ``--prior gan`` (latent fit through the model), with ``--refine N`` also
-"gan+refine" (that fit, then N per-pixel iterations of the pixel loss, as ``mgan-fit --refine``),
+"gan+refine" (that fit, then N iterations of ``mgan-fit``'s refinement, ``F.refine_config``; with
+``--plain-refine`` also "gan+refine-plain", the pixel loss alone),
 and ``--prior none`` (per-pixel Adam, the classic baseline, with the same loss and
 ``--iters`` + N iterations) in the same run. The real yellow_box capture is fitted the same way
 (held-out RMSE only: it has no ground truth).
@@ -121,11 +122,18 @@ def fit_both(cap: Capture, ctx: dict) -> dict:
     out["gan"] = {"maps": r.maps, "seconds": time.perf_counter() - t, "start": r.start,
                   "status": r.status}
     if ctx["refine"]:
-        t = time.perf_counter()
-        cfg = F.PixelFitConfig(iterations=ctx["refine"], lr=0.01, feature_weight=0.0)
-        rr = F.fit_pixels(views, cfg, None, r.maps, stage="refine")
-        out["gan+refine"] = {"maps": rr.maps, "status": rr.status,
-                             "seconds": out["gan"]["seconds"] + time.perf_counter() - t}
+        # mgan-fit's refinement (F.refine_config: pulled toward the latent's maps and, where no
+        # fitted highlight was seen, toward the seen specular behaviour); with --plain-refine
+        # also the pixel loss alone, as before
+        variants = [("gan+refine", F.refine_config(ctx["refine"]))]
+        if ctx.get("plain_refine"):
+            variants.append(("gan+refine-plain", F.PixelFitConfig(
+                iterations=ctx["refine"], lr=0.01, feature_weight=0.0)))
+        for name, cfg in variants:
+            t = time.perf_counter()
+            rr = F.fit_pixels(views, cfg, None, r.maps, stage="refine")
+            out[name] = {"maps": rr.maps, "status": rr.status,
+                         "seconds": out["gan"]["seconds"] + time.perf_counter() - t}
     t = time.perf_counter()
     p = F.fit_pixels(views, ctx["pixel_cfg"], ctx["extractor"])
     out["none"] = {"maps": p.maps, "seconds": time.perf_counter() - t, "status": p.status}
@@ -155,7 +163,7 @@ def benchmark(args) -> dict:
            "fit_cfg": F.FitConfig(iterations=args.iters, precision=precision,
                                   select_iterations=min(80, max(1, args.iters // 4))),
            "pixel_cfg": F.PixelFitConfig(iterations=args.iters + args.refine, precision=precision),
-           "refine": args.refine}
+           "refine": args.refine, "plain_refine": args.plain_refine}
     geo = yellow_box_geometry()
     n_proc = args.procedural
     library = [a for a in args.library.split(",") if a] if args.library is not None \
@@ -326,6 +334,8 @@ def main(argv=None) -> int:
     p.add_argument("--refine", type=int, default=0, metavar="N",
                    help="also report 'gan+refine': the latent fit then N per-pixel iterations "
                    "(pixel loss), as mgan-fit --refine N")
+    p.add_argument("--plain-refine", action="store_true", help="with --refine: also the "
+                   "refinement of the pixel loss alone (gan+refine-plain)")
     p.add_argument("--skip-real", action="store_true", help="leave out the yellow_box capture")
     p.add_argument("--pictures", metavar="DIR", help="write one sheet per material here: "
                    "held-out photos, then maps and held-out renders of each method")

@@ -9,7 +9,7 @@ writes them to ``FITS/<capture>/gan/<capture>/maps``), refines them on views 0-6
 real capture with each configuration below, and measures the held-out RMSE of views 7-8 (gamma
 space, the toolkit's numpy renderer, as ``mgan-fit``'s report). Nothing here looks at views 7-8
 to choose anything: the ``val-*`` configurations hold back one of the fitted views and keep the
-iterate where that view's error is lowest. ``trace`` is the held-out MSE every 25 iterations of
+iterate where that view's error is lowest. ``--trace`` adds the held-out MSE every 25 iterations of
 the same run (for the table, not used by any choice), so where the held-out error turns is
 visible. The CPU model and ISA are printed with the results.
 """
@@ -38,6 +38,19 @@ CONFIGS = {
     "smooth-4": ({"residual_scale": 4}, None),
     "smooth-8": ({"residual_scale": 8}, None),
     "smooth-16": ({"residual_scale": 16}, None),
+    "prior-1-cover-0.1": ({"prior_weight": 1.0, "coverage_weight": 0.1}, None),
+    "prior-1-cover-1": ({"prior_weight": 1.0, "coverage_weight": 1.0}, None),
+    "cover-1": ({"coverage_weight": 1.0}, None),
+    "cover-10": ({"coverage_weight": 10.0}, None),
+    "cover-10-s0.05": ({"coverage_weight": 10.0, "coverage_sigma": 0.05}, None),
+    "prior-1-cover-3": ({"prior_weight": 1.0, "coverage_weight": 3.0}, None),
+    "prior-3-cover-1": ({"prior_weight": 3.0, "coverage_weight": 1.0}, None),
+    "prior-0.3-cover-1": ({"prior_weight": 0.3, "coverage_weight": 1.0}, None),
+    "prior-1-cover-1-s0.2": ({"prior_weight": 1.0, "coverage_weight": 1.0, "coverage_sigma": 0.2}, None),
+    "prior-1-cover-1-s0.05": ({"prior_weight": 1.0, "coverage_weight": 1.0, "coverage_sigma": 0.05}, None),
+    "prior-1-cover-10": ({"prior_weight": 1.0, "coverage_weight": 10.0}, None),
+    "prior-1-cover-3-s0.05": ({"prior_weight": 1.0, "coverage_weight": 3.0, "coverage_sigma": 0.05}, None),
+    "prior-0.3-cover-3": ({"prior_weight": 0.3, "coverage_weight": 3.0}, None),
     "val-last": ({}, "last"),
     "val-last-smooth-8": ({"residual_scale": 8}, "last"),
     "val-last-prior-1": ({"prior_weight": 1.0}, "last"),
@@ -71,6 +84,8 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=0.01)
     p.add_argument("--configs", default=",".join(CONFIGS))
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--trace", action="store_true", help="also trace the held-out MSE every 25 "
+                   "iterations (a second run per configuration)")
     args = p.parse_args(argv)
 
     import numpy as np
@@ -112,7 +127,8 @@ def main(argv=None) -> int:
                 r = F.fit_pixels(views, cfg, None, start, stage=cname)
                 kept, chosen = r.maps, r.best_iteration
                 trace = F.fit_pixels(views, dataclasses.replace(cfg, validation_every=25), None,
-                                     start, validation=hold_views).validation["history"]
+                                     start, validation=hold_views).validation["history"] \
+                    if args.trace else []
             else:
                 vviews = F.Views.from_capture(cap.select([FIT[-1]]))
                 r = F.fit_pixels(views, cfg, None, start, validation=vviews, stage=cname)

@@ -419,7 +419,8 @@ def test_refinement_controls_prior_smooth_and_validation():
         off, M.PAPER_CLAMPS.bounds()[1][:, None, None]), M.PAPER_CLAMPS.bounds()[0][:, None, None]))
     assert bad.iterations <= 11 and "stopped early" in bad.message   # patience 10
     with pytest.raises(MganError, match="validation photos"):
-        F.fit_pixels(views, F.PixelFitConfig(**base), None, off, validation=_views(load_capture(EXAMPLE, 16), [6]))
+        F.fit_pixels(views, F.PixelFitConfig(**base), None, off,
+                     validation=_views(load_capture(EXAMPLE, 16), [6]))
     for bad_kw in ({"prior_weight": -1.0}, {"residual_scale": 0}, {"patience": -1}):
         with pytest.raises(MganError):
             F.PixelFitConfig(**bad_kw)
@@ -516,7 +517,33 @@ def test_cli_outputs(gen, files, tmp_path, capsys):
     assert rep["seconds_per_iteration"] > 0 and rep["wall_seconds"] > 0
     assert rep["start"]["chosen"] in ("mean", "low_roughness")
     assert [s["stage"] for s in rep["stages"]] == ["latent", "refine"]
+    ref = rep["stages"][1]                       # the refinement's own terms, with their weights
+    assert (ref["prior_weight"], ref["coverage_weight"], ref["coverage_sigma"]) == (
+        F.REFINE_PRIOR_WEIGHT, F.REFINE_COVERAGE_WEIGHT, F.REFINE_COVERAGE_SIGMA)
     assert "metrics_latent" in rep
+
+
+def test_cli_refine_defaults_and_bad_values(files, tmp_path, capsys):
+    """Without --refine a latent fit is refined (REFINE_ITERATIONS) and a per-pixel fit is not;
+    --refine 0 turns it off; bad weights are refused in one line."""
+    base = [files["capture"], "--model", files["ckpt"], "--holdout", "7,8", "--iters", 4,
+            "--init", "mean"]
+    runs = {"default": [], "off": ["--refine", "0"], "plain": ["--refine-prior", "0",
+                                                               "--refine-coverage", "0"],
+            "pixels": ["--prior", "none"]}
+    stages = {}
+    for name, extra in runs.items():
+        code, _, err = run_cli(base + ["--out", tmp_path / name] + extra, capsys)
+        assert code == 0, err
+        rep = json.loads((tmp_path / name / "synth" / "report.json").read_text())
+        stages[name] = [(s["stage"], s["iterations"]) for s in rep["stages"]]
+        if name == "plain":
+            assert rep["stages"][1]["prior_weight"] == rep["stages"][1]["coverage_weight"] == 0
+    assert stages["default"] == [("latent", 4), ("refine", F.REFINE_ITERATIONS)]
+    assert stages["off"] == [("latent", 4)] and stages["pixels"] == [("per-pixel", 4)]
+    for bad in (["--refine-sigma", "0"], ["--refine-prior", "-1"], ["--refine-coverage", "nan"]):
+        code, _, err = run_cli(base + ["--out", tmp_path / "bad"] + bad, capsys)
+        assert code == 2 and bad[0] in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_cli_resume_continues(files, tmp_path, capsys):

@@ -9,6 +9,12 @@ from mgan_runtime import maps as M
 from mgan_runtime.cliutil import ArgParser
 from mgan_runtime.errors import MganError
 
+from .fit.config import (
+    REFINE_COVERAGE_SIGMA,
+    REFINE_COVERAGE_WEIGHT,
+    REFINE_ITERATIONS,
+    REFINE_PRIOR_WEIGHT,
+)
 from .fit.inputs import DEFAULT_MODEL
 
 PROG = "mgan-fit"
@@ -45,8 +51,20 @@ def build_parser() -> argparse.ArgumentParser:
                    "report the map RMSE of each")
     g.add_argument("--embed-iters", type=int, default=300,
                    help="iterations per latent space of the embedding (default 300)")
-    g.add_argument("--refine", type=int, default=0, metavar="N",
-                   help="per-pixel post-refinement iterations after the fit (default 0)")
+    g.add_argument("--refine", type=int, metavar="N",
+                   help=f"per-pixel post-refinement iterations after the latent fit (default "
+                   f"{REFINE_ITERATIONS}; 0: none; with --prior none, default 0)")
+    g.add_argument("--refine-prior", type=float, default=REFINE_PRIOR_WEIGHT, metavar="W",
+                   help=f"refinement: weight of the pull toward the latent's maps (default "
+                   f"{REFINE_PRIOR_WEIGHT:g}; 0 with --refine-coverage 0: the plain refinement, "
+                   f"which overfits the fitted views)")
+    g.add_argument("--refine-coverage", type=float, default=REFINE_COVERAGE_WEIGHT, metavar="W",
+                   help=f"refinement: weight of the pull of roughness and specular albedo, where "
+                   f"no fitted photo had a highlight, toward those of the pixels that had one "
+                   f"(default {REFINE_COVERAGE_WEIGHT:g})")
+    g.add_argument("--refine-sigma", type=float, default=REFINE_COVERAGE_SIGMA, metavar="RAD",
+                   help=f"refinement: half-vector angle in radians within which a view sees a "
+                   f"pixel's highlight (default {REFINE_COVERAGE_SIGMA:g})")
     g.add_argument("--out-res", type=int, choices=(512, 1024),
                    help="continue per-pixel refinement at 512 (and 1024) from upsampled maps")
     g.add_argument("--out-res-iters", type=int, default=20,
@@ -106,9 +124,16 @@ def clamps_of(args) -> M.Clamps:
 def check_args(args) -> None:
     if args.iters < 1:
         raise MganError(f"--iters must be >= 1, found {args.iters}")
+    if args.refine is None:
+        args.refine = REFINE_ITERATIONS if args.prior == "gan" else 0
     for name in ("refine", "out_res_iters", "embed_iters"):
         if getattr(args, name) < 0:
             raise MganError(f"--{name.replace('_', '-')} must be >= 0")
+    for name in ("refine_prior", "refine_coverage", "refine_sigma"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v >= 0) or (name == "refine_sigma" and v == 0):
+            raise MganError(f"--{name.replace('_', '-')} must be a finite number "
+                            f"{'> 0' if name == 'refine_sigma' else '>= 0'}, found {v}")
     if args.save_every < 1:
         raise MganError("--save-every must be >= 1")
     if args.feature_views < 0:

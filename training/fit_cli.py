@@ -11,8 +11,8 @@ Each capture gets ``OUT/<capture>/``:
   iterations, on Ctrl-C and at the end) and ``fit_state.npz`` (optimizer state, for
   ``--resume``);
 * ``maps/`` (8-bit, with ``tex.png``) and ``maps/16bit/`` (``save_maps``): the final maps
-  (after ``--refine`` / ``--out-res`` when given; ``maps_latent/`` then holds the latent's own
-  decode, 16-bit);
+  (after the ``--refine`` stage, on by default after a latent fit, and ``--out-res``;
+  ``maps_latent/`` then holds the latent's own decode, 16-bit);
 * ``renders/<view>.png`` and ``renders/<view>_vs_photo.png`` (photo | render) for fitted and
   held-out views;
 * ``report.json``: settings, model and feature-loss source, per-view RMSE and SSIM of the fitted
@@ -292,8 +292,13 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
             v_r = F.Views.from_capture(cap_r.select(job.fit_idx), ctx.device)
             start = F.upsample_maps(maps, res)
             bar = _progress(ctx, iters, f"{job.name} {name}")
-            r_cfg = F.PixelFitConfig(iterations=iters, lr=0.01, feature_weight=0.0, clamps=ctx.clamps,
-                                     seed=args.seed)
+            if name == "refine":
+                r_cfg = F.refine_config(iters, ctx.clamps, prior_weight=args.refine_prior,
+                                        coverage_weight=args.refine_coverage,
+                                        coverage_sigma=args.refine_sigma, seed=args.seed)
+            else:   # the higher resolutions: the pixel loss alone, as the newer official code
+                r_cfg = F.PixelFitConfig(iterations=iters, lr=0.01, feature_weight=0.0,
+                                         clamps=ctx.clamps, seed=args.seed)
             rr = F.fit_pixels(v_r, r_cfg, None, start, abort=ctx.abort, stage=name,
                               callback=_ticker(bar))
             bar.close()
@@ -301,7 +306,10 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
             report["stages"].append({"stage": name, "resolution": res, "iterations": rr.iterations,
                                      "seconds": rr.seconds,
                                      "pixel_mse_before": F.image_loss(start, v_r, ctx.clamps),
-                                     "pixel_mse_after": rr.best_loss, "status": rr.status})
+                                     "pixel_mse_after": rr.best_loss, "status": rr.status,
+                                     "prior_weight": r_cfg.prior_weight,
+                                     "coverage_weight": r_cfg.coverage_weight,
+                                     "coverage_sigma": r_cfg.coverage_sigma})
             if rr.status != "done":
                 status, message = rr.status, rr.message
                 break

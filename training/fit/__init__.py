@@ -79,6 +79,10 @@ from .config import (  # noqa: F401
     LATENT_SPACES,
     MAP_NAMES,
     OPTIMIZERS,
+    REFINE_COVERAGE_SIGMA,
+    REFINE_COVERAGE_WEIGHT,
+    REFINE_ITERATIONS,
+    REFINE_PRIOR_WEIGHT,
     STRATEGIES,
     Callback,
     EmbedConfig,
@@ -89,6 +93,7 @@ from .config import (  # noqa: F401
     PixelFitConfig,
     PixelFitResult,
     Views,
+    refine_config,
 )
 from .embed import (  # noqa: F401
     embed_maps,
@@ -105,6 +110,8 @@ from .latent_fit import (  # noqa: F401
 )
 from .loss import (  # noqa: F401
     FitLoss,
+    coverage_prior,
+    highlight_coverage,
     image_loss,
     map_images,
     map_rmse,

@@ -178,12 +178,19 @@ class PixelFitConfig:
     validation_every: int = 10             # with validation views: their pixel MSE every N iterations
     patience: int = 0                      # with validation views: stop after N iterations without
                                            # a better validation MSE (0: run all iterations)
+    coverage_weight: float = 0.0           # weight of loss.coverage_prior (0: off)
+    coverage_sigma: float = 0.1            # half-vector angle (radians) of loss.highlight_coverage
 
     def __post_init__(self):
         _positive_int("PixelFitConfig.iterations", self.iterations, 0)
         if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0):
             raise MganError(f"PixelFitConfig.prior_weight must be a finite number >= 0, found "
                             f"{self.prior_weight!r}")
+        for name in ("coverage_weight", "coverage_sigma"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0) or (name == "coverage_sigma" and v == 0):
+                raise MganError(f"PixelFitConfig.{name} must be a finite number "
+                                f"{'> 0' if name == 'coverage_sigma' else '>= 0'}, found {v!r}")
         _positive_int("PixelFitConfig.residual_scale", self.residual_scale)
         _positive_int("PixelFitConfig.validation_every", self.validation_every)
         _positive_int("PixelFitConfig.patience", self.patience, 0)
@@ -194,6 +201,28 @@ class PixelFitConfig:
         _check_loss_weights("PixelFitConfig", self.pixel_weight, self.feature_weight)
         _check_layer_weights("PixelFitConfig.layer_weights", self.layer_weights)
         _check_common(self, "PixelFitConfig")
+
+
+# The post-refinement of mgan-fit (``--refine``, on by default after a latent fit): pixel loss,
+# pulled toward the latent's maps and, where no fitted photo had a highlight, toward the
+# roughness and specular albedo of the pixels that had one. Chosen by bench/refine_study.py
+# on the two real captures: without these terms the refinement overfits the fitted views and
+# makes the held-out views worse (models/default/README.md, "Real captures").
+REFINE_ITERATIONS = 300
+REFINE_PRIOR_WEIGHT = 1.0
+REFINE_COVERAGE_WEIGHT = 3.0
+REFINE_COVERAGE_SIGMA = 0.1
+REFINE_LR = 0.01
+
+
+def refine_config(iterations: int = REFINE_ITERATIONS, clamps: M.Clamps = M.PAPER_CLAMPS, *,
+                  prior_weight: float = REFINE_PRIOR_WEIGHT,
+                  coverage_weight: float = REFINE_COVERAGE_WEIGHT,
+                  coverage_sigma: float = REFINE_COVERAGE_SIGMA, seed: int = 0) -> PixelFitConfig:
+    """The :class:`PixelFitConfig` of the post-refinement (pixel loss only, see above)."""
+    return PixelFitConfig(iterations=iterations, lr=REFINE_LR, feature_weight=0.0, clamps=clamps,
+                          prior_weight=prior_weight, coverage_weight=coverage_weight,
+                          coverage_sigma=coverage_sigma, seed=seed)
 
 
 @dataclass

@@ -197,6 +197,30 @@ class FitLoss:
 
 
 @torch.no_grad()
+def highlight_coverage(views: Views, sigma: float = 0.1) -> torch.Tensor:
+    """How well the views see each pixel's specular lobe: ``[1, 1, R, R]`` in [0, 1].
+
+    For a flat surface the lobe of pixel ``p`` in view ``v`` is strongest where its half vector
+    is the normal; the coverage is ``max_v exp(-(θ_h / sigma)²)`` with ``θ_h`` the angle of the
+    half vector from +z. Where it is near 0, no fitted photo had a highlight there, and the
+    photos say little about that pixel's roughness and specular albedo.
+    """
+    h = views.geometry(1).h
+    theta = torch.acos(h[:, 2:3].clamp(-1.0, 1.0))
+    return torch.exp(-(theta / float(sigma)).square()).amax(0, keepdim=True)
+
+
+def coverage_prior(maps: torch.Tensor, coverage: torch.Tensor) -> torch.Tensor:
+    """``[S]``: mean over pixels of ``(1 - coverage) ·`` the squared distance of roughness and
+    specular albedo from their coverage-weighted mean (a constant, not differentiated): pixels
+    that no fitted highlight saw are drawn toward the specular behaviour of those it saw."""
+    w = coverage
+    spec = maps[:, M.ROUGHNESS.start:M.SPECULAR.stop]             # roughness, specular: 4 channels
+    mean = ((spec * w).sum(dim=(2, 3), keepdim=True) / w.sum().clamp(min=1e-6)).detach()
+    return ((1 - w) * (spec - mean).square()).mean(dim=(1, 2, 3))
+
+
+@torch.no_grad()
 def image_loss(maps: np.ndarray, views: Views, clamps: M.Clamps = M.PAPER_CLAMPS) -> float:
     """Pixel MSE (gamma space) of maps ``[9, R, R]`` rendered at ``views``."""
     m = _t(M.check_maps(maps).reshape(1, 9, *np.shape(maps)[-2:]), views.images.device)

@@ -14,7 +14,7 @@ from mgan_runtime.errors import MganError
 
 from .config import Callback, PixelFitConfig, PixelFitResult, Views
 from .engine import _aborted, _t
-from .loss import FitLoss, image_loss, render_views
+from .loss import FitLoss, coverage_prior, highlight_coverage, image_loss, render_views
 
 
 def pixel_start(resolution: int, init: str = "random", seed: int = 0) -> np.ndarray:
@@ -70,8 +70,8 @@ def fit_pixels(
         stage: label passed to the callback.
 
     Returns:
-        :class:`PixelFitResult` with the best maps seen (lowest pixel MSE, or lowest validation
-        MSE with ``validation``).
+        :class:`PixelFitResult` with the best maps seen: lowest pixel MSE plus the prior and
+        coverage terms (when used), or lowest validation MSE with ``validation``.
     """
     cfg = config
     dev = views.images.device
@@ -104,7 +104,9 @@ def fit_pixels(
     loss_fn = FitLoss(views, extractor, cfg.pixel_weight, cfg.feature_weight, cfg.precision,
                       cfg.channels_last)
     prior_w = float(cfg.prior_weight)
-    best, best_loss, best_it = x0.clone(), math.inf, -1
+    cover_w = float(cfg.coverage_weight)
+    coverage = highlight_coverage(views, cfg.coverage_sigma) if cover_w > 0 else None
+    best, best_loss, best_it, best_obj = x0.clone(), math.inf, -1, math.inf
     val = None
     if validation is not None:
         val = {"views": list(validation.names), "history": [], "best_mse": math.inf,
@@ -133,9 +135,13 @@ def fit_pixels(
                            f"better at iteration {val['best_iteration']}")
                 break
         total, pixel, feature = loss_fn(render_views(maps, views, cfg.clamps), cfg.layer_weights)
+        reg = torch.zeros_like(pixel)
         if prior_w > 0:
-            total = total + prior_w * (maps - x0).square().mean()
-        stats = torch.cat([total, pixel, feature]).detach().double().cpu().numpy()  # one sync
+            reg = reg + prior_w * (maps - x0).square().mean()
+        if coverage is not None:
+            reg = reg + cover_w * coverage_prior(maps, coverage)
+        total = total + reg
+        stats = torch.cat([total, pixel, feature, reg]).detach().double().cpu().numpy()  # one sync
         if not np.isfinite(stats[0]):
             status = "nan"
             message = (f"the loss became {stats[0]} at iteration {it}; kept the best "
@@ -145,8 +151,11 @@ def fit_pixels(
         hist["loss"].append(float(stats[0]))
         hist["pixel"].append(p)
         hist["feature"].append(float(stats[2]))
-        if p < best_loss:
-            best_loss, best_it = p, it
+        # the kept iterate: lowest pixel MSE plus the refinement's own terms (without them, the
+        # pixel MSE alone); the feature term is left out, as it always was
+        objective = p + float(stats[3])
+        if objective < best_obj:
+            best_obj, best_loss, best_it = objective, p, it
             if val is None:
                 best.copy_(maps.detach())
         opt.zero_grad(set_to_none=True)
