@@ -1,12 +1,13 @@
 #!/usr/bin/env bash
 # Quickstart: install, then run the main job on the bundled example: mgan-fit with the default
 # model (models/default/), fitting views 0-6 of examples/metalplates006 and evaluating 7-8.
-#   ITERS (default 500; the paper's 2000 is mgan-fit's default), REFINE (default 200),
+#   ITERS (default 500; the paper's 2000 is mgan-fit's default), REFINE (refinement iterations,
+#   default mgan-fit's: 300),
 #   THREADS (default: all cores)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 .venv/bin/mgan-fit examples/metalplates006 --views 0-6 --holdout 7,8 \
-    --iters "${ITERS:-500}" --refine "${REFINE:-200}" ${THREADS:+--threads "$THREADS"} \
+    --iters "${ITERS:-500}" ${REFINE:+--refine "$REFINE"} ${THREADS:+--threads "$THREADS"} \
     --out out/quickstart --force
 echo "results: out/quickstart/metalplates006 (summary.png, report.json, maps/, renders/, latent.npz)"

@@ -25,17 +25,25 @@ for src in sorted({r["source"] for r in keep}):
 print(f"training library: {len(keep)} of {len(rows)} materials ({len(rows) - len(keep)} held out)")
 PY
 export OMP_NUM_THREADS="${THREADS:-1}"
-# without a local run, continue from the committed model (a full checkpoint: G, G_ema, D and the
-# optimizer states), or from the training state of an unfinished one
+# without a local run, continue from the committed state that has trained longest: the model
+# (a full checkpoint: G, G_ema, D and the optimizer states) or models/default/training-state.pt,
+# the state of a run that went on past the model (committed when a session stops)
 if ls training-runs/default/*/latest.pt >/dev/null 2>&1; then
   RESUME=auto
-elif [ -e models/default/model.pt ]; then
-  RESUME=models/default/model.pt
-elif [ -e models/default/training-state.pt ]; then
-  RESUME=models/default/training-state.pt
 else
-  RESUME=auto
+  RESUME=$(.venv/bin/python - <<'PY'
+import os, torch
+best, kimg = "auto", -1.0
+for p in ("models/default/model.pt", "models/default/training-state.pt"):
+    if os.path.exists(p):
+        k = float(torch.load(p, map_location="cpu", weights_only=False).get("kimg", 0.0))
+        if k > kimg:
+            best, kimg = p, k
+print(best)
+PY
+)
 fi
+echo "resume: $RESUME"
 exec .venv/bin/mgan-train --data "mix:procedural,$OUT" --config small --batch 8 \
     --kimg "${KIMG:-1000}" --outdir training-runs/default --resume "$RESUME" \
     --snapshot-kimg 2 --sample-kimg 2 --seed 0 --workers 1

@@ -383,6 +383,29 @@ def test_feature_views_schedule_averages_to_the_exact_loss():
         F.FitConfig(feature_views=-1)
 
 
+def test_highlight_coverage_and_its_prior():
+    """Coverage is 1 where a view's half vector is the normal and falls off with its angle; the
+    coverage prior is 0 for uniform specular maps and pulls only where coverage is below 1."""
+    pos = np.array([[0.0, 0.0, 20.0], [2.0, 0.0, 20.0]], np.float32)   # two collocated flashes
+    views = F.Views(torch.zeros(2, 3, 64, 64), torch.as_tensor(pos), torch.as_tensor(pos),
+                    torch.full((3,), 100.0), 6.0, ["a", "b"])
+    c = F.highlight_coverage(views, sigma=0.05)[0, 0]
+    assert c.shape == (64, 64) and float(c.max()) <= 1
+    # the mirror points: below each flash (x = 0 cm and x = 2 cm: columns 32 and 53)
+    assert float(c[32, 31:33].max()) > 0.95 and float(c[32, 52:54].max()) > 0.95
+    assert float(c[0, 0]) < 0.2 and float(c[32, 0]) < float(c[32, 20])
+    assert float(F.highlight_coverage(views, sigma=0.2)[0, 0, 0, 0]) > float(c[0, 0])
+    cov = c[None, None]
+    maps = torch.zeros(1, 9, 64, 64)
+    assert float(F.coverage_prior(maps, cov)) == 0                    # uniform: nothing to pull
+    maps[:, 5] = torch.linspace(-1, 1, 64)                            # roughness ramp
+    maps.requires_grad_(True)
+    F.coverage_prior(maps, cov).sum().backward()
+    g = maps.grad[0, 5].abs()
+    assert float(g[32, 31:33].max()) < 0.1 * float(g[:, :8].max())   # covered: little pull
+    assert float(maps.grad[0, :5].abs().max()) == 0                   # albedo, normal: none
+
+
 def test_refinement_controls_prior_smooth_and_validation():
     """The refinement controls of PixelFitConfig do what they say, on the example at 32 px."""
     cap = load_capture(EXAMPLE, 32)
