@@ -14,8 +14,9 @@ that the default model's training leaves out (``models/default/HELDOUT.csv``, ro
 positions, light power, image size). Each is fitted with views 0-6 and evaluated on views 7-8
 (held-out RMSE, gamma space) and on the maps (RMSE of albedo, normal (n+1)/2, roughness,
 specular), with ``--prior gan`` (latent fit through the model), with ``--refine N`` also
-"gan+refine" (that fit, then N iterations of ``mgan-fit``'s refinement, ``F.refine_config``; with
-``--plain-refine`` also "gan+refine-plain", the pixel loss alone),
+"gan+refine" (that fit, then N iterations of ``mgan-fit``'s refinement: the regularized
+``F.refine_config`` or the plain pixel loss, chosen by a held-back fitted view as ``mgan-fit``
+does; with ``--plain-refine`` also both, "gan+refine-regularized" and "gan+refine-plain"),
 and ``--prior none`` (per-pixel Adam, the classic baseline, with the same loss and
 ``--iters`` + N iterations) in the same run. The real yellow_box capture is fitted the same way
 (held-out RMSE only: it has no ground truth).
@@ -125,15 +126,19 @@ def fit_both(cap: Capture, ctx: dict) -> dict:
         # mgan-fit's refinement (F.refine_config: pulled toward the latent's maps and, where no
         # fitted highlight was seen, toward the seen specular behaviour); with --plain-refine
         # also the pixel loss alone, as before
-        variants = [("gan+refine", F.refine_config(ctx["refine"]))]
+        reg = F.refine_config(ctx["refine"])
+        plain = F.refine_config(ctx["refine"], prior_weight=0.0, coverage_weight=0.0)
+        t = time.perf_counter()
+        chosen, _ = F.select_refinement(views, r.maps, {"regularized": reg, "plain": plain})
+        variants = [("gan+refine", reg if chosen == "regularized" else plain, time.perf_counter() - t)]
         if ctx.get("plain_refine"):
-            variants.append(("gan+refine-plain", F.PixelFitConfig(
-                iterations=ctx["refine"], lr=0.01, feature_weight=0.0)))
-        for name, cfg in variants:
+            variants += [("gan+refine-regularized", reg, 0.0), ("gan+refine-plain", plain, 0.0)]
+        for name, cfg, extra in variants:
             t = time.perf_counter()
             rr = F.fit_pixels(views, cfg, None, r.maps, stage="refine")
             out[name] = {"maps": rr.maps, "status": rr.status,
-                         "seconds": out["gan"]["seconds"] + time.perf_counter() - t}
+                         "seconds": out["gan"]["seconds"] + extra + time.perf_counter() - t,
+                         **({"chosen": chosen} if name == "gan+refine" else {})}
     t = time.perf_counter()
     p = F.fit_pixels(views, ctx["pixel_cfg"], ctx["extractor"])
     out["none"] = {"maps": p.maps, "seconds": time.perf_counter() - t, "status": p.status}
@@ -177,7 +182,8 @@ def benchmark(args) -> dict:
         for prior, f in fits.items():
             row[prior] = {"heldout_rmse": heldout_rmse(f["maps"], cap, M.FULL_RANGE),
                           "map_rmse": F.map_rmse(f["maps"], gt), "seconds": f["seconds"],
-                          "status": f["status"], **({"start": f["start"]} if "start" in f else {})}
+                          "status": f["status"], **({"start": f["start"]} if "start" in f else {}),
+                          **({"chosen": f["chosen"]} if "chosen" in f else {})}
         rows.append(row)
         if args.pictures:
             save_sheet(Path(args.pictures) / f"{name.replace('/', '_')}.jpg",
@@ -334,8 +340,8 @@ def main(argv=None) -> int:
     p.add_argument("--refine", type=int, default=0, metavar="N",
                    help="also report 'gan+refine': the latent fit then N per-pixel iterations "
                    "(pixel loss), as mgan-fit --refine N")
-    p.add_argument("--plain-refine", action="store_true", help="with --refine: also the "
-                   "refinement of the pixel loss alone (gan+refine-plain)")
+    p.add_argument("--plain-refine", action="store_true", help="with --refine: also both "
+                   "refinements without the choice (gan+refine-regularized, gan+refine-plain)")
     p.add_argument("--skip-real", action="store_true", help="leave out the yellow_box capture")
     p.add_argument("--pictures", metavar="DIR", help="write one sheet per material here: "
                    "held-out photos, then maps and held-out renders of each method")

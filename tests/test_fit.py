@@ -383,6 +383,24 @@ def test_feature_views_schedule_averages_to_the_exact_loss():
         F.FitConfig(feature_views=-1)
 
 
+def test_select_refinement_by_a_held_back_view():
+    """The candidate whose maps render the held-back fitted view best is chosen; the views'
+    subset keeps names and geometry."""
+    cap = load_capture(EXAMPLE, 32)
+    views = _views(cap, range(7))
+    sub = views.subset([1, 3])
+    assert sub.names == ["01", "03"] and torch.equal(sub.camera_pos, views.camera_pos[[1, 3]])
+    gt = load_maps(EXAMPLE / "maps", 32)
+    off = np.clip(gt + 0.15, -1, 1)
+    few = F.PixelFitConfig(iterations=30, lr=0.02, feature_weight=0.0)
+    none = F.PixelFitConfig(iterations=1, lr=1e-6, feature_weight=0.0)   # almost no change
+    chosen, info = F.select_refinement(views, off, {"none": none, "fit": few})
+    assert info["holdback"] == "06" and set(info["rmse"]) == {"none", "fit"}
+    assert chosen == min(info["rmse"], key=info["rmse"].get) == info["chosen"]
+    with pytest.raises(MganError, match="at least 3"):
+        F.select_refinement(views.subset([0, 1]), off, {"fit": few})
+
+
 def test_highlight_coverage_and_its_prior():
     """Coverage is 1 where a view's half vector is the normal and falls off with its angle; the
     coverage prior is 0 for uniform specular maps and pulls only where coverage is below 1."""
@@ -541,8 +559,7 @@ def test_cli_outputs(gen, files, tmp_path, capsys):
     assert rep["start"]["chosen"] in ("mean", "low_roughness")
     assert [s["stage"] for s in rep["stages"]] == ["latent", "refine"]
     ref = rep["stages"][1]                       # the refinement's own terms, with their weights
-    assert (ref["prior_weight"], ref["coverage_weight"], ref["coverage_sigma"]) == (
-        F.REFINE_PRIOR_WEIGHT, F.REFINE_COVERAGE_WEIGHT, F.REFINE_COVERAGE_SIGMA)
+    assert ref["coverage_sigma"] == F.REFINE_COVERAGE_SIGMA and "chosen" in ref["selection"]
     assert "metrics_latent" in rep
 
 
@@ -553,7 +570,7 @@ def test_cli_refine_defaults_and_bad_values(files, tmp_path, capsys):
             "--init", "mean"]
     runs = {"default": [], "off": ["--refine", "0"], "plain": ["--refine-prior", "0",
                                                                "--refine-coverage", "0"],
-            "pixels": ["--prior", "none"]}
+            "fixed": ["--no-refine-select"], "pixels": ["--prior", "none"]}
     stages = {}
     for name, extra in runs.items():
         code, _, err = run_cli(base + ["--out", tmp_path / name] + extra, capsys)
@@ -562,8 +579,17 @@ def test_cli_refine_defaults_and_bad_values(files, tmp_path, capsys):
         stages[name] = [(s["stage"], s["iterations"]) for s in rep["stages"]]
         if name == "plain":
             assert rep["stages"][1]["prior_weight"] == rep["stages"][1]["coverage_weight"] == 0
+            assert "selection" not in rep["stages"][1]         # nothing to choose between
+        if name == "default":                                   # chosen by the held-back view
+            sel = rep["stages"][1]["selection"]
+            assert sel["holdback"] == "06" and set(sel["rmse"]) == {"regularized", "plain"}
+            assert sel["chosen"] == min(sel["rmse"], key=sel["rmse"].get)
+            weights = (rep["stages"][1]["prior_weight"], rep["stages"][1]["coverage_weight"])
+            assert weights == ((0.0, 0.0) if sel["chosen"] == "plain" else
+                               (F.REFINE_PRIOR_WEIGHT, F.REFINE_COVERAGE_WEIGHT))
     assert stages["default"] == [("latent", 4), ("refine", F.REFINE_ITERATIONS)]
     assert stages["off"] == [("latent", 4)] and stages["pixels"] == [("per-pixel", 4)]
+    assert stages["fixed"] == stages["default"]
     for bad in (["--refine-sigma", "0"], ["--refine-prior", "-1"], ["--refine-coverage", "nan"]):
         code, _, err = run_cli(base + ["--out", tmp_path / "bad"] + bad, capsys)
         assert code == 2 and bad[0] in err and len(err.strip().splitlines()) == 1, err

@@ -62,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"refinement: weight of the pull of roughness and specular albedo, where "
                    f"no fitted photo had a highlight, toward those of the pixels that had one "
                    f"(default {REFINE_COVERAGE_WEIGHT:g})")
+    g.add_argument("--no-refine-select", dest="refine_select", action="store_false",
+                   help="refinement: always use the weights above (default: hold back the last "
+                   "fitted view, refine on the others with these weights and with none, and keep "
+                   "the weights that render the held-back view better; needs 3 fitted views)")
     g.add_argument("--refine-sigma", type=float, default=REFINE_COVERAGE_SIGMA, metavar="RAD",
                    help=f"refinement: half-vector angle in radians within which a view sees a "
                    f"pixel's highlight (default {REFINE_COVERAGE_SIGMA:g})")

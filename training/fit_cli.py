@@ -292,10 +292,20 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
             v_r = F.Views.from_capture(cap_r.select(job.fit_idx), ctx.device)
             start = F.upsample_maps(maps, res)
             bar = _progress(ctx, iters, f"{job.name} {name}")
+            selection = None
             if name == "refine":
                 r_cfg = F.refine_config(iters, ctx.clamps, prior_weight=args.refine_prior,
                                         coverage_weight=args.refine_coverage,
                                         coverage_sigma=args.refine_sigma, seed=args.seed)
+                plain = F.refine_config(iters, ctx.clamps, prior_weight=0.0, coverage_weight=0.0,
+                                        seed=args.seed)
+                if args.refine_select and len(v_r) >= 3 and r_cfg != plain:
+                    chosen, selection = F.select_refinement(
+                        v_r, start, {"regularized": r_cfg, "plain": plain}, abort=ctx.abort)
+                    log.info("%s: refinement chosen by the held-back view %s: %s (RMSE %s)",
+                             job.name, selection["holdback"], chosen,
+                             ", ".join(f"{k} {v:.4f}" for k, v in selection["rmse"].items()))
+                    r_cfg = r_cfg if chosen == "regularized" else plain
             else:   # the higher resolutions: the pixel loss alone, as the newer official code
                 r_cfg = F.PixelFitConfig(iterations=iters, lr=0.01, feature_weight=0.0,
                                          clamps=ctx.clamps, seed=args.seed)
@@ -309,7 +319,8 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
                                      "pixel_mse_after": rr.best_loss, "status": rr.status,
                                      "prior_weight": r_cfg.prior_weight,
                                      "coverage_weight": r_cfg.coverage_weight,
-                                     "coverage_sigma": r_cfg.coverage_sigma})
+                                     "coverage_sigma": r_cfg.coverage_sigma,
+                                     **({"selection": selection} if selection else {})})
             if rr.status != "done":
                 status, message = rr.status, rr.message
                 break

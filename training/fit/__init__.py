@@ -130,4 +130,5 @@ from .optim import (  # noqa: F401
 from .pixels import (  # noqa: F401
     fit_pixels,
     pixel_start,
+    select_refinement,
 )

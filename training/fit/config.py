@@ -263,6 +263,14 @@ class Views:
                    torch.as_tensor(capture.light_pos, **f), torch.as_tensor(capture.light_power, **f),
                    float(capture.image_size), list(capture.names))
 
+    def subset(self, index) -> Views:
+        """The views at positions ``index`` (a list of ints), as new :class:`Views`."""
+        idx = [int(i) for i in index]
+        t = torch.as_tensor(idx, device=self.images.device)
+        return Views(self.images.index_select(0, t), self.camera_pos.index_select(0, t),
+                     self.light_pos.index_select(0, t), self.light_power, self.image_size,
+                     [self.names[i] for i in idx] if self.names else [])
+
     def __len__(self) -> int:
         return int(self.images.shape[0])
 

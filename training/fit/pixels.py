@@ -197,3 +197,29 @@ def fit_pixels(
                           best_iteration=best_it, iterations=ran, seconds=seconds,
                           seconds_per_iteration=seconds / max(ran, 1), status=status,
                           message=message, validation=val)
+
+
+def select_refinement(views: Views, start: np.ndarray, candidates: dict[str, PixelFitConfig],
+                      holdback: int = -1, *, abort=None) -> tuple[str, dict]:
+    """Choose a refinement by a fitted view held back: each candidate refines ``start`` on the
+    other views, and the one whose maps render the held-back view best is chosen.
+
+    On real photos the plain pixel-loss refinement overfits (the regularized one generalizes);
+    on renders of known maps, with nothing outside the image model, the plain one is better.
+    One held-back view tells them apart on both (models/default/README.md).
+
+    Returns:
+        ``(name, {"holdback": view name, "rmse": {name: RMSE of the held-back view}})``.
+    """
+    n = len(views)
+    if n < 3:
+        raise MganError(f"refinement selection needs at least 3 fitted views, found {n}")
+    hb = holdback % n
+    rest, val = views.subset([i for i in range(n) if i != hb]), views.subset([hb])
+    scores = {}
+    for name, cfg in candidates.items():
+        r = fit_pixels(rest, cfg, None, start, abort=abort, stage=f"select-{name}")
+        scores[name] = math.sqrt(image_loss(r.maps, val, cfg.clamps))
+    chosen = min(scores, key=scores.get)
+    return chosen, {"holdback": val.names[0] if val.names else str(hb), "rmse": scores,
+                    "chosen": chosen}
