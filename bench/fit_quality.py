@@ -38,6 +38,7 @@ held-out RMSE of each.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -129,7 +130,10 @@ def fit_both(cap: Capture, ctx: dict) -> dict:
         reg = F.refine_config(ctx["refine"])
         plain = F.refine_config(ctx["refine"], prior_weight=0.0, coverage_weight=0.0)
         t = time.perf_counter()
-        chosen, _ = F.select_refinement(views, r.maps, {"regularized": reg, "plain": plain})
+        short = max(1, ctx["refine"] // F.REFINE_SELECT_DIVISOR)        # as mgan-fit
+        chosen, _ = F.select_refinement(views, r.maps, {
+            "regularized": dataclasses.replace(reg, iterations=short),
+            "plain": dataclasses.replace(plain, iterations=short)})
         variants = [("gan+refine", reg if chosen == "regularized" else plain, time.perf_counter() - t)]
         if ctx.get("plain_refine"):
             variants += [("gan+refine-regularized", reg, 0.0), ("gan+refine-plain", plain, 0.0)]

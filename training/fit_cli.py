@@ -53,7 +53,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -300,8 +300,12 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
                 plain = F.refine_config(iters, ctx.clamps, prior_weight=0.0, coverage_weight=0.0,
                                         seed=args.seed)
                 if args.refine_select and len(v_r) >= 3 and r_cfg != plain:
+                    short = max(1, iters // F.REFINE_SELECT_DIVISOR)   # the choice: shorter runs
                     chosen, selection = F.select_refinement(
-                        v_r, start, {"regularized": r_cfg, "plain": plain}, abort=ctx.abort)
+                        v_r, start, {"regularized": replace(r_cfg, iterations=short),
+                                     "plain": replace(plain, iterations=short)},
+                        abort=ctx.abort)
+                    selection["iterations"] = short
                     log.info("%s: refinement chosen by the held-back view %s: %s (RMSE %s)",
                              job.name, selection["holdback"], chosen,
                              ", ".join(f"{k} {v:.4f}" for k, v in selection["rmse"].items()))

@@ -213,6 +213,9 @@ REFINE_PRIOR_WEIGHT = 1.0
 REFINE_COVERAGE_WEIGHT = 3.0
 REFINE_COVERAGE_SIGMA = 0.1
 REFINE_LR = 0.01
+REFINE_SELECT_DIVISOR = 3   # the choice between regularized and plain runs 1/3 of the iterations
+                            # (at 100 and 300 iterations it chose the same on the three captures
+                            # measured)
 
 
 def refine_config(iterations: int = REFINE_ITERATIONS, clamps: M.Clamps = M.PAPER_CLAMPS, *,
