@@ -342,8 +342,9 @@ def main(argv=None) -> int:
     p.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"))
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--refine", type=int, default=0, metavar="N",
-                   help="also report 'gan+refine': the latent fit then N per-pixel iterations "
-                   "(pixel loss), as mgan-fit --refine N")
+                   help="also report 'gan+refine': the latent fit then mgan-fit's refinement "
+                   "of N iterations (regularized or plain, chosen by a held-back view in two runs "
+                   "of N/3 more; the baseline gets iters + N)")
     p.add_argument("--plain-refine", action="store_true", help="with --refine: also both "
                    "refinements without the choice (gan+refine-regularized, gan+refine-plain)")
     p.add_argument("--skip-real", action="store_true", help="leave out the yellow_box capture")

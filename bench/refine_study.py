@@ -4,14 +4,16 @@ prints JSON.
     python bench/refine_study.py --fits out/fit_real [--captures yellow_box,bath_tile]
                                  [--iters 500] [--configs NAME,...] [--threads 1]
 
-Starts from the maps of finished default-pipeline fits (``bench/fit_real.py --methods gan``
-writes them to ``FITS/<capture>/gan/<capture>/maps``), refines them on views 0-6 of the shared
-real capture with each configuration below, and measures the held-out RMSE of views 7-8 (gamma
-space, the toolkit's numpy renderer, as ``mgan-fit``'s report). Nothing here looks at views 7-8
-to choose anything: the ``val-*`` configurations hold back one of the fitted views and keep the
-iterate where that view's error is lowest. ``--trace`` adds the held-out MSE every 25 iterations of
-the same run (for the table, not used by any choice), so where the held-out error turns is
-visible. The CPU model and ISA are printed with the results.
+Starts from the latent's maps of finished default-pipeline fits (``bench/fit_real.py --methods
+gan`` writes them to ``FITS/<capture>/gan/<capture>/maps_latent``, or ``maps`` with
+``--refine 0``), refines them on views 0-6 of the shared real capture with each configuration
+below, and measures the held-out RMSE of views 7-8 (gamma space, the toolkit's numpy renderer,
+as ``mgan-fit``'s report). Nothing here looks at views 7-8 to choose anything: the ``val-*``
+configurations hold back one of the fitted views and keep the iterate where that view's error
+is lowest. ``--trace`` adds the held-out RMSE every 25 iterations of the same run (for the
+table, not used by any choice), so where the held-out error turns is visible. The clipped
+pixels of the photos are analysed at the latent's maps (``clipped``). The CPU model and ISA are
+printed with the results.
 """
 
 from __future__ import annotations
@@ -84,7 +86,7 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=0.01)
     p.add_argument("--configs", default=",".join(CONFIGS))
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--trace", action="store_true", help="also trace the held-out MSE every 25 "
+    p.add_argument("--trace", action="store_true", help="also trace the held-out RMSE every 25 "
                    "iterations (a second run per configuration)")
     args = p.parse_args(argv)
 
@@ -103,7 +105,9 @@ def main(argv=None) -> int:
     rows = []
     for name in args.captures.split(","):
         cap_dir = CAPTURES / name
-        maps_dir = Path(args.fits) / name / "gan" / name / "maps"
+        fit_dir = Path(args.fits) / name / "gan" / name
+        # the latent's own maps: maps_latent/ when the fit was refined (mgan-fit's default)
+        maps_dir = fit_dir / "maps_latent" if (fit_dir / "maps_latent").is_dir() else fit_dir / "maps"
         if not cap_dir.is_dir() or not maps_dir.is_dir():
             print(f"refine_study: {cap_dir} or {maps_dir} not found, skipped", file=sys.stderr)
             continue
@@ -138,9 +142,12 @@ def main(argv=None) -> int:
             row[cname] = {"heldout_rmse": m["holdout"]["mean_rmse"],
                           "fitted_rmse": m["fitted"]["mean_rmse"], "kept_iteration": chosen,
                           "seconds": round(time.perf_counter() - t0, 1),
-                          "trace": [[i, round(float(np.sqrt(v)), 5)] for i, v in trace]}
-            print(json.dumps({"capture": name, cname: {k: v for k, v in row[cname].items()
-                                                       if k != "trace"}}), file=sys.stderr, flush=True)
+                          # RMSE every few iterations: of the held-out views 7-8 (--trace), or
+                          # of the held-back fitted view (val-* configurations)
+                          "trace_views": "held-back view 6" if val else "held-out views 7-8",
+                          "trace_rmse": [[i, round(float(np.sqrt(v)), 5)] for i, v in trace]}
+            brief = {k: v for k, v in row[cname].items() if not k.startswith("trace")}
+            print(json.dumps({"capture": name, cname: brief}), file=sys.stderr, flush=True)
         rows.append(row)
     print(json.dumps({"benchmark": "refine_study", "cpu": cpu_info(), "threads": args.threads,
                       "iters": args.iters, "lr": args.lr, "results": rows}, indent=2))

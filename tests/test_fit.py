@@ -424,6 +424,20 @@ def test_highlight_coverage_and_its_prior():
     assert float(maps.grad[0, :5].abs().max()) == 0                   # albedo, normal: none
 
 
+def test_resume_state_saved_before_a_new_config_field():
+    """A fit state saved before FitConfig had a field (feature_views) resumes with its default,
+    and is refused when the new run sets it otherwise."""
+    from types import SimpleNamespace
+
+    from mgan_training.fit.latent_fit import _check_resume
+    old = F.FitConfig().to_dict()
+    del old["feature_views"]
+    state = SimpleNamespace(config=old, stage="fit")
+    _check_resume(state, F.FitConfig())
+    with pytest.raises(MganError, match="feature_views"):
+        _check_resume(state, F.FitConfig(feature_views=3))
+
+
 def test_refinement_controls_prior_smooth_and_validation():
     """The refinement controls of PixelFitConfig do what they say, on the example at 32 px."""
     cap = load_capture(EXAMPLE, 32)

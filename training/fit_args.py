@@ -52,12 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--embed-iters", type=int, default=300,
                    help="iterations per latent space of the embedding (default 300)")
     g.add_argument("--refine", type=int, metavar="N",
-                   help=f"per-pixel post-refinement iterations after the latent fit (default "
-                   f"{REFINE_ITERATIONS}; 0: none; with --prior none, default 0)")
+                   help=f"per-pixel post-refinement iterations after the fit (default "
+                   f"{REFINE_ITERATIONS} after a latent fit; 0: none; with --prior none, default 0)")
     g.add_argument("--refine-prior", type=float, default=REFINE_PRIOR_WEIGHT, metavar="W",
                    help=f"refinement: weight of the pull toward the latent's maps (default "
                    f"{REFINE_PRIOR_WEIGHT:g}; 0 with --refine-coverage 0: the plain refinement, "
-                   f"which overfits the fitted views)")
+                   f"which on real photos overfits the fitted views)")
     g.add_argument("--refine-coverage", type=float, default=REFINE_COVERAGE_WEIGHT, metavar="W",
                    help=f"refinement: weight of the pull of roughness and specular albedo, where "
                    f"no fitted photo had a highlight, toward those of the pixels that had one "

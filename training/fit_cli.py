@@ -298,14 +298,20 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
                                         coverage_weight=args.refine_coverage,
                                         coverage_sigma=args.refine_sigma, seed=args.seed)
                 plain = F.refine_config(iters, ctx.clamps, prior_weight=0.0, coverage_weight=0.0,
-                                        seed=args.seed)
-                if args.refine_select and len(v_r) >= 3 and r_cfg != plain:
+                                        coverage_sigma=args.refine_sigma, seed=args.seed)
+                if args.refine_select and len(v_r) >= 3 and (r_cfg.prior_weight or
+                                                             r_cfg.coverage_weight):
                     short = max(1, iters // F.REFINE_SELECT_DIVISOR)   # the choice: shorter runs
+                    if not ctx.quiet:
+                        log.info("%s: choosing the refinement (regularized or plain, %d "
+                                 "iterations each, the last fitted view held back)", job.name, short)
+                    t_sel = time.perf_counter()
                     chosen, selection = F.select_refinement(
                         v_r, start, {"regularized": replace(r_cfg, iterations=short),
                                      "plain": replace(plain, iterations=short)},
                         abort=ctx.abort)
                     selection["iterations"] = short
+                    selection["seconds"] = time.perf_counter() - t_sel
                     log.info("%s: refinement chosen by the held-back view %s: %s (RMSE %s)",
                              job.name, selection["holdback"], chosen,
                              ", ".join(f"{k} {v:.4f}" for k, v in selection["rmse"].items()))

@@ -177,7 +177,8 @@ class PixelFitConfig:
     residual_scale: int = 1                # >1: optimize start + upsampled residual this much coarser
     validation_every: int = 10             # with validation views: their pixel MSE every N iterations
     patience: int = 0                      # with validation views: stop after N iterations without
-                                           # a better validation MSE (0: run all iterations)
+                                           # a better validation MSE (0: run all iterations;
+                                           # checked at the validation iterations only)
     coverage_weight: float = 0.0           # weight of loss.coverage_prior (0: off)
     coverage_sigma: float = 0.1            # half-vector angle (radians) of loss.highlight_coverage
 

@@ -235,7 +235,9 @@ _PERF_FIELDS = ("iterations", "precision", "fused_modconv", "channels_last", "ba
 
 def _check_resume(state: FitState, config: FitConfig) -> None:
     mine = config.to_dict()
-    theirs = dict(state.config)
+    # a field added after the state was saved counts as its default (older states resume)
+    defaults = FitConfig().to_dict()
+    theirs = {k: state.config.get(k, defaults.get(k)) for k in mine}
     diff = [k for k in mine if k not in _PERF_FIELDS and theirs.get(k) != mine[k]]
     if diff:
         k = diff[0]

@@ -120,7 +120,9 @@ class FitLoss:
         feature_views: 0 (default): the feature loss of every view at every iteration (exact).
             ``K`` < number of views: the feature loss of ``K`` views per iteration, taken in turn
             (iteration ``i`` uses views ``i·K … i·K + K - 1`` modulo their number), scaled as the
-            mean over views, so that its expectation over a cycle is the exact loss; the pixel
+            mean over views, so that over any V consecutive iterations with the same layer
+            weights every view counts K times (the phases of strategy 3 change the layer weights
+            every 10 iterations, so within a phase the views count unevenly); the pixel
             loss always covers every view. The feature network then runs on ``K`` views instead
             of all: the opt-in cheaper schedule of ``mgan-fit --feature-views``.
     """

@@ -144,8 +144,9 @@ def fit_pixels(
         stats = torch.cat([total, pixel, feature, reg]).detach().double().cpu().numpy()  # one sync
         if not np.isfinite(stats[0]):
             status = "nan"
+            kept = val["best_iteration"] if val is not None else best_it
             message = (f"the loss became {stats[0]} at iteration {it}; kept the best "
-                       f"maps (iteration {best_it})")
+                       f"maps (iteration {kept})")
             break
         p = float(stats[1])
         hist["loss"].append(float(stats[0]))
@@ -153,7 +154,7 @@ def fit_pixels(
         hist["feature"].append(float(stats[2]))
         # the kept iterate: lowest pixel MSE plus the refinement's own terms (without them, the
         # pixel MSE alone); the feature term is left out, as it always was
-        objective = p + float(stats[3])
+        objective = cfg.pixel_weight * p + float(stats[3])
         if objective < best_obj:
             best_obj, best_loss, best_it = objective, p, it
             if val is None:
