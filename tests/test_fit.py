@@ -789,11 +789,13 @@ def test_cli_ctrl_c_saves_and_resume_continues(files, tmp_path):
 @pytest.mark.slow
 def test_cli_out_res(files, tmp_path, capsys):
     code, _, err = run_cli([files["capture"], "--model", files["ckpt"], "--out", tmp_path / "o",
-                            "--iters", 4, "--init", "mean", "--out-res", "512", "--out-res-iters", 2],
+                            "--iters", 4, "--init", "mean", "--refine", 2, "--out-res", "512",
+                            "--out-res-iters", 2],
                            capsys)
     assert code == 0, err
     rep = json.loads((tmp_path / "o" / "synth" / "report.json").read_text())
-    assert [s["resolution"] for s in rep["stages"]] == [32, 64, 128, 256, 512]
+    assert [s["resolution"] for s in rep["stages"]] == [32, 32, 64, 128, 256, 512]
+    assert [s["stage"] for s in rep["stages"]][:2] == ["latent", "refine"]
     assert load_maps(tmp_path / "o" / "synth" / "maps").shape == (9, 512, 512)
 
 
