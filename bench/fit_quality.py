@@ -38,7 +38,6 @@ held-out RMSE of each.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -128,14 +127,11 @@ def fit_both(cap: Capture, ctx: dict) -> dict:
         # fitted highlight was seen, toward the seen specular behaviour); with --plain-refine
         # also the pixel loss alone, as before
         reg = F.refine_config(ctx["refine"])
-        plain = F.refine_config(ctx["refine"], prior_weight=0.0, coverage_weight=0.0)
-        t = time.perf_counter()
-        short = max(1, ctx["refine"] // F.REFINE_SELECT_DIVISOR)        # as mgan-fit
-        chosen, _ = F.select_refinement(views, r.maps, {
-            "regularized": dataclasses.replace(reg, iterations=short),
-            "plain": dataclasses.replace(plain, iterations=short)})
-        variants = [("gan+refine", reg if chosen == "regularized" else plain, time.perf_counter() - t)]
+        cfg, choice = F.choose_refinement(views, r.maps, reg)           # as mgan-fit
+        chosen = choice["chosen"]
+        variants = [("gan+refine", cfg, choice["seconds"])]
         if ctx.get("plain_refine"):
+            plain = F.refine_config(ctx["refine"], prior_weight=0.0, coverage_weight=0.0)
             variants += [("gan+refine-regularized", reg, 0.0), ("gan+refine-plain", plain, 0.0)]
         for name, cfg, extra in variants:
             t = time.perf_counter()

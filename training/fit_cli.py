@@ -53,7 +53,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -297,25 +297,15 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
                 r_cfg = F.refine_config(iters, ctx.clamps, prior_weight=args.refine_prior,
                                         coverage_weight=args.refine_coverage,
                                         coverage_sigma=args.refine_sigma, seed=args.seed)
-                plain = F.refine_config(iters, ctx.clamps, prior_weight=0.0, coverage_weight=0.0,
-                                        coverage_sigma=args.refine_sigma, seed=args.seed)
                 if args.refine_select and len(v_r) >= 3 and (r_cfg.prior_weight or
                                                              r_cfg.coverage_weight):
-                    short = max(1, iters // F.REFINE_SELECT_DIVISOR)   # the choice: shorter runs
                     if not ctx.quiet:
-                        log.info("%s: choosing the refinement (regularized or plain, %d "
-                                 "iterations each, the last fitted view held back)", job.name, short)
-                    t_sel = time.perf_counter()
-                    chosen, selection = F.select_refinement(
-                        v_r, start, {"regularized": replace(r_cfg, iterations=short),
-                                     "plain": replace(plain, iterations=short)},
-                        abort=ctx.abort)
-                    selection["iterations"] = short
-                    selection["seconds"] = time.perf_counter() - t_sel
+                        log.info("%s: choosing the refinement (regularized or plain, the last "
+                                 "fitted view held back)", job.name)
+                    r_cfg, selection = F.choose_refinement(v_r, start, r_cfg, abort=ctx.abort)
                     log.info("%s: refinement chosen by the held-back view %s: %s (RMSE %s)",
-                             job.name, selection["holdback"], chosen,
+                             job.name, selection["holdback"], selection["chosen"],
                              ", ".join(f"{k} {v:.4f}" for k, v in selection["rmse"].items()))
-                    r_cfg = r_cfg if chosen == "regularized" else plain
             else:   # the higher resolutions: the pixel loss alone, as the newer official code
                 r_cfg = F.PixelFitConfig(iterations=iters, lr=0.01, feature_weight=0.0,
                                          clamps=ctx.clamps, seed=args.seed)

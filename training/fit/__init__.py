@@ -129,6 +129,7 @@ from .optim import (  # noqa: F401
     smoothed,
 )
 from .pixels import (  # noqa: F401
+    choose_refinement,
     fit_pixels,
     pixel_start,
     select_refinement,

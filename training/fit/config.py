@@ -184,10 +184,7 @@ class PixelFitConfig:
 
     def __post_init__(self):
         _positive_int("PixelFitConfig.iterations", self.iterations, 0)
-        if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0):
-            raise MganError(f"PixelFitConfig.prior_weight must be a finite number >= 0, found "
-                            f"{self.prior_weight!r}")
-        for name in ("coverage_weight", "coverage_sigma"):
+        for name in ("prior_weight", "coverage_weight", "coverage_sigma"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0) or (name == "coverage_sigma" and v == 0):
                 raise MganError(f"PixelFitConfig.{name} must be a finite number "

@@ -223,8 +223,13 @@ def coverage_prior(maps: torch.Tensor, coverage: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
+def views_mse(maps: torch.Tensor, views: Views, clamps: M.Clamps = M.PAPER_CLAMPS) -> float:
+    """Pixel MSE (gamma space) of maps ``[1, 9, R, R]`` (a tensor on the views' device) rendered
+    at ``views``."""
+    return float((render_views(maps, views, clamps) - views.images).square().mean())
+
+
 def image_loss(maps: np.ndarray, views: Views, clamps: M.Clamps = M.PAPER_CLAMPS) -> float:
     """Pixel MSE (gamma space) of maps ``[9, R, R]`` rendered at ``views``."""
     m = _t(M.check_maps(maps).reshape(1, 9, *np.shape(maps)[-2:]), views.images.device)
-    r = render_views(m, views, clamps)
-    return float((r - views.images).square().mean())
+    return views_mse(m, views, clamps)

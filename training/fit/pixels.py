@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -12,9 +13,9 @@ from torch import nn
 from mgan_runtime import maps as M
 from mgan_runtime.errors import MganError
 
-from .config import Callback, PixelFitConfig, PixelFitResult, Views
+from .config import REFINE_SELECT_DIVISOR, Callback, PixelFitConfig, PixelFitResult, Views
 from .engine import _aborted, _t
-from .loss import FitLoss, coverage_prior, highlight_coverage, image_loss, render_views
+from .loss import FitLoss, coverage_prior, highlight_coverage, image_loss, render_views, views_mse
 
 
 def pixel_start(resolution: int, init: str = "random", seed: int = 0) -> np.ndarray:
@@ -111,6 +112,19 @@ def fit_pixels(
     if validation is not None:
         val = {"views": list(validation.names), "history": [], "best_mse": math.inf,
                "best_iteration": -1}
+
+    def validate(it: int, maps: torch.Tensor) -> bool:
+        """Record the validation MSE of ``maps`` (after ``it`` steps); keep them if it is the
+        lowest so far (returns True then)."""
+        v = views_mse(maps.detach(), validation, cfg.clamps)
+        val["history"].append([it, v])
+        val.setdefault("start_mse", v)
+        if v < val["best_mse"]:
+            val["best_mse"], val["best_iteration"] = v, it
+            best.copy_(maps.detach())
+            return True
+        return False
+
     hist = {"loss": [], "pixel": [], "feature": []}
     status, message = "done", ""
     t0 = time.perf_counter()
@@ -121,16 +135,8 @@ def fit_pixels(
             break
         maps = current()
         if val is not None and it % cfg.validation_every == 0:
-            with torch.no_grad():
-                v = float((render_views(maps, validation, cfg.clamps) - validation.images)
-                          .square().mean())
-            val["history"].append([it, v])
-            if it == 0:
-                val["start_mse"] = v
-            if v < val["best_mse"]:
-                val["best_mse"], val["best_iteration"] = v, it
-                best.copy_(maps.detach())
-            elif cfg.patience and it - val["best_iteration"] >= cfg.patience:
+            if not validate(it, maps) and cfg.patience and \
+                    it - val["best_iteration"] >= cfg.patience:
                 message = (f"stopped early at iteration {it}: the validation MSE was last "
                            f"better at iteration {val['best_iteration']}")
                 break
@@ -175,14 +181,7 @@ def fit_pixels(
         it = cfg.iterations
         if val is not None and status == "done":   # the last iterate is a candidate too
             with torch.no_grad():
-                maps = current()
-                v = float((render_views(maps, validation, cfg.clamps) - validation.images)
-                          .square().mean())
-            val["history"].append([it, v])
-            val.setdefault("start_mse", v)
-            if v < val["best_mse"]:
-                val["best_mse"], val["best_iteration"] = v, it
-                best.copy_(maps.detach())
+                validate(it, current())
     seconds = time.perf_counter() - t0
     ran = len(hist["loss"])
     if val is not None:
@@ -224,3 +223,23 @@ def select_refinement(views: Views, start: np.ndarray, candidates: dict[str, Pix
     chosen = min(scores, key=scores.get)
     return chosen, {"holdback": val.names[0] if val.names else str(hb), "rmse": scores,
                     "chosen": chosen}
+
+
+def choose_refinement(views: Views, start: np.ndarray, regularized: PixelFitConfig, *,
+                      abort=None) -> tuple[PixelFitConfig, dict]:
+    """``mgan-fit``'s refinement: ``regularized`` or the same without its prior and coverage
+    terms (the plain pixel loss), chosen by :func:`select_refinement` on runs of a
+    ``REFINE_SELECT_DIVISOR``-th of the iterations.
+
+    Returns:
+        ``(config, info)``: the chosen config at full length, and the choice (``select_refinement``'s
+        info plus ``iterations`` and ``seconds``).
+    """
+    t0 = time.perf_counter()
+    plain = dataclasses.replace(regularized, prior_weight=0.0, coverage_weight=0.0)
+    short = max(1, regularized.iterations // REFINE_SELECT_DIVISOR)
+    chosen, info = select_refinement(
+        views, start, {"regularized": dataclasses.replace(regularized, iterations=short),
+                       "plain": dataclasses.replace(plain, iterations=short)}, abort=abort)
+    info.update(iterations=short, seconds=time.perf_counter() - t0)
+    return (regularized if chosen == "regularized" else plain), info
