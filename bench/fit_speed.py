@@ -33,6 +33,9 @@ What it prints:
     Its ``seconds_per_iteration_2000`` is the average over a 2000-iteration fit from the
     measured warm-up and steady iterations, and ``warmup_overhead`` what the second start adds.
 * ``ratios``: the authors' loop over each configuration (x faster).
+* ``breakdown`` (``--breakdown``): each part of an iteration timed alone against its MAC floor
+  (generator, render, VGG; each VGG convolution forward and backward to its input, in GMAC/s),
+  at fp32 and, where bf16 is native, bf16: where the gap to the floor is.
 
 Timings move with the machine's load (recorded): the ratios in one run are what to quote.
 """
@@ -309,6 +312,96 @@ def gpu_fit(G, views, vgg, iterations: int) -> dict:
             "seconds": time.perf_counter() - t0, "status": res.status}
 
 
+def _timed(fn, repeats: int) -> float:
+    """Median seconds of ``fn`` after one untimed call."""
+    fn()
+    t = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        t.append(time.perf_counter() - t0)
+    return float(statistics.median(t))
+
+
+def breakdown(G, vgg, views: Views, precision: str, rate_gmac_s: float, repeats: int = 3) -> dict:
+    """Where one iteration's time goes, part by part, each against its own MAC floor.
+
+    Parts (one start, channels_last, ``precision``): the generator forward and backward to
+    W+ and noise; clamp and render of every view, forward and backward; the feature network's
+    forward and input gradient on every view; each VGG convolution alone (forward, and backward
+    to its input: the two passes a fit runs), with its GMAC/s against ``rate_gmac_s``; and the
+    element-wise rest of the feature network (ReLU, pooling, normalization: the VGG time minus
+    its convolutions).
+    """
+    from mgan_training.device import model_copy, precision_dtype
+    from mgan_training.fit.loss import render_views, squared_distance
+    from mgan_training.render import clamp_maps
+    dt = precision_dtype(precision)
+    dev = views.images.device
+    Gx = model_copy(G, precision, True)
+    Vx = model_copy(vgg, precision, True)
+    code = mean_latent(G)
+    w = code.w_plus.to(dev, dt).requires_grad_(True)
+    noise = [n.to(dev, dt).requires_grad_(True) for n in code.noise]
+    out = {"precision": precision, "threads": torch.get_num_threads()}
+
+    def gen():
+        m = Gx.synthesis(w, noise, fused_modconv=False)
+        m.float().square().mean().backward()
+    gen_gmac = _macs(gen) / 1e9
+    out["generator"] = {"seconds": _timed(gen, repeats), "gmac": gen_gmac}
+
+    maps = torch.zeros(1, 9, *views.images.shape[-2:], device=dev).uniform_(-0.5, 0.5)
+    maps.requires_grad_(True)
+
+    def ren():
+        r = render_views(clamp_maps(maps), views, None)
+        r.square().mean().backward()
+    out["render"] = {"seconds": _timed(ren, repeats)}
+
+    x = views.images.to(dt).contiguous(memory_format=torch.channels_last).requires_grad_(True)
+    with torch.no_grad():
+        targets = [t.detach() for t in Vx(x)]
+
+    def feats():
+        x.grad = None
+        sum(squared_distance(f, t) for f, t in zip(Vx(x), targets)).sum().backward()
+    vgg_gmac = _macs(feats) / 1e9
+    out["vgg"] = {"seconds": _timed(feats, repeats), "gmac": vgg_gmac}
+
+    layers, conv_s = [], 0.0
+    if isinstance(vgg, VGGFeatures):
+        n, r = len(views), views.images.shape[-1]
+        sizes = {"1": r, "2": r // 2, "3": r // 4, "4": r // 8}
+        for name, c_in, c_out in VGG19_CONVS:
+            conv = getattr(Vx, name, None)
+            if conv is None:
+                continue
+            hw = sizes[name[4]]
+            xi = torch.randn(n, c_in, hw, hw, device=dev, dtype=dt).contiguous(
+                memory_format=torch.channels_last).requires_grad_(True)
+            y = conv(xi)
+            gy = torch.randn_like(y)
+            macs = n * hw * hw * c_in * c_out * 9 / 1e9
+            with torch.no_grad():
+                f_s = _timed(lambda c=conv, a=xi: c(a), repeats)
+            b_s = _timed(lambda o=y, a=xi, g=gy: torch.autograd.grad(o, a, g, retain_graph=True),
+                         repeats)
+            conv_s += f_s + b_s
+            layers.append({"layer": name, "gmac": round(macs, 2), "forward_s": round(f_s, 4),
+                           "backward_input_s": round(b_s, 4),
+                           "forward_gmac_s": round(macs / f_s, 1),
+                           "backward_gmac_s": round(macs / max(b_s, 1e-9), 1)})
+        out["vgg"]["convolutions_seconds"] = conv_s
+        out["vgg"]["elementwise_seconds"] = out["vgg"]["seconds"] - conv_s
+        out["vgg_layers"] = layers
+    for k in ("generator", "vgg"):
+        out[k]["floor_seconds"] = out[k]["gmac"] / rate_gmac_s
+        out[k]["ratio_to_floor"] = out[k]["seconds"] / out[k]["floor_seconds"]
+    out["rate_gmac_s"] = rate_gmac_s
+    return out
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--iters", type=int, default=3, help="timed iterations per configuration")
@@ -320,6 +413,9 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     p.add_argument("--no-floor", action="store_true", help="skip the MAC count and rate")
+    p.add_argument("--breakdown", action="store_true",
+                   help="also time the parts of one iteration (generator, render, VGG, each VGG "
+                        "convolution) against their MAC floors, at fp32 and, where native, bf16")
     p.add_argument("--gpu-fit", type=int, default=0, metavar="N",
                    help="also time one whole default fit of N iterations (for --device cuda)")
     args = p.parse_args(argv)
@@ -398,6 +494,14 @@ def main(argv=None) -> int:
         "results": results,
         "ratios": ratios,
     }
+    if args.breakdown:
+        fp32_rate = (floor.get("fp32_rate") or measure_rate(device))["gmac_s"]
+        out["breakdown"] = [breakdown(G, vgg, views, "fp32", fp32_rate, max(args.iters, 1))]
+        if device.type == "cuda" or cpu_has_native_bf16():
+            bf16_rate = (floor.get("bf16_rate") or measure_rate(device, torch.bfloat16))["gmac_s"]
+            out["breakdown"].append(breakdown(G, vgg, views, "bf16", bf16_rate, max(args.iters, 1)))
+        for b in out["breakdown"]:
+            print(json.dumps({"breakdown": b}), file=sys.stderr, flush=True)
     if args.gpu_fit:
         out["gpu_fit"] = gpu_fit(G, views, vgg, args.gpu_fit)
     print(json.dumps(out, indent=2))

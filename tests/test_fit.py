@@ -831,3 +831,92 @@ def test_bench_fit_speed_smoke():
     out = json.loads(res.stdout)
     assert [r["config"] for r in out["results"]] == ["fp32", "bf16-cl-x2"]
     assert all(r["seconds_per_iteration"] > 0 for r in out["results"])
+
+
+def test_latent_fit_coverage_prior(gen, target):
+    """FitConfig.coverage_weight adds loss.coverage_prior to the latent objective: a strong one
+    leaves the generator's roughness and specular albedo more uniform where no fitted view had
+    a highlight; bad weights and sigmas are refused."""
+    _, cap, _ = target
+    views = _views(cap, range(3))
+    cov = F.highlight_coverage(views, 0.1)
+    base = dict(iterations=30, strategy=1, init="mean")
+    runs = [F.fit_latent(gen, views, F.FitConfig(**base, coverage_weight=w), None)
+            for w in (0.0, 100.0)]
+    prior = [float(F.coverage_prior(torch.as_tensor(r.maps)[None], cov)) for r in runs]
+    assert prior[1] < 0.5 * prior[0], prior
+    for bad in (dict(coverage_weight=-1.0), dict(coverage_weight=float("nan")),
+                dict(coverage_sigma=0.0)):
+        with pytest.raises(MganError, match="coverage"):
+            F.FitConfig(**bad)
+
+
+def test_albedo_groups_and_the_grouped_coverage_prior():
+    """Pixels of two albedos fall into two groups; with the groups, an unseen pixel is drawn
+    toward the specular maps of the seen pixels of its own albedo, not the mean of all; a group
+    that no highlight saw is drawn toward the mean of all."""
+    r = 16
+    maps = torch.zeros(1, 9, r, r)
+    maps[:, 0:3, :, : r // 2] = -0.8                                  # dark tiles on the left
+    maps[:, 0:3, :, r // 2:] = 0.6                                    # light tiles on the right
+    maps[:, 5, :, : r // 2] = -0.5                                    # left: glossy
+    maps[:, 5, :, r // 2:] = 0.5                                      # right: rough
+    g = F.albedo_groups(maps, 2, seed=0)
+    assert g.shape == (1, 2, r, r) and torch.equal(g.sum(1), torch.ones(1, r, r))
+    left, right = g[0, :, 0, 0].argmax(), g[0, :, 0, -1].argmax()
+    assert left != right and bool((g[0, left, :, : r // 2] == 1).all())
+    cov = torch.zeros(1, 1, r, r)
+    cov[..., :2, :] = 1.0                                             # only the top rows were seen
+    # the seen maps agree with each group's own value: the grouped prior is small (only the
+    # pseudo-count's shrinkage toward the mean of all is left), the global one is not
+    grouped, whole = float(F.coverage_prior(maps, cov, g)), float(F.coverage_prior(maps, cov))
+    assert grouped < 0.3 * whole, (grouped, whole)
+    # a group whose pixels no highlight saw: shrunk to the mean of all (no division by zero)
+    cov_left = torch.zeros(1, 1, r, r)
+    cov_left[..., : r // 2] = 1.0
+    v = F.coverage_prior(maps, cov_left, g)
+    assert torch.isfinite(v).all() and float(v) > 0
+    with pytest.raises(MganError):
+        F.PixelFitConfig(coverage_groups=-1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_fused_conv_relu_matches_the_two_calls(dtype):
+    """vgg.conv_relu (oneDNN's fused convolution + ReLU on this CPU) gives relu(conv(x)) and its
+    input gradient; a convolution that trains takes the plain path."""
+    g = torch.Generator().manual_seed(0)
+    conv = torch.nn.Conv2d(8, 16, 3, padding=1).to(dtype).to(memory_format=torch.channels_last)
+    conv.requires_grad_(False)
+    x0 = torch.randn(2, 8, 12, 12, generator=g).to(dtype).contiguous(memory_format=torch.channels_last)
+    gy = torch.randn(2, 16, 12, 12, generator=g).to(dtype)
+    out = []
+    for f in (lambda x: torch.relu(conv(x)), lambda x: V.conv_relu(conv, x)):
+        x = x0.clone().requires_grad_(True)
+        y = f(x)
+        y.backward(gy)
+        out.append((y.detach().float(), x.grad.float()))
+    tol = 1e-6 if dtype == torch.float32 else 1e-2
+    assert torch.allclose(out[0][0], out[1][0], atol=tol) and torch.allclose(out[0][1], out[1][1], atol=tol)
+    assert (out[1][0] >= 0).all() and (out[1][0] == 0).any()
+    conv.requires_grad_(True)
+    y = V.conv_relu(conv, x0)
+    y.sum().backward()
+    assert conv.weight.grad is not None                       # trained: the autograd path
+
+
+def test_sum_of_squares_is_close_to_float64():
+    """loss.sum_of_squares: bf16 and float32, channels_last and NCHW, a size that is not a
+    multiple of the chunk, within 1e-4 of the float64 sum (the float32 reduction it replaced
+    was 2e-3 off on the largest VGG features)."""
+    from mgan_training.fit.loss import sum_of_squares
+    g = torch.Generator().manual_seed(0)
+    for shape in ((3, 64, 40, 40), (2, 5, 7, 9)):
+        x = torch.randn(*shape, generator=g)
+        for dt in (torch.float32, torch.bfloat16):
+            for cl in (False, True):
+                y = x.to(dt)
+                if cl:
+                    y = y.contiguous(memory_format=torch.channels_last)
+                exact = float(y.double().square().sum())
+                got = float(sum_of_squares(y))
+                assert abs(got - exact) <= 1e-4 * exact, (shape, dt, cl, got, exact)

@@ -296,3 +296,28 @@ def test_discriminator_shapes_grad_and_mbstd():
     assert got.shape == (8, 7, 4, 4)
     np.testing.assert_allclose(got[:, 6, 0, 0].numpy(), np.tile(ref, 4), rtol=1e-5)
     assert DiscriminatorConfig.from_dict(cfg.to_dict()) == cfg
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_precomputed_weights_give_the_same_maps_and_gradients(dtype):
+    """precompute_weights (a fit's frozen copy) changes the speed, not the result: the same maps
+    and latent gradients as the module that recomputes its weight terms at every call, for up
+    and plain layers, channels_last as in the fit."""
+    import copy
+
+    from mgan_training.networks import precompute_weights, toy_generator
+    G = toy_generator(0).to(dtype).to(memory_format=torch.channels_last).requires_grad_(False)
+    P = precompute_weights(copy.deepcopy(G))
+    assert any(m._precomputed is not None for m in P.modules() if hasattr(m, "_precomputed"))
+    g = torch.Generator().manual_seed(3)
+    w = torch.randn(1, G.config.num_ws, G.config.w_dim, generator=g).to(dtype)
+    noise = [torch.randn(s, generator=g).to(dtype) for s in G.config.noise_shapes]
+    out = []
+    for M in (G, P):
+        x = w.clone().requires_grad_(True)
+        m = M.synthesis(x, noise, fused_modconv=False)
+        m.float().square().mean().backward()
+        out.append((m.detach().float(), x.grad.float()))
+    tol = 1e-5 if dtype == torch.float32 else 1e-2
+    assert torch.allclose(out[0][0], out[1][0], atol=tol, rtol=tol)
+    assert torch.allclose(out[0][1], out[1][1], atol=tol, rtol=tol)

@@ -10,6 +10,7 @@ from mgan_runtime.cliutil import ArgParser
 from mgan_runtime.errors import MganError
 
 from .fit.config import (
+    REFINE_COVERAGE_GROUPS,
     REFINE_COVERAGE_SIGMA,
     REFINE_COVERAGE_WEIGHT,
     REFINE_ITERATIONS,
@@ -67,8 +68,15 @@ def build_parser() -> argparse.ArgumentParser:
                    "fitted view, refine on the others with these weights and with none, and keep "
                    "the weights that render the held-back view better; needs 3 fitted views)")
     g.add_argument("--refine-sigma", type=float, default=REFINE_COVERAGE_SIGMA, metavar="RAD",
-                   help=f"refinement: half-vector angle in radians within which a view sees a "
-                   f"pixel's highlight (default {REFINE_COVERAGE_SIGMA:g})")
+                   help=f"refinement and --coverage: half-vector angle in radians within which a "
+                   f"view sees a pixel's highlight (default {REFINE_COVERAGE_SIGMA:g})")
+    g.add_argument("--refine-groups", type=int, default=REFINE_COVERAGE_GROUPS, metavar="K",
+                   help="refinement: take the coverage prior's target per group of pixels of "
+                   "like albedo (K groups by k-means of the latent's albedo; default "
+                   f"{REFINE_COVERAGE_GROUPS}: one target for the whole sample)")
+    g.add_argument("--coverage", type=float, default=0.0, metavar="W",
+                   help="latent fit: weight of the same highlight-coverage prior on the "
+                   "generator's maps (default 0: off)")
     g.add_argument("--out-res", type=int, choices=(512, 1024),
                    help="continue per-pixel refinement at 512 (and 1024) from upsampled maps")
     g.add_argument("--out-res-iters", type=int, default=20,
@@ -130,10 +138,10 @@ def check_args(args) -> None:
         raise MganError(f"--iters must be >= 1, found {args.iters}")
     if args.refine is None:
         args.refine = REFINE_ITERATIONS if args.prior == "gan" else 0
-    for name in ("refine", "out_res_iters", "embed_iters"):
+    for name in ("refine", "out_res_iters", "embed_iters", "refine_groups"):
         if getattr(args, name) < 0:
             raise MganError(f"--{name.replace('_', '-')} must be >= 0")
-    for name in ("refine_prior", "refine_coverage", "refine_sigma"):
+    for name in ("refine_prior", "refine_coverage", "refine_sigma", "coverage"):
         v = getattr(args, name)
         if not (math.isfinite(v) and v >= 0) or (name == "refine_sigma" and v == 0):
             raise MganError(f"--{name.replace('_', '-')} must be a finite number "

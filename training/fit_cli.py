@@ -164,7 +164,8 @@ def _fit_config(ctx: _Context):
                      lr=a.lr if a.lr is not None else 0.02, pixel_weight=a.pixel_weight,
                      feature_weight=a.feature_weight, clamps=ctx.clamps, init=a.init,
                      select_iterations=a.select_iters, precision=ctx.precision,
-                     channels_last=a.channels_last, seed=a.seed, feature_views=a.feature_views)
+                     channels_last=a.channels_last, seed=a.seed, feature_views=a.feature_views,
+                     coverage_weight=a.coverage, coverage_sigma=a.refine_sigma)
 
 
 def _latent_record(ctx: _Context, job: _Job | None, code, maps, loss, extra) -> Latent:
@@ -252,6 +253,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
         report["stages"].append({"stage": "latent", "resolution": views.resolution,
                                  "iterations": result.iterations, "seconds": result.seconds,
                                  "seconds_per_iteration": result.seconds_per_iteration,
+                                 "coverage_weight": cfg.coverage_weight,
                                  "status": result.status})
         if resume_state is not None:
             report["resumed_from"] = resume_state.iteration
@@ -296,7 +298,8 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
             if name == "refine":
                 r_cfg = F.refine_config(iters, ctx.clamps, prior_weight=args.refine_prior,
                                         coverage_weight=args.refine_coverage,
-                                        coverage_sigma=args.refine_sigma, seed=args.seed)
+                                        coverage_sigma=args.refine_sigma,
+                                        coverage_groups=args.refine_groups, seed=args.seed)
                 if args.refine_select and len(v_r) >= 3 and (r_cfg.prior_weight or
                                                              r_cfg.coverage_weight):
                     if not ctx.quiet:
@@ -320,6 +323,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
                                      "prior_weight": r_cfg.prior_weight,
                                      "coverage_weight": r_cfg.coverage_weight,
                                      "coverage_sigma": r_cfg.coverage_sigma,
+                                     "coverage_groups": r_cfg.coverage_groups,
                                      **({"selection": selection} if selection else {})})
             if rr.status != "done":
                 status, message = rr.status, rr.message

@@ -330,6 +330,7 @@ class ModulatedConv(nn.Module):
         if add_noise:
             self.noise_strength = nn.Parameter(torch.zeros([]))
         self.weight_gain = 1.0 / math.sqrt(in_channels * kernel_size * kernel_size)
+        self._precomputed: tuple[torch.Tensor, torch.Tensor] | None = None  # precompute()
         if up:
             # FIR after the transposed conv: gain 4 (= up**2), padding 1 on every side.
             self.register_buffer("fir", fir_depthwise(fir_kernel, 4.0, out_channels), persistent=False)
@@ -357,16 +358,39 @@ class ModulatedConv(nn.Module):
             x = F.conv2d(x, wt, padding=k // 2, groups=n)  # [1, N*O, H, W]
         return x.reshape(n, self.out_channels, x.shape[2], x.shape[3])
 
-    def _unfused(self, x: torch.Tensor, styles: torch.Tensor) -> torch.Tensor:
+    def _weight_terms(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The weight-only terms of the unfused form: the scaled weight (for ``up`` in the
+        transposed convolution's layout, spatially flipped) and ``sum_kk W[o, i]²`` as
+        ``[I, O]``; the ones :meth:`precompute` stored, when it was called."""
+        if self._precomputed is not None:
+            return self._precomputed
         wt = self.weight * self.weight_gain  # [O, I, k, k]
+        wsq = wt.square().sum(dim=(2, 3)).t()  # [I, O]
+        if self.up:
+            wt = wt.flip(2, 3).transpose(0, 1)  # [I, O, k, k]
+        return wt, wsq
+
+    @torch.no_grad()
+    def precompute(self) -> None:
+        """Compute the weight-only terms of the unfused form once, for a copy whose weights will
+        not change again (a fit's frozen generator, :func:`precompute_weights`): they are
+        otherwise recomputed, and the transposed weight copied, at every call. Same values."""
+        self._precomputed = None
+        wt, wsq = self._weight_terms()
+        self._precomputed = (wt.contiguous(memory_format=torch.channels_last)
+                             if self.weight.is_contiguous(memory_format=torch.channels_last)
+                             else wt.contiguous(), wsq.contiguous())
+
+    def _unfused(self, x: torch.Tensor, styles: torch.Tensor) -> torch.Tensor:
+        wt, wsq = self._weight_terms()
         x = x * styles[:, :, None, None]  # [N, I, H, W]
         if self.up:
-            x = F.conv_transpose2d(x, wt.flip(2, 3).transpose(0, 1), stride=2)  # [N, O, 2H+1, 2W+1]
+            x = F.conv_transpose2d(x, wt, stride=2)  # [N, O, 2H+1, 2W+1]
         else:
             x = F.conv2d(x, wt, padding=self.kernel_size // 2)  # [N, O, H, W]
         if self.demodulate:
             # sum_{i,k,k} (W[o,i,k,k] s[n,i])^2 = sum_i s[n,i]^2 sum_kk W[o,i]^2
-            dcoef = torch.rsqrt(styles.square() @ wt.square().sum(dim=(2, 3)).t() + DEMOD_EPS)  # [N, O]
+            dcoef = torch.rsqrt(styles.square() @ wsq + DEMOD_EPS)  # [N, O]
             x = x * dcoef[:, :, None, None]
         return x
 
@@ -727,6 +751,16 @@ class Discriminator(nn.Module):
         x = self.conv(x)  # [N, C, 4, 4]
         x = self.fc(x.flatten(1))  # [N, C]
         return self.out(x)  # [N, 1]
+
+
+def precompute_weights(module: nn.Module) -> nn.Module:
+    """Call :meth:`ModulatedConv.precompute` on every modulated convolution of ``module`` (a
+    frozen copy that is only evaluated from now on, in its final dtype and memory format) and
+    return it. Training a module after this would use stale weights: only for copies."""
+    for m in module.modules():
+        if isinstance(m, ModulatedConv):
+            m.precompute()
+    return module
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -260,6 +260,38 @@ def random_vgg_state(layout: str, seed: int = 0, classifier: bool = False) -> di
 # Extractors
 
 
+class _ConvReLU(torch.autograd.Function):
+    """``relu(conv3x3(x, weight, bias))`` with the ReLU fused into oneDNN's convolution (one pass
+    over the output instead of two); the backward gives the input's gradient only (the
+    extractor is frozen). Same values as the two calls."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        y = torch.ops.mkldnn._convolution_pointwise(x, weight, bias, [1, 1], [1, 1], [1, 1], 1,
+                                                    "relu", [None], "")
+        ctx.save_for_backward(x, weight, y)
+        return y
+
+    @staticmethod
+    def backward(ctx, g):
+        x, weight, y = ctx.saved_tensors
+        g = torch.ops.aten.threshold_backward(g, y, 0)
+        gx = torch.ops.aten.convolution_backward(g, x, weight, None, [1, 1], [1, 1], [1, 1], False,
+                                                 [0, 0], 1, [True, False, False])[0]
+        return gx, None, None
+
+
+def conv_relu(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
+    """``relu(conv(x))`` for a frozen 3x3 convolution (stride 1, padding 1): fused on CPUs where
+    PyTorch has oneDNN's fused convolution (measured faster, ``bench/fit_speed.py
+    --breakdown``), the two calls elsewhere."""
+    fused = getattr(torch.ops.mkldnn, "_convolution_pointwise", None) \
+        if x.device.type == "cpu" and torch.backends.mkldnn.is_available() else None
+    if fused is None or x.dtype not in (torch.float32, torch.bfloat16) or conv.weight.requires_grad:
+        return F.relu(conv(x), inplace=True)
+    return _ConvReLU.apply(x, conv.weight, conv.bias)
+
+
 class VGGFeatures(nn.Module):
     """VGG-19 up to relu4_2, frozen: ``[N, 3, H, W]`` in [0, 1] -> 4 feature maps.
 
@@ -324,19 +356,19 @@ class VGGFeatures(nn.Module):
         if x.ndim != 4 or x.shape[1] != 3:
             raise ModelError(f"VGG input must be [N, 3, H, W], got {list(x.shape)}")
         x = self.normalize(x)
-        r11 = F.relu(self.conv1_1(x), inplace=True)   # conv backward needs its input only
-        r12 = F.relu(self.conv1_2(r11), inplace=True)
+        r11 = conv_relu(self.conv1_1, x)
+        r12 = conv_relu(self.conv1_2, r11)
         x = self._pool(r12)
-        x = F.relu(self.conv2_1(x), inplace=True)
-        x = F.relu(self.conv2_2(x), inplace=True)
+        x = conv_relu(self.conv2_1, x)
+        x = conv_relu(self.conv2_2, x)
         x = self._pool(x)
-        x = F.relu(self.conv3_1(x), inplace=True)
-        r32 = F.relu(self.conv3_2(x), inplace=True)
-        x = F.relu(self.conv3_3(r32), inplace=True)
-        x = F.relu(self.conv3_4(x), inplace=True)
+        x = conv_relu(self.conv3_1, x)
+        r32 = conv_relu(self.conv3_2, x)
+        x = conv_relu(self.conv3_3, r32)
+        x = conv_relu(self.conv3_4, x)
         x = self._pool(x)
-        x = F.relu(self.conv4_1(x), inplace=True)
-        r42 = F.relu(self.conv4_2(x), inplace=True)
+        x = conv_relu(self.conv4_1, x)
+        r42 = conv_relu(self.conv4_2, x)
         return [r11, r12, r32, r42]
 
 

@@ -79,6 +79,7 @@ from .config import (  # noqa: F401
     LATENT_SPACES,
     MAP_NAMES,
     OPTIMIZERS,
+    REFINE_COVERAGE_GROUPS,
     REFINE_COVERAGE_SIGMA,
     REFINE_COVERAGE_WEIGHT,
     REFINE_ITERATIONS,
@@ -111,6 +112,7 @@ from .latent_fit import (  # noqa: F401
 )
 from .loss import (  # noqa: F401
     FitLoss,
+    albedo_groups,
     coverage_prior,
     highlight_coverage,
     image_loss,

@@ -65,6 +65,13 @@ def _check_loss_weights(where: str, pixel: float, feature: float | None) -> None
                         f"optimize")
 
 
+def _check_coverage(where: str, weight: float, sigma: float) -> None:
+    if not (math.isfinite(weight) and weight >= 0):
+        raise MganError(f"{where}.coverage_weight must be a finite number >= 0, found {weight!r}")
+    if not (math.isfinite(sigma) and sigma > 0):
+        raise MganError(f"{where}.coverage_sigma must be a finite number > 0, found {sigma!r}")
+
+
 def _check_layer_weights(name, w):
     if len(w) != 4 or not all(math.isfinite(float(x)) and float(x) >= 0 for x in w):
         raise MganError(f"{name} must be 4 non-negative numbers, found {list(w)}")
@@ -86,6 +93,9 @@ class FitConfig:
     feature_weight: float | None = None    # lambda2; None: the extractor's default (vgg.py)
     feature_views: int = 0                 # 0: feature loss on every view (exact, the default);
                                            # K: on K views per iteration, in turn (opt-in, cheaper)
+    coverage_weight: float = 0.0           # weight of loss.coverage_prior on the generator's maps
+                                           # (0: off, the paper's objective)
+    coverage_sigma: float = 0.1            # half-vector angle (radians) of loss.highlight_coverage
     latent_layer_weights: tuple[float, ...] = (1 / 14, 1 / 14, 4 / 14, 8 / 14)  # W+ phase
     noise_layer_weights: tuple[float, ...] = (8 / 19, 8 / 19, 2 / 19, 1 / 19)   # noise phase
     joint_layer_weights: tuple[float, ...] = (0.125, 0.125, 0.125, 0.125)      # strategy 2
@@ -116,6 +126,7 @@ class FitConfig:
             raise MganError(f"FitConfig.init must be one of {INITS}, found {self.init!r}")
         _check_loss_weights("FitConfig", self.pixel_weight, self.feature_weight)
         _positive_int("FitConfig.feature_views", self.feature_views, 0)
+        _check_coverage("FitConfig", self.coverage_weight, self.coverage_sigma)
         for name in ("latent_layer_weights", "noise_layer_weights", "joint_layer_weights"):
             _check_layer_weights(f"FitConfig.{name}", getattr(self, name))
         _check_common(self, "FitConfig")
@@ -181,14 +192,16 @@ class PixelFitConfig:
                                            # checked at the validation iterations only)
     coverage_weight: float = 0.0           # weight of loss.coverage_prior (0: off)
     coverage_sigma: float = 0.1            # half-vector angle (radians) of loss.highlight_coverage
+    coverage_groups: int = 0               # >1: the coverage prior's mean per group of pixels of
+                                           # like albedo (loss.albedo_groups of the start maps)
 
     def __post_init__(self):
         _positive_int("PixelFitConfig.iterations", self.iterations, 0)
-        for name in ("prior_weight", "coverage_weight", "coverage_sigma"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0) or (name == "coverage_sigma" and v == 0):
-                raise MganError(f"PixelFitConfig.{name} must be a finite number "
-                                f"{'> 0' if name == 'coverage_sigma' else '>= 0'}, found {v!r}")
+        _positive_int("PixelFitConfig.coverage_groups", self.coverage_groups, 0)
+        if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0):
+            raise MganError(f"PixelFitConfig.prior_weight must be a finite number >= 0, found "
+                            f"{self.prior_weight!r}")
+        _check_coverage("PixelFitConfig", self.coverage_weight, self.coverage_sigma)
         _positive_int("PixelFitConfig.residual_scale", self.residual_scale)
         _positive_int("PixelFitConfig.validation_every", self.validation_every)
         _positive_int("PixelFitConfig.patience", self.patience, 0)
@@ -210,6 +223,7 @@ REFINE_ITERATIONS = 300
 REFINE_PRIOR_WEIGHT = 1.0
 REFINE_COVERAGE_WEIGHT = 3.0
 REFINE_COVERAGE_SIGMA = 0.1
+REFINE_COVERAGE_GROUPS = 0  # 0: one coverage-weighted mean for the whole sample
 REFINE_LR = 0.01
 REFINE_SELECT_DIVISOR = 3   # the choice between regularized and plain runs 1/3 of the iterations
                             # (at 100 and 300 iterations it chose the same on the three captures
@@ -219,11 +233,13 @@ REFINE_SELECT_DIVISOR = 3   # the choice between regularized and plain runs 1/3 
 def refine_config(iterations: int = REFINE_ITERATIONS, clamps: M.Clamps = M.PAPER_CLAMPS, *,
                   prior_weight: float = REFINE_PRIOR_WEIGHT,
                   coverage_weight: float = REFINE_COVERAGE_WEIGHT,
-                  coverage_sigma: float = REFINE_COVERAGE_SIGMA, seed: int = 0) -> PixelFitConfig:
+                  coverage_sigma: float = REFINE_COVERAGE_SIGMA,
+                  coverage_groups: int = REFINE_COVERAGE_GROUPS, seed: int = 0) -> PixelFitConfig:
     """The :class:`PixelFitConfig` of the post-refinement (pixel loss only, see above)."""
     return PixelFitConfig(iterations=iterations, lr=REFINE_LR, feature_weight=0.0, clamps=clamps,
                           prior_weight=prior_weight, coverage_weight=coverage_weight,
-                          coverage_sigma=coverage_sigma, seed=seed)
+                          coverage_sigma=coverage_sigma, coverage_groups=coverage_groups,
+                          seed=seed)
 
 
 @dataclass

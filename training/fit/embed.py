@@ -13,13 +13,10 @@ from torch import nn
 from mgan_runtime import maps as M
 from mgan_runtime.errors import MganError
 
-from ..device import (
-    model_copy,
-)
 from ..latents import LatentCode, mean_latent
 from ..render import clamp_maps
 from .config import Callback, EmbedConfig, EmbedResult
-from .engine import _FrozenModule, _LatentRows, _optimize, _synth, _t, decode_latent
+from .engine import _FrozenModule, _LatentRows, _optimize, _synth, _t, decode_latent, generator_copy
 from .loss import map_images, map_rmse
 
 log = logging.getLogger(__name__)
@@ -66,7 +63,7 @@ def embed_maps(
     target = clamp_maps(_t(target_np, dev)[None], cfg.clamps)
     target_imgs = [x.detach() for x in map_images(target)]
     code = start or mean_latent(G, cfg.seed)
-    Gx = model_copy(G, cfg.precision, cfg.channels_last)
+    Gx = generator_copy(G, cfg.precision, cfg.channels_last)
     results = []
     with _FrozenModule(G):
         for space in cfg.spaces:

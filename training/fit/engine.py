@@ -13,7 +13,9 @@ from torch import nn
 from mgan_runtime import maps as M
 from mgan_runtime.latent import noise_name
 
+from ..device import model_copy
 from ..latents import LatentCode
+from ..networks import precompute_weights
 from ..render import clamp_maps
 from .config import FitConfig, FitState
 from .optim import SignAdam, make_optimizer, phase_of
@@ -255,6 +257,13 @@ def _nan_message(it, total, rows) -> str:
     else:
         kept = "no finite loss was seen: kept the starting latent"
     return f"the loss became {float(np.sum(total))} at iteration {it}; {kept}"
+
+
+def generator_copy(G: nn.Module, precision: str, channels_last: bool) -> nn.Module:
+    """The generator to evaluate during a fit: :func:`model_copy` (bf16 and/or channels_last),
+    with its weight-only terms computed once when it is a copy (``precompute_weights``)."""
+    Gx = model_copy(G, precision, channels_last)
+    return precompute_weights(Gx) if Gx is not G else Gx
 
 
 def _synth(G, w_plus, noise, fused):

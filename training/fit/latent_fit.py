@@ -18,6 +18,7 @@ from ..device import (
     precision_dtype,
 )
 from ..latents import LatentCode, low_roughness_maps, mean_latent
+from ..render import clamp_maps
 from .config import INITS, Callback, EmbedConfig, FitConfig, FitResult, FitState, Views
 from .embed import embed_maps
 from .engine import (
@@ -28,8 +29,9 @@ from .engine import (
     _state_of,
     _synth,
     decode_latent,
+    generator_copy,
 )
-from .loss import FitLoss, render_views
+from .loss import FitLoss, coverage_prior, highlight_coverage, render_views
 from .optim import choose_start, layer_weights_of
 
 log = logging.getLogger(__name__)
@@ -48,7 +50,7 @@ def precision_probe(G: nn.Module, extractor: nn.Module | None, device: torch.dev
             start["code"] = mean_latent(G)
             start["noise"] = [n.to(device) for n in start["code"].noise]
         code, noise = start["code"], start["noise"]
-        Gx = model_copy(G, precision, channels_last)
+        Gx = generator_copy(G, precision, channels_last)
         Ex = model_copy(extractor, precision, channels_last) if extractor is not None else None
         best = math.inf
         for k in range(repeats + 1):
@@ -151,11 +153,17 @@ def fit_latent(
     cfg = config
     loss_fn = FitLoss(views, extractor, cfg.pixel_weight, cfg.feature_weight, cfg.precision,
                       cfg.channels_last, feature_views=cfg.feature_views)
-    Gx = model_copy(G, cfg.precision, cfg.channels_last)
+    Gx = generator_copy(G, cfg.precision, cfg.channels_last)
+
+    coverage = highlight_coverage(views, cfg.coverage_sigma) if cfg.coverage_weight > 0 else None
 
     def objective(w_plus, noise, phase, it):
         maps = _synth(Gx, w_plus, noise, cfg.fused_modconv)
-        return loss_fn(render_views(maps, views, cfg.clamps), layer_weights_of(cfg, phase), it)
+        total, pixel, feature = loss_fn(render_views(maps, views, cfg.clamps),
+                                        layer_weights_of(cfg, phase), it)
+        if coverage is not None:
+            total = total + cfg.coverage_weight * coverage_prior(clamp_maps(maps, cfg.clamps), coverage)
+        return total, pixel, feature
 
     if resume is not None:
         _check_resume(resume, cfg)

@@ -15,7 +15,15 @@ from mgan_runtime.errors import MganError
 
 from .config import REFINE_SELECT_DIVISOR, Callback, PixelFitConfig, PixelFitResult, Views
 from .engine import _aborted, _t
-from .loss import FitLoss, coverage_prior, highlight_coverage, image_loss, render_views, views_mse
+from .loss import (
+    FitLoss,
+    albedo_groups,
+    coverage_prior,
+    highlight_coverage,
+    image_loss,
+    render_views,
+    views_mse,
+)
 
 
 def pixel_start(resolution: int, init: str = "random", seed: int = 0) -> np.ndarray:
@@ -107,6 +115,8 @@ def fit_pixels(
     prior_w = float(cfg.prior_weight)
     cover_w = float(cfg.coverage_weight)
     coverage = highlight_coverage(views, cfg.coverage_sigma) if cover_w > 0 else None
+    groups = albedo_groups(x0, cfg.coverage_groups, cfg.seed) \
+        if coverage is not None and cfg.coverage_groups > 1 else None
     best, best_loss, best_it, best_obj = x0.clone(), math.inf, -1, math.inf
     val = None
     if validation is not None:
@@ -145,7 +155,7 @@ def fit_pixels(
         if prior_w > 0:
             reg = reg + prior_w * (maps - x0).square().mean()
         if coverage is not None:
-            reg = reg + cover_w * coverage_prior(maps, coverage)
+            reg = reg + cover_w * coverage_prior(maps, coverage, groups)
         total = total + reg
         stats = torch.cat([total, pixel, feature, reg]).detach().double().cpu().numpy()  # one sync
         if not np.isfinite(stats[0]):

@@ -117,6 +117,9 @@ class TrainConfig:
 #   G, 0.4 M in D. channels_last measured 1.4x faster here (bf16 another 1.1x, left off);
 #   about 3.7 images/s on one core of this (busy) 2-core machine (bench/train.py), i.e.
 #   roughly 25 kimg in 2 hours. lr 0.0025 and EMA 2.5 kimg (= 10 · 8/32) with ramp-up.
+# "small-wide": "small" with twice the channels at 16² and below (fmaps_max 128): more capacity
+#   where the structure of a material is decided, at little extra cost per image (the 256²-32²
+#   layers are unchanged); the wider config of the equal-CPU-time comparison in the model card.
 # "tiny": 32², for tests and smoke runs (seconds per kimg).
 CONFIGS: dict[str, tuple[GeneratorConfig, DiscriminatorConfig, TrainConfig]] = {
     "paper": (
@@ -127,6 +130,13 @@ CONFIGS: dict[str, tuple[GeneratorConfig, DiscriminatorConfig, TrainConfig]] = {
     "small": (
         GeneratorConfig(z_dim=128, w_dim=128, mapping_layers=4, fmaps_base=2048, fmaps_max=64),
         DiscriminatorConfig(fmaps_base=2048, fmaps_max=64),
+        TrainConfig(batch=8, kimg=1000.0, lr_g=0.0025, lr_d=0.0025, ema_kimg=2.5, ema_rampup=0.05,
+                    tick_kimg=0.5, snapshot_kimg=2.0, sample_kimg=2.0, channels_last=True,
+                    latent_steps=200),
+    ),
+    "small-wide": (
+        GeneratorConfig(z_dim=128, w_dim=128, mapping_layers=4, fmaps_base=2048, fmaps_max=128),
+        DiscriminatorConfig(fmaps_base=2048, fmaps_max=128),
         TrainConfig(batch=8, kimg=1000.0, lr_g=0.0025, lr_d=0.0025, ema_kimg=2.5, ema_rampup=0.05,
                     tick_kimg=0.5, snapshot_kimg=2.0, sample_kimg=2.0, channels_last=True,
                     latent_steps=200),
