@@ -120,8 +120,12 @@ def _macs(fn) -> float:
 
 
 def count_macs(G, vgg, views: Views) -> dict:
-    """Multiply-accumulates of one fp32 iteration (one start), by part."""
+    """Multiply-accumulates of one fp32 iteration (one start), by part (the flop counter does
+    not see oneDNN's fused convolution, so VGG is counted unfused: the same arithmetic)."""
     device = views.images.device
+    fuse = getattr(vgg, "fuse_relu", None)
+    if fuse is not None:
+        vgg.fuse_relu = False
     code = mean_latent(G)
     x = views.images.clone().requires_grad_(True)
     vgg_fwd = _macs(lambda: vgg(views.images))
@@ -138,6 +142,8 @@ def count_macs(G, vgg, views: Views) -> dict:
 
     gen_fwd = _macs(lambda: G.synthesis(w.detach(), noise, fused_modconv=False))
     gen_total = _macs(gen_both)
+    if fuse is not None:
+        vgg.fuse_relu = fuse
     v = len(views)
     return {"vgg_forward_per_view_gmac": vgg_fwd / v / 1e9,
             "vgg_forward_and_input_grad_gmac": vgg_total / 1e9,
@@ -366,7 +372,11 @@ def breakdown(G, vgg, views: Views, precision: str, rate_gmac_s: float, repeats:
     def feats():
         x.grad = None
         sum(squared_distance(f, t) for f, t in zip(Vx(x), targets)).sum().backward()
+    if isinstance(Vx, VGGFeatures):         # counted unfused (count_macs)
+        Vx.fuse_relu = False
     vgg_gmac = _macs(feats) / 1e9
+    if isinstance(Vx, VGGFeatures):
+        Vx.fuse_relu = True
     out["vgg"] = {"seconds": _timed(feats, repeats), "gmac": vgg_gmac}
 
     layers, conv_s = [], 0.0

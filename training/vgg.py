@@ -281,12 +281,12 @@ class _ConvReLU(torch.autograd.Function):
         return gx, None, None
 
 
-def conv_relu(conv: nn.Conv2d, x: torch.Tensor) -> torch.Tensor:
-    """``relu(conv(x))`` for a frozen 3x3 convolution (stride 1, padding 1): fused on CPUs where
-    PyTorch has oneDNN's fused convolution (measured faster, ``bench/fit_speed.py
-    --breakdown``), the two calls elsewhere."""
+def conv_relu(conv: nn.Conv2d, x: torch.Tensor, fuse: bool = True) -> torch.Tensor:
+    """``relu(conv(x))`` for a frozen 3x3 convolution (stride 1, padding 1): with ``fuse``, fused
+    on CPUs where PyTorch has oneDNN's fused convolution (measured faster, ``bench/fit_speed.py``),
+    the two calls elsewhere."""
     fused = getattr(torch.ops.mkldnn, "_convolution_pointwise", None) \
-        if x.device.type == "cpu" and torch.backends.mkldnn.is_available() else None
+        if fuse and x.device.type == "cpu" and torch.backends.mkldnn.is_available() else None
     if fused is None or x.dtype not in (torch.float32, torch.bfloat16) or conv.weight.requires_grad:
         return F.relu(conv(x), inplace=True)
     return _ConvReLU.apply(x, conv.weight, conv.bias)
@@ -313,6 +313,7 @@ class VGGFeatures(nn.Module):
             raise ModelError(f"VGG pooling must be 'max' or 'avg', got {pool!r}")
         self.layout = layout
         self.pool = pool
+        self.fuse_relu = True       # conv_relu's fused path (False: separate calls, same values)
         self.kind = f"vgg19-{layout}"
         self.source = source or f"{self.kind} weights"
         dims = {c[0]: (c[1], c[2]) for c in VGG19_CONVS}
@@ -356,19 +357,19 @@ class VGGFeatures(nn.Module):
         if x.ndim != 4 or x.shape[1] != 3:
             raise ModelError(f"VGG input must be [N, 3, H, W], got {list(x.shape)}")
         x = self.normalize(x)
-        r11 = conv_relu(self.conv1_1, x)
-        r12 = conv_relu(self.conv1_2, r11)
+        r11 = conv_relu(self.conv1_1, x, self.fuse_relu)
+        r12 = conv_relu(self.conv1_2, r11, self.fuse_relu)
         x = self._pool(r12)
-        x = conv_relu(self.conv2_1, x)
-        x = conv_relu(self.conv2_2, x)
+        x = conv_relu(self.conv2_1, x, self.fuse_relu)
+        x = conv_relu(self.conv2_2, x, self.fuse_relu)
         x = self._pool(x)
-        x = conv_relu(self.conv3_1, x)
-        r32 = conv_relu(self.conv3_2, x)
-        x = conv_relu(self.conv3_3, r32)
-        x = conv_relu(self.conv3_4, x)
+        x = conv_relu(self.conv3_1, x, self.fuse_relu)
+        r32 = conv_relu(self.conv3_2, x, self.fuse_relu)
+        x = conv_relu(self.conv3_3, r32, self.fuse_relu)
+        x = conv_relu(self.conv3_4, x, self.fuse_relu)
         x = self._pool(x)
-        x = conv_relu(self.conv4_1, x)
-        r42 = conv_relu(self.conv4_2, x)
+        x = conv_relu(self.conv4_1, x, self.fuse_relu)
+        r42 = conv_relu(self.conv4_2, x, self.fuse_relu)
         return [r11, r12, r32, r42]
 
 
