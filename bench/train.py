@@ -120,7 +120,7 @@ def main():
             results += measure(name, args.paper_batch, variants, args.paper_iters, 0, cpu)
         else:
             variants = [("fp32", False), ("bf16", False), ("fp32", True), ("bf16", True)]
-            batch = args.small_batch if name == "small" else 4
+            batch = args.small_batch if name.startswith("small") else 4
             results += measure(name, batch, variants, args.iters, 1, cpu)
     gpu = None
     if torch.cuda.is_available() and not args.no_gpu:
