@@ -121,6 +121,9 @@ class TrainConfig:
 #   where the structure of a material is decided, at little extra cost per image (the 256²-32²
 #   layers are unchanged); the wider config of the equal-CPU-time comparison in the model card.
 # "tiny": 32², for tests and smoke runs (seconds per kimg).
+_SMALL_TRAIN = TrainConfig(batch=8, kimg=1000.0, lr_g=0.0025, lr_d=0.0025, ema_kimg=2.5,
+                           ema_rampup=0.05, tick_kimg=0.5, snapshot_kimg=2.0, sample_kimg=2.0,
+                           channels_last=True, latent_steps=200)
 CONFIGS: dict[str, tuple[GeneratorConfig, DiscriminatorConfig, TrainConfig]] = {
     "paper": (
         GeneratorConfig(),
@@ -130,16 +133,12 @@ CONFIGS: dict[str, tuple[GeneratorConfig, DiscriminatorConfig, TrainConfig]] = {
     "small": (
         GeneratorConfig(z_dim=128, w_dim=128, mapping_layers=4, fmaps_base=2048, fmaps_max=64),
         DiscriminatorConfig(fmaps_base=2048, fmaps_max=64),
-        TrainConfig(batch=8, kimg=1000.0, lr_g=0.0025, lr_d=0.0025, ema_kimg=2.5, ema_rampup=0.05,
-                    tick_kimg=0.5, snapshot_kimg=2.0, sample_kimg=2.0, channels_last=True,
-                    latent_steps=200),
+        _SMALL_TRAIN,
     ),
     "small-wide": (
         GeneratorConfig(z_dim=128, w_dim=128, mapping_layers=4, fmaps_base=2048, fmaps_max=128),
         DiscriminatorConfig(fmaps_base=2048, fmaps_max=128),
-        TrainConfig(batch=8, kimg=1000.0, lr_g=0.0025, lr_d=0.0025, ema_kimg=2.5, ema_rampup=0.05,
-                    tick_kimg=0.5, snapshot_kimg=2.0, sample_kimg=2.0, channels_last=True,
-                    latent_steps=200),
+        _SMALL_TRAIN,
     ),
     "tiny": (
         GeneratorConfig(resolution=32, z_dim=32, w_dim=32, mapping_layers=2, fmaps_base=512,
