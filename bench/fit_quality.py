@@ -131,7 +131,7 @@ def fit_both(cap: Capture, ctx: dict) -> dict:
         chosen = choice["chosen"]
         variants = [("gan+refine", cfg, choice["seconds"])]
         if ctx.get("plain_refine"):
-            plain = F.refine_config(ctx["refine"], prior_weight=0.0, coverage_weight=0.0)
+            plain = F.plain_refinement(reg)
             variants += [("gan+refine-regularized", reg, 0.0), ("gan+refine-plain", plain, 0.0)]
         for name, cfg, extra in variants:
             t = time.perf_counter()

@@ -43,6 +43,7 @@ Timings move with the machine's load (recorded): the ratios in one run are what 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -119,13 +120,28 @@ def _macs(fn) -> float:
     return counter.get_total_flops() / 2.0
 
 
-def count_macs(G, vgg, views: Views) -> dict:
-    """Multiply-accumulates of one fp32 iteration (one start), by part (the flop counter does
-    not see oneDNN's fused convolution, so VGG is counted unfused: the same arithmetic)."""
-    device = views.images.device
+@contextlib.contextmanager
+def _unfused(vgg):
+    """VGG's ReLUs as separate calls while MACs are counted: the flop counter does not see
+    oneDNN's fused convolution (``vgg.conv_relu``), which is the same arithmetic."""
     fuse = getattr(vgg, "fuse_relu", None)
     if fuse is not None:
         vgg.fuse_relu = False
+    try:
+        yield
+    finally:
+        if fuse is not None:
+            vgg.fuse_relu = fuse
+
+
+def count_macs(G, vgg, views: Views) -> dict:
+    """Multiply-accumulates of one fp32 iteration (one start), by part."""
+    with _unfused(vgg):
+        return _count_macs(G, vgg, views)
+
+
+def _count_macs(G, vgg, views: Views) -> dict:
+    device = views.images.device
     code = mean_latent(G)
     x = views.images.clone().requires_grad_(True)
     vgg_fwd = _macs(lambda: vgg(views.images))
@@ -142,8 +158,6 @@ def count_macs(G, vgg, views: Views) -> dict:
 
     gen_fwd = _macs(lambda: G.synthesis(w.detach(), noise, fused_modconv=False))
     gen_total = _macs(gen_both)
-    if fuse is not None:
-        vgg.fuse_relu = fuse
     v = len(views)
     return {"vgg_forward_per_view_gmac": vgg_fwd / v / 1e9,
             "vgg_forward_and_input_grad_gmac": vgg_total / 1e9,
@@ -152,14 +166,20 @@ def count_macs(G, vgg, views: Views) -> dict:
             "iteration_gmac": (vgg_total + gen_total) / 1e9}
 
 
-def _best_time(fn, repeats: int = 3) -> float:
+def _timed(fn, repeats: int, reduce=statistics.median) -> float:
+    """``reduce`` (median, or min) of the seconds of ``repeats`` calls of ``fn`` after one
+    untimed call."""
     fn()
-    best = float("inf")
+    t = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+        t.append(time.perf_counter() - t0)
+    return float(reduce(t))
+
+
+def _best_time(fn, repeats: int = 3) -> float:
+    return _timed(fn, repeats, min)
 
 
 def measure_rate(device, dtype=torch.float32) -> dict:
@@ -318,17 +338,6 @@ def gpu_fit(G, views, vgg, iterations: int) -> dict:
             "seconds": time.perf_counter() - t0, "status": res.status}
 
 
-def _timed(fn, repeats: int) -> float:
-    """Median seconds of ``fn`` after one untimed call."""
-    fn()
-    t = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        t.append(time.perf_counter() - t0)
-    return float(statistics.median(t))
-
-
 def breakdown(G, vgg, views: Views, precision: str, rate_gmac_s: float, repeats: int = 3) -> dict:
     """Where one iteration's time goes, part by part, each against its own MAC floor.
 
@@ -340,11 +349,12 @@ def breakdown(G, vgg, views: Views, precision: str, rate_gmac_s: float, repeats:
     its convolutions).
     """
     from mgan_training.device import model_copy, precision_dtype
+    from mgan_training.fit.engine import generator_copy
     from mgan_training.fit.loss import render_views, squared_distance
     from mgan_training.render import clamp_maps
     dt = precision_dtype(precision)
     dev = views.images.device
-    Gx = model_copy(G, precision, True)
+    Gx = generator_copy(G, precision, True)      # as the fit: weight terms computed once
     Vx = model_copy(vgg, precision, True)
     code = mean_latent(G)
     w = code.w_plus.to(dev, dt).requires_grad_(True)
@@ -372,11 +382,8 @@ def breakdown(G, vgg, views: Views, precision: str, rate_gmac_s: float, repeats:
     def feats():
         x.grad = None
         sum(squared_distance(f, t) for f, t in zip(Vx(x), targets)).sum().backward()
-    if isinstance(Vx, VGGFeatures):         # counted unfused (count_macs)
-        Vx.fuse_relu = False
-    vgg_gmac = _macs(feats) / 1e9
-    if isinstance(Vx, VGGFeatures):
-        Vx.fuse_relu = True
+    with _unfused(Vx):
+        vgg_gmac = _macs(feats) / 1e9
     out["vgg"] = {"seconds": _timed(feats, repeats), "gmac": vgg_gmac}
 
     layers, conv_s = [], 0.0

@@ -134,5 +134,6 @@ from .pixels import (  # noqa: F401
     choose_refinement,
     fit_pixels,
     pixel_start,
+    plain_refinement,
     select_refinement,
 )

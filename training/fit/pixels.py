@@ -235,6 +235,11 @@ def select_refinement(views: Views, start: np.ndarray, candidates: dict[str, Pix
                     "chosen": chosen}
 
 
+def plain_refinement(regularized: PixelFitConfig) -> PixelFitConfig:
+    """The refinement ``regularized`` without its prior and coverage terms: the pixel loss."""
+    return dataclasses.replace(regularized, prior_weight=0.0, coverage_weight=0.0)
+
+
 def choose_refinement(views: Views, start: np.ndarray, regularized: PixelFitConfig, *,
                       abort=None) -> tuple[PixelFitConfig, dict]:
     """``mgan-fit``'s refinement: ``regularized`` or the same without its prior and coverage
@@ -246,7 +251,7 @@ def choose_refinement(views: Views, start: np.ndarray, regularized: PixelFitConf
         info plus ``iterations`` and ``seconds``).
     """
     t0 = time.perf_counter()
-    plain = dataclasses.replace(regularized, prior_weight=0.0, coverage_weight=0.0)
+    plain = plain_refinement(regularized)
     short = max(1, regularized.iterations // REFINE_SELECT_DIVISOR)
     chosen, info = select_refinement(
         views, start, {"regularized": dataclasses.replace(regularized, iterations=short),
