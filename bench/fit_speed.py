@@ -46,6 +46,7 @@ import argparse
 import contextlib
 import json
 import os
+import resource
 import statistics
 import sys
 import time
@@ -55,7 +56,7 @@ import torch
 from torch import nn
 
 from mgan_runtime.capture import Capture, grid_views
-from mgan_runtime.sysinfo import cpu_has_native_bf16, cpu_info, free_cores
+from mgan_runtime.sysinfo import cpu_has_native_bf16, cpu_info, free_cores, retain_freed_memory
 from mgan_training.fit import (
     FitConfig,
     Views,
@@ -285,15 +286,23 @@ def time_config(G, views, vgg, name, spec, iters, warmup) -> dict:
                     **spec)
     code = mean_latent(G)
     start_set = {"mean": code} if starts == 1 else {"a": code, "b": code}
-    stamps = []
-    t0 = time.perf_counter()
-    fit_latent(G, views, cfg, vgg, start_set,
-               callback=lambda it, info: stamps.append(time.perf_counter()))
+    stamps, usage = [], []
+    t0, u0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
+
+    def mark(it, info):
+        stamps.append(time.perf_counter())
+        usage.append(resource.getrusage(resource.RUSAGE_SELF))
+
+    fit_latent(G, views, cfg, vgg, start_set, callback=mark)
     setup = stamps[0] - t0 if stamps else float("nan")
     times = np.diff([t0] + stamps)[warmup:]
+    a, b = ([u0] + usage)[warmup], usage[-1]       # the timed iterations only
     return {"config": name, **{k: v for k, v in spec.items()}, "starts": starts,
             "seconds_per_iteration": float(statistics.median(times)),
-            "all": [round(float(t), 3) for t in times], "first_iteration_s": round(setup, 2)}
+            "all": [round(float(t), 3) for t in times], "first_iteration_s": round(setup, 2),
+            "page_faults_per_iteration": round((b.ru_minflt - a.ru_minflt) / max(1, iters)),
+            "system_seconds_per_iteration": round((b.ru_stime - a.ru_stime) / max(1, iters), 3),
+            "peak_rss_mb": round(b.ru_maxrss / 1024)}
 
 
 def default_command(G, views, vgg, iters, warmup, device, total: int = 2000) -> dict:
@@ -433,6 +442,9 @@ def main(argv=None) -> int:
     p.add_argument("--breakdown", action="store_true",
                    help="also time the parts of one iteration (generator, render, VGG, each VGG "
                         "convolution) against their MAC floors, at fp32 and, where native, bf16")
+    p.add_argument("--allocator", choices=("retain", "system"), default="retain",
+                   help="retain (what mgan-fit does): glibc keeps freed memory for reuse; system: "
+                        "glibc's defaults (bench/allocator.py compares the two)")
     p.add_argument("--gpu-fit", type=int, default=0, metavar="N",
                    help="also time one whole default fit of N iterations (for --device cuda)")
     args = p.parse_args(argv)
@@ -443,6 +455,7 @@ def main(argv=None) -> int:
         return 2
     if args.threads:
         torch.set_num_threads(args.threads)
+    allocator = retain_freed_memory() if args.allocator == "retain" else "system allocator"
     device = torch.device(args.device)
     torch.manual_seed(0)
     G = Generator(GeneratorConfig(resolution=args.resolution)).to(device).eval().requires_grad_(False)
@@ -453,7 +466,8 @@ def main(argv=None) -> int:
     views = _capture(G, device, args.views)
     load0 = os.getloadavg()
     cpu = cpu_info()
-    print(json.dumps({"cpu": cpu, "threads": torch.get_num_threads()}), file=sys.stderr, flush=True)
+    print(json.dumps({"cpu": cpu, "threads": torch.get_num_threads(), "allocator": allocator}),
+          file=sys.stderr, flush=True)
 
     floor = {}
     if not args.no_floor:
@@ -503,7 +517,7 @@ def main(argv=None) -> int:
                          "real vgg19-dcbb9e9d.pth is not on this machine; the cost is the same)",
                   "strategy": 3, "iters": args.iters, "warmup": args.warmup},
         "machine": {"device": str(device), "cpu": cpu, "threads": torch.get_num_threads(),
-                    "torch": torch.__version__,
+                    "torch": torch.__version__, "allocator": allocator,
                     "cuda": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
                     "loadavg_before": [round(x, 2) for x in load0],
                     "loadavg_after": [round(x, 2) for x in os.getloadavg()]},

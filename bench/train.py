@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from mgan_runtime.sysinfo import cpu_info
+from mgan_runtime.sysinfo import cpu_info, retain_freed_memory
 
 
 def _sync(device):
@@ -103,11 +103,15 @@ def main():
                     help="also time channels_last for the paper config on the CPU (slow)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--no-gpu", action="store_true")
+    ap.add_argument("--allocator", choices=("retain", "system"), default="retain",
+                    help="retain (what mgan-train does): glibc keeps freed memory for reuse; "
+                         "system: glibc's defaults")
     args = ap.parse_args()
 
     import torch
     if args.threads:
         torch.set_num_threads(args.threads)
+    allocator = retain_freed_memory() if args.allocator == "retain" else "system allocator"
     t_start = time.perf_counter()
     load0 = os.getloadavg()
     cpu = torch.device("cpu")
@@ -139,6 +143,7 @@ def main():
             "cpu_count": os.cpu_count(),
             "torch": str(torch.__version__),
             "torch_threads": torch.get_num_threads(),
+            "allocator": allocator,
             "loadavg_start": [round(x, 2) for x in load0],
             "loadavg_end": [round(x, 2) for x in os.getloadavg()],
         },

@@ -8,8 +8,10 @@ another CPU. Linux reads ``/proc``; elsewhere the functions fall back to what ``
 
 from __future__ import annotations
 
+import ctypes
 import os
 import platform
+import sys
 import time
 
 # the features that decide kernels and precision on x86 (matrix units, vector width, fma)
@@ -17,6 +19,9 @@ ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx_vnni", "avx512f", "avx
              "avx512vl", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16",
              "amx_int8", "neon", "asimd", "sve")
 NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+# glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_MAX = -1, -2, -4
+ALLOCATOR_ENV = "MGAN_MALLOC"          # "system" leaves the C allocator as it is
 
 
 def _cpuinfo() -> dict:
@@ -116,3 +121,35 @@ def free_cores(sample_seconds: float = 0.3, processes: int = 1) -> int:
     free = usable if busy is None else \
         min(usable, (os.cpu_count() or 1) - int(busy + 0.5))
     return max(1, free // max(1, processes))
+
+
+def retain_freed_memory() -> str:
+    """Have the C allocator (glibc's malloc) keep freed memory for the next allocation instead
+    of giving it back to the kernel, and say what was done (for logs and reports).
+
+    A fit allocates the same large tensors at every iteration (VGG features of all views:
+    60-120 MB each at 256²). glibc serves every block above 32 MB (its largest mmap threshold)
+    with a fresh ``mmap`` and unmaps it on free, so the kernel faults in and zeroes every page
+    again at every iteration: 130 000 page faults and about a quarter of the time of a bf16 VGG
+    pass. Served from the heap, which is never trimmed, the same memory is reused. The price
+    is a resident size that stays at its peak (about 1.4x). Process-wide, so called by the
+    command-line entry points only, never on import; ``MGAN_MALLOC=system`` opts out. A no-op
+    off glibc (macOS, Windows, musl)."""
+    if os.environ.get(ALLOCATOR_ENV, "").strip().lower() == "system":
+        return f"system allocator ({ALLOCATOR_ENV}=system)"
+    if not sys.platform.startswith("linux"):
+        return "system allocator (not Linux)"
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        version = libc.gnu_get_libc_version
+        version.restype = ctypes.c_char_p
+        glibc = version().decode()
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return "system allocator (not glibc)"
+    mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+    ok = (mallopt(_M_MMAP_MAX, 0) == 1 and mallopt(_M_TRIM_THRESHOLD, 2 ** 31 - 1) == 1
+          and mallopt(_M_TOP_PAD, 64 << 20) == 1)
+    if not ok:
+        return f"system allocator (glibc {glibc} refused mallopt)"
+    return f"glibc {glibc} malloc keeps freed memory (no mmap, no trim)"

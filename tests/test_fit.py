@@ -570,6 +570,7 @@ def test_cli_outputs(gen, files, tmp_path, capsys):
         assert 0 <= m["mean_rmse"] < 1
     assert rep["features"]["kind"] == "pyramid" and rep["model"]["sha256"] == lat.model_sha256
     assert rep["seconds_per_iteration"] > 0 and rep["wall_seconds"] > 0
+    assert "keeps freed memory" in rep["allocator"] or "system allocator" in rep["allocator"]
     assert rep["start"]["chosen"] in ("mean", "low_roughness")
     assert [s["stage"] for s in rep["stages"]] == ["latent", "refine"]
     ref = rep["stages"][1]                       # the refinement's own terms, with their weights

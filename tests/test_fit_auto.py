@@ -95,3 +95,46 @@ def test_free_cores_respects_affinity_and_ranks(monkeypatch):
     monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(64)), raising=False)
     n = sysinfo.usable_cores()
     assert sysinfo.free_cores(processes=4) == max(1, n // 4)   # ranks share the free cores
+
+
+_REUSE_PROBE = r"""
+import ctypes, os, resource, sys
+import numpy as np
+from mgan_runtime.sysinfo import retain_freed_memory
+print(retain_freed_memory(), file=sys.stderr)
+faults = []
+for _ in range(3):                       # 96 MB, above glibc's largest mmap threshold (32 MB)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    a = np.ones(96 << 20, np.uint8)
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    del a
+print(" ".join(map(str, faults)))
+"""
+
+
+def _reuse_faults(allocator: str) -> tuple[list[int], str]:
+    import subprocess
+    import sys
+    env = dict(os.environ, MGAN_MALLOC=allocator)
+    done = subprocess.run([sys.executable, "-c", _REUSE_PROBE], env=env, capture_output=True,
+                          text=True, check=True)
+    return [int(x) for x in done.stdout.split()], done.stderr.strip()
+
+
+def test_retained_memory_is_reused_without_page_faults():
+    """mgan-fit's allocator setting: a freed 96 MB block comes back without faulting its pages
+    in again; glibc's default unmaps it and faults every page in at every allocation. (How many
+    faults a page costs depends on the kernel: large folios fault 4 KB to 2 MB at a time.)"""
+    retained, why = _reuse_faults("retain")
+    if "keeps freed memory" not in why:
+        pytest.skip(f"the allocator is left as it is here: {why}")
+    system, why_system = _reuse_faults("system")
+    assert "keeps freed memory" in why and "MGAN_MALLOC=system" in why_system
+    assert min(system) >= 20                          # the default: new pages every time
+    assert retained[0] >= min(system) // 2            # retained: new pages the first time,
+    assert max(retained[1:]) <= min(system) // 10     # then the same ones again
+
+
+def test_opting_out_leaves_the_allocator(monkeypatch):
+    monkeypatch.setenv("MGAN_MALLOC", "system")
+    assert sysinfo.retain_freed_memory() == "system allocator (MGAN_MALLOC=system)"

@@ -72,7 +72,7 @@ from mgan_runtime.latent import Latent, clamps_extra, save_latent
 from mgan_runtime.mapio import load_maps, maps_to_images
 from mgan_runtime.outputs import begin_incomplete, check_target, files_under, finish_incomplete
 from mgan_runtime.preview import image_grid
-from mgan_runtime.sysinfo import cpu_info
+from mgan_runtime.sysinfo import cpu_info, retain_freed_memory
 
 # the inputs and the fit-state file live in the fit package; their names stay importable here
 from .fit.inputs import (  # noqa: F401
@@ -135,6 +135,7 @@ class _Context:
     rank: int = 0
     precision_reason: str = ""
     embed_mode: str = "new"
+    allocator: str = ""
 
 
 def _progress(ctx: _Context, total: int, desc: str, initial: int = 0):
@@ -370,7 +371,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
         "seconds_per_iteration": report["stages"][0]["seconds_per_iteration"],
         "device": str(ctx.device), "precision": ctx.precision,
         "precision_reason": ctx.precision_reason, "torch": torch.__version__,
-        "threads": torch.get_num_threads(), "cpu": cpu_info(),
+        "threads": torch.get_num_threads(), "cpu": cpu_info(), "allocator": ctx.allocator,
         "rank": ctx.rank,
     })
     write_json(out / "report.json", jsonable(report))
@@ -578,6 +579,8 @@ def _run(args) -> int:
     from . import fit as F
     from .vgg import load_feature_extractor
     torch.set_num_threads(_threads(args.threads))
+    allocator = retain_freed_memory()     # the same large tensors at every iteration: reuse them
+    log.info("allocator: %s", allocator)
     world = int(os.environ.get("WORLD_SIZE", "1") or 1)
     rank = int(os.environ.get("RANK", "0") or 0)
     device = F.resolve_device(args.device)
@@ -608,6 +611,7 @@ def _run(args) -> int:
     ctx = _Context(args=args, device=device, precision=args.precision, clamps=clamps,
                    extractor=extractor, G=G, ckpt_latents=ckpt_latents, model_path=model_path,
                    model_sha256=sha, quiet=args.quiet, rank=rank)
+    ctx.allocator = allocator
     ctx.embed_mode = embed_mode
     for job in jobs:                  # a refused --resume fails before the precision probe
         _check_provenance(ctx, job)

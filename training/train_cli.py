@@ -159,6 +159,8 @@ def _train(argv: Sequence[str] | None) -> int:
     if args.workers is not None and args.workers < 0:
         raise MganError(f"--workers: expected an integer >= 0, found {args.workers}")
     setup_logging(args.verbose, args.quiet)
+    from mgan_runtime.sysinfo import retain_freed_memory
+    log.info("allocator: %s", retain_freed_memory())   # reuse freed activations, no page faults
     outdir = Path(args.outdir)
 
     # -- checkpoint to resume (validated before anything is written) --------------------
