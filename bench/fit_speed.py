@@ -255,7 +255,10 @@ def authors_loop(G, views: Views, iters: int, warmup: int) -> dict:
     noise = [n.to(device).clone().requires_grad_(True) for n in code.noise]
     weights = {"L": np.array([1, 1, 4, 8]) / 14, "N": np.array([8, 8, 2, 1]) / 19}
     times = []
+    u0 = resource.getrusage(resource.RUSAGE_SELF)
     for it in range(warmup + iters):
+        if it == warmup:
+            u0 = resource.getrusage(resource.RUSAGE_SELF)
         t0 = time.perf_counter()
         phase = "L" if it % 20 < 10 else "N"
         opt = torch.optim.Adam([w] if phase == "L" else noise, lr=0.02, betas=(0.9, 0.999))
@@ -274,7 +277,7 @@ def authors_loop(G, views: Views, iters: int, warmup: int) -> dict:
     t = times[warmup:]
     return {"config": "authors", "precision": "fp32", "channels_last": False,
             "seconds_per_iteration": float(statistics.median(t)),
-            "all": [round(x, 3) for x in t]}
+            "all": [round(x, 3) for x in t], **_usage(u0, iters)}
 
 
 # ---- our loop ------------------------------------------------------------------------------
@@ -296,13 +299,19 @@ def time_config(G, views, vgg, name, spec, iters, warmup) -> dict:
     fit_latent(G, views, cfg, vgg, start_set, callback=mark)
     setup = stamps[0] - t0 if stamps else float("nan")
     times = np.diff([t0] + stamps)[warmup:]
-    a, b = ([u0] + usage)[warmup], usage[-1]       # the timed iterations only
     return {"config": name, **{k: v for k, v in spec.items()}, "starts": starts,
             "seconds_per_iteration": float(statistics.median(times)),
             "all": [round(float(t), 3) for t in times], "first_iteration_s": round(setup, 2),
-            "page_faults_per_iteration": round((b.ru_minflt - a.ru_minflt) / max(1, iters)),
-            "system_seconds_per_iteration": round((b.ru_stime - a.ru_stime) / max(1, iters), 3),
-            "peak_rss_mb": round(b.ru_maxrss / 1024)}
+            **_usage(([u0] + usage)[warmup], iters, usage[-1])}     # the timed iterations only
+
+
+def _usage(start, iters: int, end=None) -> dict:
+    """Minor page faults and kernel CPU seconds per iteration since ``start`` (getrusage), and
+    the process's peak resident size: where the C allocator's share of an iteration shows."""
+    end = end or resource.getrusage(resource.RUSAGE_SELF)
+    return {"page_faults_per_iteration": round((end.ru_minflt - start.ru_minflt) / max(1, iters)),
+            "system_seconds_per_iteration": round((end.ru_stime - start.ru_stime) / max(1, iters), 3),
+            "peak_rss_mb": round(end.ru_maxrss / 1024)}
 
 
 def default_command(G, views, vgg, iters, warmup, device, total: int = 2000) -> dict:
