@@ -128,11 +128,12 @@ def retain_freed_memory() -> str:
     of giving it back to the kernel, and say what was done (for logs and reports).
 
     A fit allocates the same large tensors at every iteration (VGG features of all views:
-    60-120 MB each at 256²). glibc serves every block above 32 MB (its largest mmap threshold)
+    60-150 MB each at 256²). glibc serves every block above 32 MB (its largest mmap threshold)
     with a fresh ``mmap`` and unmaps it on free, so the kernel faults in and zeroes every page
-    again at every iteration: 130 000 page faults and about a quarter of the time of a bf16 VGG
-    pass. Served from the heap, which is never trimmed, the same memory is reused. The price
-    is a resident size that stays at its peak (about 1.4x). Process-wide, so called by the
+    again at every iteration: at the paper's size, 180 000 page faults per bf16 iteration and
+    810 000 per fp32 one (2.4 s of kernel time; ``bench/allocator.py``: 1.24x and 1.41x faster
+    retained). Served from the heap, which is never trimmed, the same memory is reused. The
+    price is a resident size that stays at its peak (1.1-1.3x). Process-wide, so called by the
     command-line entry points only, never on import; ``MGAN_MALLOC=system`` opts out. A no-op
     off glibc (macOS, Windows, musl)."""
     if os.environ.get(ALLOCATOR_ENV, "").strip().lower() == "system":

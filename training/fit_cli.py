@@ -610,8 +610,7 @@ def _run(args) -> int:
     extractor = load_feature_extractor(args.vgg, pool=args.vgg_pool) if use_features else None
     ctx = _Context(args=args, device=device, precision=args.precision, clamps=clamps,
                    extractor=extractor, G=G, ckpt_latents=ckpt_latents, model_path=model_path,
-                   model_sha256=sha, quiet=args.quiet, rank=rank)
-    ctx.allocator = allocator
+                   model_sha256=sha, quiet=args.quiet, rank=rank, allocator=allocator)
     ctx.embed_mode = embed_mode
     for job in jobs:                  # a refused --resume fails before the precision probe
         _check_provenance(ctx, job)
