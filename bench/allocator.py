@@ -2,12 +2,14 @@
 against ``--allocator retain`` (what ``mgan-fit`` does), in alternating child processes (the
 setting is process-wide and cannot be undone in one process); prints JSON.
 
-    python bench/allocator.py [--configs bf16-cl,fp32-cl] [--rounds 2] [--iters 3] [--threads N]
+    python bench/allocator.py [--configs bf16-cl,fp32-cl] [--rounds 2] [--iters 3] [--warmup 4]
+                              [--threads N]
 
 Each round runs both settings back to back, in turn first; the ratio is system / retain of the
 median seconds per iteration, per configuration (>1: retaining is faster). Also printed, over the
 timed iterations: the minor page faults and the kernel (system) CPU time per iteration, where
-the difference comes from, and the peak resident size of each child.
+the difference comes from, and the peak resident size of each child. The warm-up is 4
+iterations: the retained heap grows for the first 3-4 (fragmentation), then stays.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ def main(argv=None) -> int:
     p.add_argument("--configs", default="bf16-cl,fp32-cl", help="fit_speed configurations")
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--iters", type=int, default=3)
-    p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--warmup", type=int, default=4)
     p.add_argument("--threads", type=int, default=0)
     args = p.parse_args(argv)
     results, machine = [], None
