@@ -12,13 +12,19 @@ and its cost are the same), strategy 3.
 
 What it prints:
 
-* ``machine``: CPU model and the ISA features found (AVX2, AVX-512, AMX...), threads, load.
+* ``machine``: CPU model and the ISA features found (AVX2, AVX-512, AMX...), threads, load, and
+  the C allocator setting (``--allocator retain``, what ``mgan-fit`` does: freed memory is
+  reused, no page faults per iteration; ``system``: glibc's defaults; ``bench/allocator.py``
+  compares the two in child processes). The retained heap grows for the first 3-4 iterations:
+  ``--warmup 3`` or more for steady figures.
 * ``floor``: the multiply-accumulates of one iteration, counted by
   ``torch.utils.flop_counter`` (VGG-19 to relu4_2 forward per view, its input gradient, the
   generator forward and backward), divided by the fp32 rate measured here (the best of a
   2048² matmul and a 256-channel 3x3 convolution, at the same threads): the time an fp32
   iteration cannot go below. The bf16 rate and floor are printed too where bf16 is native.
-* ``results``: each configuration's median seconds per iteration and its ratio to the floor:
+* ``results``: each configuration's median seconds per iteration and its ratio to the floor
+  (with the page faults, kernel seconds per iteration and peak resident size of its timed
+  iterations):
   - ``authors``: the authors' loop as reference sections 3-4 describe it, same machine, same
     threads: fp32 NCHW, the whole VGG-19 feature stack (37 layers, average pooling, features
     hooked at relu1_1, relu1_2, relu3_2, relu4_2), a new Adam built at every iteration, the
