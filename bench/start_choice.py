@@ -8,8 +8,9 @@ for ``--select-iters`` iterations, keeps the one whose pixel MSE, averaged over 
 after the other, so the warm-up costs those iterations twice.
 
 This study fits each start alone for ``--iters`` iterations (on a CPU the same trajectory as in
-the warm-up: the two rows do not interact) on the captures of ``bench/fit_quality.py`` (the
-procedural families and the held-out CC0 materials rendered at the yellow_box geometry), the
+the warm-up: the two rows do not interact) on the captures of ``bench/fit_quality.py`` (its
+first ``--procedural`` procedural materials, 8 of its 11 by default, and the held-out CC0
+materials, rendered at the yellow_box geometry), the
 bundled example and the real captures of ``../shared`` (views 0-6), and reports for each
 warm-up length of ``--at`` the start chosen by ``mgan-fit``'s rule on the first k iterations,
 whether it agrees with the choice at ``--iters``, and its regret: how much higher the chosen
@@ -48,11 +49,11 @@ from mgan_training.fit.optim import choose_start  # noqa: E402
 from mgan_training.vgg import load_feature_extractor  # noqa: E402
 
 
-def captures(res: int) -> list[tuple[str, object]]:
+def captures(res: int, n_procedural: int) -> list[tuple[str, object]]:
     out = []
     if (SHARED / "captures" / "yellow_box").is_dir():
         geo = yellow_box_geometry()
-        for name, gt in materials(res, 8, heldout_library()):
+        for name, gt in materials(res, n_procedural, heldout_library()):
             out.append((name, render_capture(gt, geo)))
     out.append(("example/metalplates006", load_capture(REPO / "examples" / "metalplates006", res)))
     for name in ("yellow_box", "bath_tile"):
@@ -67,6 +68,8 @@ def main(argv=None) -> int:
     p.add_argument("--iters", type=int, default=80, help="iterations of each start")
     p.add_argument("--at", default="10,20,40,60,80", help="warm-up lengths to evaluate")
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--procedural", type=int, default=8,
+                   help="procedural materials of bench/fit_quality.py (one per family in turn)")
     p.add_argument("--limit", type=int, default=0, help="first N captures only (0: all)")
     args = p.parse_args(argv)
     if args.threads:
@@ -86,7 +89,7 @@ def main(argv=None) -> int:
     base = F.FitConfig()
     cfg = F.FitConfig(iterations=args.iters, select_iterations=args.iters, precision="fp32")
     rows = []
-    caps = captures(G.config.resolution)
+    caps = captures(G.config.resolution, args.procedural)
     if args.limit:
         caps = caps[:args.limit]
     t0 = time.perf_counter()

@@ -98,7 +98,7 @@ def test_free_cores_respects_affinity_and_ranks(monkeypatch):
 
 
 _REUSE_PROBE = r"""
-import ctypes, os, resource, sys
+import resource, sys
 import numpy as np
 from mgan_runtime.sysinfo import retain_freed_memory
 print(retain_freed_memory(), file=sys.stderr)
