@@ -6,6 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from mgan_runtime.errors import ModelError
 from mgan_training.networks import (
@@ -299,25 +300,62 @@ def test_discriminator_shapes_grad_and_mbstd():
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_precomputed_weights_give_the_same_maps_and_gradients(dtype):
-    """precompute_weights (a fit's frozen copy) changes the speed, not the result: the same maps
-    and latent gradients as the module that recomputes its weight terms at every call, for up
-    and plain layers, channels_last as in the fit."""
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_precomputed_weights_give_the_same_maps_and_gradients(dtype, channels_last):
+    """precompute_weights (a fit's frozen copy) changes the speed, not the result. Its one-sample
+    path (the style and demodulation as one per-channel pass each, the gain folded, bf16 up
+    layers through the stride-2 convolution's input gradient) gives the maps and the gradients
+    to W+ and to every noise map of the float64 module: within 1e-5 in fp32, and in bf16 no
+    further from float64 than the path that recomputes its weight terms at every call."""
     import copy
 
     from mgan_training.networks import precompute_weights, toy_generator
-    G = toy_generator(0).to(dtype).to(memory_format=torch.channels_last).requires_grad_(False)
+    G = toy_generator(0).requires_grad_(False)
+    R = copy.deepcopy(G).double()
+    G = G.to(dtype)
+    if channels_last:
+        G = G.to(memory_format=torch.channels_last)
     P = precompute_weights(copy.deepcopy(G))
     assert any(m._precomputed is not None for m in P.modules() if hasattr(m, "_precomputed"))
+    assert all(float(m.noise_strength) != 0 for m in P.modules() if hasattr(m, "noise_strength"))
     g = torch.Generator().manual_seed(3)
-    w = torch.randn(1, G.config.num_ws, G.config.w_dim, generator=g).to(dtype)
-    noise = [torch.randn(s, generator=g).to(dtype) for s in G.config.noise_shapes]
+    w = torch.randn(1, G.config.num_ws, G.config.w_dim, generator=g)
+    noise = [torch.randn(s, generator=g) for s in G.config.noise_shapes]
     out = []
-    for M in (G, P):
-        x = w.clone().requires_grad_(True)
-        m = M.synthesis(x, noise, fused_modconv=False)
-        m.float().square().mean().backward()
-        out.append((m.detach().float(), x.grad.float()))
-    tol = 1e-5 if dtype == torch.float32 else 1e-2
-    assert torch.allclose(out[0][0], out[1][0], atol=tol, rtol=tol)
-    assert torch.allclose(out[0][1], out[1][1], atol=tol, rtol=tol)
+    for M, dt in ((R, torch.float64), (G, dtype), (P, dtype)):
+        x = w.to(dt).clone().requires_grad_(True)
+        nz = [n.to(dt).clone().requires_grad_(True) for n in noise]
+        m = M.synthesis(x, nz, fused_modconv=False)
+        m.double().square().mean().backward()
+        out.append([m.detach().double(), x.grad.double()] + [n.grad.double() for n in nz])
+
+    def rel(a, b):
+        return float((a - b).norm() / b.norm())
+    for k, ref in enumerate(out[0]):
+        plain, frozen = rel(out[1][k], ref), rel(out[2][k], ref)
+        if dtype == torch.float32:
+            assert frozen < 1e-5, (k, frozen)
+        else:
+            assert frozen <= 1.25 * plain + 2e-3, (k, frozen, plain)
+
+
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_transposed_conv_as_the_convolution_input_gradient(channels_last):
+    """The bf16 fit path's up-sampling convolution: ``conv_transpose2d(x, W, stride=2)`` as the
+    stride-2 convolution's input gradient, with that convolution as its backward: the same
+    values as ``conv_transpose2d`` and a backward that passes gradcheck (float64)."""
+    from mgan_training.networks import _TransposedConvStride2
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 4, 5, 5, generator=g, dtype=torch.float64)
+    w = torch.randn(4, 3, 3, 3, generator=g, dtype=torch.float64)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_(True)
+    y = _TransposedConvStride2.apply(x, w)
+    assert y.shape == (1, 3, 11, 11)
+    torch.testing.assert_close(y, F.conv_transpose2d(x, w, stride=2))
+    assert torch.autograd.gradcheck(lambda a: _TransposedConvStride2.apply(a, w), (x,))
+    xb = x.detach().bfloat16().requires_grad_(True)
+    yb = _TransposedConvStride2.apply(xb, w.bfloat16())
+    torch.testing.assert_close(yb.double(), F.conv_transpose2d(xb.double(), w.bfloat16().double(),
+                                                               stride=2), rtol=2e-2, atol=2e-2)

@@ -231,6 +231,8 @@ def fir_filter(x: torch.Tensor, kernel: torch.Tensor, pad: tuple[int, int, int, 
         ``[N, C, H + top + bottom - k + 1, W + left + right - k + 1]``.
     """
     k = _as_depthwise(kernel, x).flip(2, 3)  # conv2d correlates: flip for a true convolution
+    if len(set(pad)) == 1:  # the same on every side: the convolution's own padding (no copy)
+        return F.conv2d(x, k, padding=pad[0], groups=k.shape[0])
     x = F.pad(x, list(pad))
     return F.conv2d(x, k, groups=k.shape[0])
 
@@ -256,6 +258,48 @@ def fir_upsample_2x(x: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
 
 def _lrelu(x: torch.Tensor) -> torch.Tensor:
     return F.leaky_relu(x, LRELU_SLOPE) * LRELU_GAIN
+
+
+def _channel_affine(x: torch.Tensor, scale: torch.Tensor | None,
+                    shift: torch.Tensor | None) -> torch.Tensor:
+    """``x [1, C, H, W] · scale [C] + shift [C]`` (either may be None) in one pass over ``x``,
+    and one pass back: the eval-mode batch norm kernel with mean 0, variance 1 and eps 0, whose
+    backward gives the input and ``scale`` gradients together (``x * s`` in autograd costs three
+    passes back: two products and a sum). bf16 ``x`` takes float32 ``scale``/``shift``, as that
+    kernel requires, and accumulates the ``scale`` gradient in float32."""
+    c = x.shape[1]
+    stat = torch.float32 if x.dtype in (torch.bfloat16, torch.float16) else x.dtype
+    mean = torch.zeros(c, dtype=stat, device=x.device)
+    var = torch.ones(c, dtype=stat, device=x.device)
+    return F.batch_norm(x, mean, var, None if scale is None else scale.to(stat),
+                        None if shift is None else shift.to(stat), False, 0.0, 0.0)
+
+
+class _TransposedConvStride2(torch.autograd.Function):
+    """``conv_transpose2d(x, weight, stride=2)`` for a frozen ``weight [I, O, k, k]``, computed
+    as the input gradient of the stride-2 convolution with that weight (the same arithmetic:
+    the transposed convolution is that convolution's adjoint). On bf16 channels_last tensors
+    oneDNN runs it 2.5x faster this way than as ``conv_transpose2d`` (12 against 30 ms for
+    256 -> 128 channels at 128², one thread, Intel AMX). The backward to ``x`` is the
+    stride-2 convolution itself."""
+
+    @staticmethod
+    def forward(ctx, x, weight):
+        n, _, h, w = x.shape
+        k = weight.shape[-1]
+        fmt = (torch.channels_last if x.is_contiguous(memory_format=torch.channels_last)
+               and not x.is_contiguous() else torch.contiguous_format)
+        like = torch.empty((n, weight.shape[1], 2 * (h - 1) + k, 2 * (w - 1) + k), dtype=x.dtype,
+                           device=x.device, memory_format=fmt)  # its sizes only: not read
+        ctx.save_for_backward(weight)
+        return torch.ops.aten.convolution_backward(
+            x, like, weight, None, [2, 2], [0, 0], [1, 1], False, [0, 0], 1,
+            [True, False, False])[0]
+
+    @staticmethod
+    def backward(ctx, g):
+        (weight,) = ctx.saved_tensors
+        return F.conv2d(g, weight, stride=2), None
 
 
 class FullyConnected(nn.Module):
@@ -394,6 +438,33 @@ class ModulatedConv(nn.Module):
             x = x * dcoef[:, :, None, None]
         return x
 
+    def _frozen_single(self, x: torch.Tensor, styles: torch.Tensor,
+                       noise: torch.Tensor | None) -> torch.Tensor:
+        """The unfused form for one sample of a precomputed (frozen) copy, as a fit evaluates
+        it, with fewer passes over the activations: the style and the demodulation (moved after
+        the FIR, with which a per-channel factor commutes) as :func:`_channel_affine`, the bias
+        with the demodulation, the lrelu gain folded into the factors (``lrelu(g z) = g lrelu(z)``
+        for ``g > 0``) and the activation in place. Same values as :meth:`forward`'s other path
+        up to rounding."""
+        wt, wsq = self._weight_terms()
+        x = _channel_affine(x, styles[0], None)
+        if self.up:
+            if x.dtype == torch.bfloat16:  # [1, O, 2H+1, 2W+1]
+                x = _TransposedConvStride2.apply(x, wt)
+            else:   # fp32: conv_transpose2d is as fast
+                x = F.conv_transpose2d(x, wt, stride=2)
+            x = fir_filter(x, self.fir, self._fir_pad)  # [1, O, 2H, 2W]
+        else:
+            x = F.conv2d(x, wt, padding=self.kernel_size // 2)  # [1, O, H, W]
+        gain = LRELU_GAIN if self.activation == "lrelu" else 1.0
+        scale = torch.rsqrt(styles.square() @ wsq + DEMOD_EPS)[0] if self.demodulate else None
+        if scale is not None and gain != 1.0:
+            scale = scale * gain
+        x = _channel_affine(x, scale, self.bias * gain if gain != 1.0 else self.bias)
+        if self.add_noise and noise is not None:
+            x = x + noise * (self.noise_strength * gain)
+        return F.leaky_relu(x, LRELU_SLOPE, inplace=True) if self.activation == "lrelu" else x
+
     def forward(
         self,
         x: torch.Tensor,
@@ -402,6 +473,8 @@ class ModulatedConv(nn.Module):
         fused_modconv: bool = True,
     ) -> torch.Tensor:
         styles = self.affine(w)  # [N, I]
+        if self._precomputed is not None and not fused_modconv and x.shape[0] == 1:
+            return self._frozen_single(x, styles, noise)
         x = self._fused(x, styles) if fused_modconv else self._unfused(x, styles)
         if self.up:
             x = fir_filter(x, self.fir, self._fir_pad)  # [N, O, 2H, 2W]
