@@ -27,7 +27,9 @@ The modulated convolution has two numerically equal implementations: *fused* (th
 into a per-sample weight, one grouped convolution; fast for training) and *unfused* (one shared
 weight, the input scaled by the style and the output by the demodulation coefficients; its graph
 has no batch-dependent ``groups`` and is what the ONNX export uses, so the batch axis stays
-dynamic). Select it with ``fused_modconv`` at call time.
+dynamic). Select it with ``fused_modconv`` at call time. A fit's frozen copy
+(:func:`precompute_weights`) evaluates one sample of the unfused form with fewer passes over
+the activations (:meth:`ModulatedConv._frozen_single`): the same values up to rounding.
 """
 
 from __future__ import annotations
