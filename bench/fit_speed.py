@@ -374,7 +374,7 @@ def breakdown(G, vgg, views: Views, precision: str, rate_gmac_s: float, repeats:
     """
     from mgan_training.device import model_copy, precision_dtype
     from mgan_training.fit.engine import generator_copy
-    from mgan_training.fit.loss import render_views, squared_distance
+    from mgan_training.fit.loss import feature_distances, render_views
     from mgan_training.render import clamp_maps
     dt = precision_dtype(precision)
     dev = views.images.device
@@ -405,7 +405,7 @@ def breakdown(G, vgg, views: Views, precision: str, rate_gmac_s: float, repeats:
 
     def feats():
         x.grad = None
-        sum(squared_distance(f, t) for f, t in zip(Vx(x), targets)).sum().backward()
+        sum(feature_distances(Vx, x, targets)).sum().backward()   # as the fit computes them
     with _unfused(Vx):
         vgg_gmac = _macs(feats) / 1e9
     out["vgg"] = {"seconds": _timed(feats, repeats), "gmac": vgg_gmac}

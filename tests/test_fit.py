@@ -905,6 +905,44 @@ def test_fused_conv_relu_matches_the_two_calls(dtype):
     assert conv.weight.grad is not None                       # trained: the autograd path
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("starts", [1, 2])
+def test_feature_terms_inside_the_vgg_layers_match_the_separate_calls(dtype, starts):
+    """loss.feature_distances with VGG-19 (each feature term computed inside its layer, its
+    gradient added in the layer's backward: _ConvReLUDistance) gives the sums and the image
+    gradient of the separate calls (features, then squared_distance): one or two starts, a
+    layer of weight 0 left out, float32 within 1e-5 and bf16 within bf16 rounding."""
+    from mgan_training.fit.loss import feature_distances, squared_distance
+    used = {k: v for k, v in V.random_vgg_state("caffe", seed=1).items()
+            if k.split(".")[0] in V.USED_CONVS}
+    net = V.VGGFeatures(used, "torchvision").to(dtype).to(memory_format=torch.channels_last)
+    g = torch.Generator().manual_seed(0)
+    views = 3
+    x0 = torch.rand(starts * views, 3, 32, 32, generator=g).to(dtype).contiguous(
+        memory_format=torch.channels_last)
+    with torch.no_grad():
+        targets = net(torch.rand(views, 3, 32, 32, generator=g).to(dtype).contiguous(
+            memory_format=torch.channels_last))
+    weights = (0.5, 0.0, 1.0, 2.0)
+    out = []
+    for fused in (False, True):
+        x = x0.clone().requires_grad_(True)
+        if fused:
+            d = feature_distances(net, x, targets, weights)
+            assert d[1] is None
+            fused_layers = [t for t in d if t is not None and "ConvReLUDistance" in type(t.grad_fn).__name__]
+            assert len(fused_layers) == (3 if V.conv_relu_fusable(net.conv1_1, x) else 0)
+        else:
+            d = [squared_distance(f, t) if w else None for f, t, w in zip(net(x), targets, weights)]
+        loss = sum(w * w * t for w, t in zip(weights, d) if t is not None)
+        assert loss.shape == (starts,)
+        (loss * torch.arange(1, starts + 1)).sum().backward()
+        out.append((loss.detach().double(), x.grad.double()))
+    tol = 1e-5 if dtype == torch.float32 else 2e-2
+    for a, b in zip(*out):
+        assert float((a - b).norm() / b.norm()) < tol
+
+
 def test_sum_of_squares_is_close_to_float64():
     """loss.sum_of_squares: bf16 and float32, channels_last and NCHW, a size that is not a
     multiple of the chunk, within 1e-4 of the float64 sum (the float32 reduction it replaced

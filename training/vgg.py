@@ -260,6 +260,28 @@ def random_vgg_state(layout: str, seed: int = 0, classifier: bool = False) -> di
 # Extractors
 
 
+def conv_relu_fusable(conv: nn.Conv2d, x: torch.Tensor, fuse: bool = True) -> bool:
+    """Whether :func:`conv_relu` takes oneDNN's fused path for ``conv`` and ``x``: a CPU with
+    PyTorch's fused convolution, float32 or bf16, a frozen convolution."""
+    return (fuse and x.device.type == "cpu" and torch.backends.mkldnn.is_available()
+            and getattr(torch.ops.mkldnn, "_convolution_pointwise", None) is not None
+            and x.dtype in (torch.float32, torch.bfloat16) and not conv.weight.requires_grad)
+
+
+def fused_conv_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``relu(conv3x3(x))`` (stride 1, padding 1) as one oneDNN call (:func:`conv_relu_fusable`)."""
+    return torch.ops.mkldnn._convolution_pointwise(x, weight, bias, [1, 1], [1, 1], [1, 1], 1,
+                                                   "relu", [None], "")
+
+
+def conv_relu_input_grad(g: torch.Tensor, x: torch.Tensor, weight: torch.Tensor,
+                         y: torch.Tensor) -> torch.Tensor:
+    """The gradient to ``x`` of ``y = relu(conv3x3(x, weight))`` for the gradient ``g`` to ``y``."""
+    g = torch.ops.aten.threshold_backward(g, y, 0)
+    return torch.ops.aten.convolution_backward(g, x, weight, None, [1, 1], [1, 1], [1, 1], False,
+                                               [0, 0], 1, [True, False, False])[0]
+
+
 class _ConvReLU(torch.autograd.Function):
     """``relu(conv3x3(x, weight, bias))`` with the ReLU fused into oneDNN's convolution (one pass
     over the output instead of two); the backward gives the input's gradient only (the
@@ -267,27 +289,21 @@ class _ConvReLU(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, x, weight, bias):
-        y = torch.ops.mkldnn._convolution_pointwise(x, weight, bias, [1, 1], [1, 1], [1, 1], 1,
-                                                    "relu", [None], "")
+        y = fused_conv_relu(x, weight, bias)
         ctx.save_for_backward(x, weight, y)
         return y
 
     @staticmethod
     def backward(ctx, g):
         x, weight, y = ctx.saved_tensors
-        g = torch.ops.aten.threshold_backward(g, y, 0)
-        gx = torch.ops.aten.convolution_backward(g, x, weight, None, [1, 1], [1, 1], [1, 1], False,
-                                                 [0, 0], 1, [True, False, False])[0]
-        return gx, None, None
+        return conv_relu_input_grad(g, x, weight, y), None, None
 
 
 def conv_relu(conv: nn.Conv2d, x: torch.Tensor, fuse: bool = True) -> torch.Tensor:
     """``relu(conv(x))`` for a frozen 3x3 convolution (stride 1, padding 1): with ``fuse``, fused
     on CPUs where PyTorch has oneDNN's fused convolution (measured faster, ``bench/fit_speed.py``),
     the two calls elsewhere."""
-    fused = getattr(torch.ops.mkldnn, "_convolution_pointwise", None) \
-        if fuse and x.device.type == "cpu" and torch.backends.mkldnn.is_available() else None
-    if fused is None or x.dtype not in (torch.float32, torch.bfloat16) or conv.weight.requires_grad:
+    if not conv_relu_fusable(conv, x, fuse):
         return F.relu(conv(x), inplace=True)
     return _ConvReLU.apply(x, conv.weight, conv.bias)
 
@@ -345,31 +361,39 @@ class VGGFeatures(nn.Module):
     def _pool(self, x: torch.Tensor) -> torch.Tensor:
         return F.max_pool2d(x, 2) if self.pool == "max" else F.avg_pool2d(x, 2)
 
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+    def forward(self, x: torch.Tensor, tap=None) -> list[torch.Tensor]:
         """Features of images.
 
         Args:
             x: ``[N, 3, H, W]`` gamma-encoded RGB in [0, 1].
+            tap: optional ``tap(k, conv, x)`` returning ``relu(conv(x))`` for the ``k``-th
+                returned layer (0-3), called in place of :func:`conv_relu` there: a loss can
+                compute its own term inside that layer (``mgan_training.fit.loss``).
 
         Returns:
             ``[relu1_1, relu1_2, relu3_2, relu4_2]``.
         """
         if x.ndim != 4 or x.shape[1] != 3:
             raise ModelError(f"VGG input must be [N, 3, H, W], got {list(x.shape)}")
+
+        def cr(conv, x, k=None):
+            if tap is not None and k is not None:
+                return tap(k, conv, x)
+            return conv_relu(conv, x, self.fuse_relu)
         x = self.normalize(x)
-        r11 = conv_relu(self.conv1_1, x, self.fuse_relu)
-        r12 = conv_relu(self.conv1_2, r11, self.fuse_relu)
+        r11 = cr(self.conv1_1, x, 0)
+        r12 = cr(self.conv1_2, r11, 1)
         x = self._pool(r12)
-        x = conv_relu(self.conv2_1, x, self.fuse_relu)
-        x = conv_relu(self.conv2_2, x, self.fuse_relu)
+        x = cr(self.conv2_1, x)
+        x = cr(self.conv2_2, x)
         x = self._pool(x)
-        x = conv_relu(self.conv3_1, x, self.fuse_relu)
-        r32 = conv_relu(self.conv3_2, x, self.fuse_relu)
-        x = conv_relu(self.conv3_3, r32, self.fuse_relu)
-        x = conv_relu(self.conv3_4, x, self.fuse_relu)
+        x = cr(self.conv3_1, x)
+        r32 = cr(self.conv3_2, x, 2)
+        x = cr(self.conv3_3, r32)
+        x = cr(self.conv3_4, x)
         x = self._pool(x)
-        x = conv_relu(self.conv4_1, x, self.fuse_relu)
-        r42 = conv_relu(self.conv4_2, x, self.fuse_relu)
+        x = cr(self.conv4_1, x)
+        r42 = cr(self.conv4_2, x, 3)
         return [r11, r12, r32, r42]
 
 

@@ -17,7 +17,14 @@ from ..device import (
     precision_dtype,
 )
 from ..render import normal_from_xy, render_flash
-from ..vgg import DEFAULT_FEATURE_WEIGHTS
+from ..vgg import (
+    DEFAULT_FEATURE_WEIGHTS,
+    VGGFeatures,
+    conv_relu,
+    conv_relu_fusable,
+    conv_relu_input_grad,
+    fused_conv_relu,
+)
 from .config import MAP_NAMES, Views
 from .engine import _t
 
@@ -67,6 +74,47 @@ def render_views(maps: torch.Tensor, views: Views, clamps: M.Clamps) -> torch.Te
                         geometry=views.geometry(s))
 
 
+def _distance(f: torch.Tensor, t: torch.Tensor, s: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(d, sums)``: ``d = f - t`` per start block of ``f [S·V, ...]`` (``t [V, ...]``), in
+    ``f``'s dtype and memory layout, and ``sums [S]`` float32 of ``d²`` per start."""
+    v = t.shape[0]
+    if s == 1:
+        d = f - t
+    else:
+        d = torch.empty_like(f)
+        for i in range(s):
+            torch.sub(f[i * v:(i + 1) * v], t, out=d[i * v:(i + 1) * v])
+    return d, torch.stack([sum_of_squares(d[i * v:(i + 1) * v]) for i in range(s)])
+
+
+def _distance_grad(g: torch.Tensor | None, d: torch.Tensor, g_sums: torch.Tensor | None,
+                   s: int) -> torch.Tensor | None:
+    """``g + 2 g_sums[i] d`` per start block ``i`` (the gradient of :func:`_distance`'s sums
+    added to a gradient ``g`` of ``f`` from elsewhere; either may be None), in ``d``'s layout.
+    On a CPU one pass (``add`` with ``alpha``) instead of a product and an accumulation."""
+    if g_sums is None:
+        return g
+    scale = 2 * g_sums
+    v = d.shape[0] // s
+    if g is None:
+        scale = scale.to(d.dtype)
+        if s == 1:
+            return d * scale[0]
+        out = torch.empty_like(d)
+        for i in range(s):
+            torch.mul(d[i * v:(i + 1) * v], scale[i], out=out[i * v:(i + 1) * v])
+        return out
+    if d.device.type != "cpu":
+        return g + d * scale.to(d.dtype).repeat_interleave(v).reshape(-1, *[1] * (d.ndim - 1))
+    if s == 1:
+        return torch.add(g, d, alpha=float(scale[0]))
+    out = torch.empty_like(d)
+    for i in range(s):
+        torch.add(g[i * v:(i + 1) * v], d[i * v:(i + 1) * v], alpha=float(scale[i]),
+                  out=out[i * v:(i + 1) * v])
+    return out
+
+
 class _SquaredDistance(torch.autograd.Function):
     """Per start ``s``: ``sum((f[s·V:(s+1)·V] - t)²)`` in float32, for features ``f [S·V, ...]``
     and constant targets ``t [V, ...]``, with the backward ``2 g (f - t)`` in ``f``'s own memory
@@ -76,28 +124,40 @@ class _SquaredDistance(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, f, t, s):
-        v = t.shape[0]
-        if s == 1:
-            d = f - t
-        else:
-            d = torch.empty_like(f)
-            for i in range(s):
-                torch.sub(f[i * v:(i + 1) * v], t, out=d[i * v:(i + 1) * v])
+        d, sums = _distance(f, t, s)
         ctx.save_for_backward(d)
         ctx.s = s
-        return torch.stack([sum_of_squares(d[i * v:(i + 1) * v]) for i in range(s)])
+        return sums
 
     @staticmethod
     def backward(ctx, g):
         (d,) = ctx.saved_tensors
-        scale = (2 * g).to(d.dtype)
-        if ctx.s == 1:
-            return d * scale[0], None, None
-        v = d.shape[0] // ctx.s
-        out = torch.empty_like(d)
-        for i in range(ctx.s):
-            torch.mul(d[i * v:(i + 1) * v], scale[i], out=out[i * v:(i + 1) * v])
-        return out, None, None
+        return _distance_grad(None, d, g, ctx.s), None, None
+
+
+class _ConvReLUDistance(torch.autograd.Function):
+    """A VGG layer and its feature term in one: ``y = relu(conv3x3(x))`` (oneDNN's fused call,
+    ``vgg.fused_conv_relu``) and the per-start sums of ``(y - t)²`` (:func:`_distance`). The
+    backward adds the sums' gradient to the gradient of ``y`` from the layers above in one
+    pass (:func:`_distance_grad`) before the ReLU's and the convolution's: autograd would
+    scale ``y - t`` and then accumulate it, two passes over the layer's largest tensors
+    (relu1_1 and relu1_2: ``[V, 64, 256, 256]``). Same values as the separate calls."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, t, s):
+        y = fused_conv_relu(x, weight, bias)
+        d, sums = _distance(y, t, s)
+        ctx.save_for_backward(x, weight, y, d)
+        ctx.s = s
+        ctx.set_materialize_grads(False)
+        return y, sums
+
+    @staticmethod
+    def backward(ctx, g_y, g_sums):
+        x, weight, y, d = ctx.saved_tensors
+        g = _distance_grad(g_y, d, g_sums, ctx.s)
+        gx = None if g is None else conv_relu_input_grad(g, x, weight, y)
+        return gx, None, None, None, None
 
 
 SUM_CHUNK = 4096          # longest chunk of sum_of_squares
@@ -126,6 +186,35 @@ def sum_of_squares(x: torch.Tensor) -> torch.Tensor:
 def squared_distance(f: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """``[S]`` float32 sums ``sum((f_s - t)²)`` of features ``f [S·V, ...]`` against ``t [V, ...]``."""
     return _SquaredDistance.apply(f, t.detach(), f.shape[0] // t.shape[0])
+
+
+def feature_distances(extractor: nn.Module, images: torch.Tensor, targets: Sequence[torch.Tensor],
+                      layer_weights: Sequence[float] | None = None) -> list[torch.Tensor | None]:
+    """:func:`squared_distance` of every feature layer of ``images [S·V, 3, R, R]`` against
+    ``targets`` (each ``[V, ...]``): ``[S]`` per layer, None where ``layer_weights`` is 0.
+
+    With :class:`VGGFeatures` each term is computed inside its layer
+    (:class:`_ConvReLUDistance`, where ``vgg.conv_relu_fusable``), which saves two passes over
+    the layer's output in the backward; other extractors run forward, then the distances.
+    """
+    s = images.shape[0] // targets[0].shape[0]
+    used = [layer_weights is None or float(w) != 0 for w in (layer_weights or [1] * len(targets))]
+    if not isinstance(extractor, VGGFeatures):
+        return [squared_distance(f, t) if u else None
+                for f, t, u in zip(extractor(images), targets, used)]
+    out: list[torch.Tensor | None] = [None] * len(targets)
+
+    def tap(k, conv, x):
+        if not used[k]:
+            return conv_relu(conv, x, extractor.fuse_relu)
+        if conv_relu_fusable(conv, x, extractor.fuse_relu):
+            y, out[k] = _ConvReLUDistance.apply(x, conv.weight, conv.bias, targets[k].detach(), s)
+            return y
+        y = conv_relu(conv, x, extractor.fuse_relu)
+        out[k] = squared_distance(y, targets[k])
+        return y
+    extractor(images, tap=tap)
+    return out
 
 
 class FitLoss:
@@ -172,11 +261,14 @@ class FitLoss:
                 self.targets = [t.detach() for t in self._features(views.images)]
             self.numel = sum(int(t.numel()) for t in self.targets)
 
-    def _features(self, images: torch.Tensor) -> list[torch.Tensor]:
+    def _inputs(self, images: torch.Tensor) -> torch.Tensor:
         images = images.to(self.dtype)
         if self.channels_last:
             images = images.contiguous(memory_format=torch.channels_last)
-        return self.extractor(images)
+        return images
+
+    def _features(self, images: torch.Tensor) -> list[torch.Tensor]:
+        return self.extractor(self._inputs(images))
 
     def feature_subset(self, iteration: int) -> list[int] | None:
         """The views whose features count at ``iteration`` (None: all of them)."""
@@ -211,11 +303,10 @@ class FitLoss:
             targets = [t.index_select(0, idx) for t in self.targets]
             numel = self.numel * len(subset) / v
         feature = torch.zeros_like(pixel)
-        for w, f, t in zip(layer_weights, self._features(renders), targets):
-            if w == 0:
-                continue
-            d = squared_distance(f, t)
-            feature = feature + (float(w) ** 2) * d
+        for w, d in zip(layer_weights, feature_distances(self.extractor, self._inputs(renders),
+                                                         targets, layer_weights)):
+            if d is not None:
+                feature = feature + (float(w) ** 2) * d
         feature = feature / numel
         return self.pixel_weight * pixel + self.feature_weight * feature, pixel, feature
 
