@@ -377,6 +377,7 @@ class ModulatedConv(nn.Module):
             self.noise_strength = nn.Parameter(torch.zeros([]))
         self.weight_gain = 1.0 / math.sqrt(in_channels * kernel_size * kernel_size)
         self._precomputed: tuple[torch.Tensor, torch.Tensor] | None = None  # precompute()
+        self.one_sample_path = True  # precomputed, one sample: _frozen_single (False: unfused)
         if up:
             # FIR after the transposed conv: gain 4 (= up**2), padding 1 on every side.
             self.register_buffer("fir", fir_depthwise(fir_kernel, 4.0, out_channels), persistent=False)
@@ -475,7 +476,8 @@ class ModulatedConv(nn.Module):
         fused_modconv: bool = True,
     ) -> torch.Tensor:
         styles = self.affine(w)  # [N, I]
-        if self._precomputed is not None and not fused_modconv and x.shape[0] == 1:
+        if (self._precomputed is not None and self.one_sample_path and not fused_modconv
+                and x.shape[0] == 1):
             return self._frozen_single(x, styles, noise)
         x = self._fused(x, styles) if fused_modconv else self._unfused(x, styles)
         if self.up:
