@@ -114,6 +114,7 @@ from .loss import (  # noqa: F401
     FitLoss,
     albedo_groups,
     coverage_prior,
+    feature_distances,
     highlight_coverage,
     image_loss,
     map_images,
