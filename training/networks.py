@@ -452,9 +452,9 @@ class ModulatedConv(nn.Module):
         wt, wsq = self._weight_terms()
         x = _channel_affine(x, styles[0], None)
         if self.up:
-            if x.dtype == torch.bfloat16:  # [1, O, 2H+1, 2W+1]
+            if x.dtype == torch.bfloat16 and x.device.type == "cpu":  # [1, O, 2H+1, 2W+1]
                 x = _TransposedConvStride2.apply(x, wt)
-            else:   # fp32: conv_transpose2d is as fast
+            else:   # fp32 (as fast) or a GPU (not measured): conv_transpose2d
                 x = F.conv_transpose2d(x, wt, stride=2)
             x = fir_filter(x, self.fir, self._fir_pad)  # [1, O, 2H, 2W]
         else:
