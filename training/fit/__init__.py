@@ -55,7 +55,10 @@ bf16 copies of their weights (the caller's modules are not changed); W+, noise, 
 state, the renderer and the pixel loss stay float32, and the feature differences are summed in
 float32. bf16 weights are used rather than autocast, which re-casts every weight at every
 call; ``channels_last=True`` (the default) runs both networks on channels_last copies
-(``bench/fit_speed.py`` compares the layouts).
+(``bench/fit_speed.py`` compares the layouts). The generator copy evaluates one start with
+fewer passes over its activations (``networks.ModulatedConv._frozen_single``), and the VGG
+feature terms are computed inside their layers (:func:`feature_distances`); both are the same
+arithmetic as the general code up to rounding (``bench/fit_paths.py`` times them against it).
 """
 
 from __future__ import annotations
