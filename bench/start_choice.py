@@ -14,7 +14,10 @@ materials, rendered at the yellow_box geometry), the
 bundled example and the real captures of ``../shared`` (views 0-6), and reports for each
 warm-up length of ``--at`` the start chosen by ``mgan-fit``'s rule on the first k iterations,
 whether it agrees with the choice at ``--iters``, and its regret: how much higher the chosen
-start's smoothed pixel MSE at ``--iters`` is than the best one's (0 where they agree).
+start's smoothed pixel MSE at ``--iters`` is than the best one's (0 where they agree). Each row
+also has the starts' smoothed pixel MSE at every ``--at`` length (``scores_at``: how far apart
+they were when the choice was made). ``--skip``/``--limit`` run a share of the captures, for
+running shares side by side.
 
 Default model, and whatever feature loss the machine has (the weight-free fallback without a
 VGG-19 file). The CPU model and ISA are printed with the results.
@@ -71,6 +74,8 @@ def main(argv=None) -> int:
     p.add_argument("--procedural", type=int, default=8,
                    help="procedural materials of bench/fit_quality.py (one per family in turn)")
     p.add_argument("--limit", type=int, default=0, help="first N captures only (0: all)")
+    p.add_argument("--skip", type=int, default=0,
+                   help="leave out the first N captures (with --limit: run a share of them)")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -90,6 +95,7 @@ def main(argv=None) -> int:
     cfg = F.FitConfig(iterations=args.iters, select_iterations=args.iters, precision="fp32")
     rows = []
     caps = captures(G.config.resolution, args.procedural)
+    caps = caps[args.skip:]
     if args.limit:
         caps = caps[:args.limit]
     t0 = time.perf_counter()
@@ -102,10 +108,11 @@ def main(argv=None) -> int:
         final, final_scores = choose_start(hist, base.select_window)
         best = min(final_scores.values())
         row = {"capture": name, "chosen_at": {}, "agrees": {}, "regret": {},
-               "smoothed_pixel_mse": final_scores}
+               "smoothed_pixel_mse": final_scores, "scores_at": {}}
         for k in at:
-            chosen, _ = choose_start({s: h[:k] for s, h in hist.items()},
-                                     min(base.select_window, k))
+            chosen, scores = choose_start({s: h[:k] for s, h in hist.items()},
+                                          min(base.select_window, k))
+            row["scores_at"][k] = scores
             row["chosen_at"][k] = chosen
             row["agrees"][k] = chosen == final
             row["regret"][k] = final_scores[chosen] / best - 1.0
