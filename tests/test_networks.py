@@ -339,6 +339,47 @@ def test_precomputed_weights_give_the_same_maps_and_gradients(dtype, channels_la
             assert frozen <= 1.25 * plain + 2e-3, (k, frozen, plain)
 
 
+@pytest.mark.parametrize("demodulate,activation,up,noise", [
+    (True, "lrelu", False, True), (True, "lrelu", True, True), (False, "lrelu", False, True),
+    (False, "lrelu", True, False), (False, "linear", False, False), (True, "linear", True, True)])
+def test_one_sample_path_of_every_layer_kind(demodulate, activation, up, noise):
+    """ModulatedConv's one-sample path of a precomputed copy is taken, and equals the general
+    form in float64 (values and the gradients to the input, the latent and the noise) for every
+    combination of demodulation, activation, up-sampling and noise; a batch-1 input with
+    several latents takes the general form."""
+    import copy
+
+    from mgan_training.networks import ModulatedConv, precompute_weights
+    torch.manual_seed(0)
+    m = ModulatedConv(6, 5, 16, 3, up=up, demodulate=demodulate, activation=activation,
+                      add_noise=noise).double().requires_grad_(False)
+    if noise:
+        m.noise_strength.fill_(0.7)
+    m.bias.normal_()
+    p = precompute_weights(copy.deepcopy(m))
+    r = 10 if up else 5
+    out = []
+    for mod in (m, p):
+        x = torch.randn(1, 6, 5, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+        w = torch.randn(1, 16, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+        nz = torch.randn(1, 1, r, r, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+        x.requires_grad_(True)
+        w.requires_grad_(True)
+        nz.requires_grad_(True)
+        calls = []
+        orig = mod._frozen_single
+        mod._frozen_single = lambda *a, _o=orig, _c=calls: _c.append(1) or _o(*a)
+        y = mod(x, w, nz if noise else None, fused_modconv=False)
+        assert len(calls) == (1 if mod is p else 0)
+        g = torch.autograd.grad(y.square().sum(), [x, w] + ([nz] if noise else []))
+        out.append([y.detach()] + list(g))
+    for a, b in zip(*out):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+    y3 = p(torch.randn(1, 6, 5, 5, dtype=torch.float64), torch.randn(3, 16, dtype=torch.float64),
+           None, fused_modconv=False)
+    assert y3.shape[0] == 3
+
+
 @pytest.mark.parametrize("channels_last", [True, False])
 def test_transposed_conv_as_the_convolution_input_gradient(channels_last):
     """The bf16 fit path's up-sampling convolution: ``conv_transpose2d(x, W, stride=2)`` as the

@@ -461,8 +461,8 @@ class ModulatedConv(nn.Module):
             x = F.conv2d(x, wt, padding=self.kernel_size // 2)  # [1, O, H, W]
         gain = LRELU_GAIN if self.activation == "lrelu" else 1.0
         scale = torch.rsqrt(styles.square() @ wsq + DEMOD_EPS)[0] if self.demodulate else None
-        if scale is not None and gain != 1.0:
-            scale = scale * gain
+        if gain != 1.0:
+            scale = (torch.full_like(self.bias, gain) if scale is None else scale * gain)
         x = _channel_affine(x, scale, self.bias * gain if gain != 1.0 else self.bias)
         if self.add_noise and noise is not None:
             x = x + noise * (self.noise_strength * gain)
@@ -477,7 +477,7 @@ class ModulatedConv(nn.Module):
     ) -> torch.Tensor:
         styles = self.affine(w)  # [N, I]
         if (self._precomputed is not None and self.one_sample_path and not fused_modconv
-                and x.shape[0] == 1):
+                and x.shape[0] == 1 and styles.shape[0] == 1):
             return self._frozen_single(x, styles, noise)
         x = self._fused(x, styles) if fused_modconv else self._unfused(x, styles)
         if self.up:
