@@ -923,7 +923,7 @@ def test_feature_terms_inside_the_vgg_layers_match_the_separate_calls(dtype, sta
     with torch.no_grad():
         targets = net(torch.rand(views, 3, 32, 32, generator=g).to(dtype).contiguous(
             memory_format=torch.channels_last))
-    weights = (0.5, 0.0, 1.0, 2.0)
+    weights = (0.3, 0.0, 1.1, 2.3)        # not powers of two: the one-pass add rounds in bf16
     out = []
     for fused in (False, True):
         x = x0.clone().requires_grad_(True)
@@ -936,7 +936,7 @@ def test_feature_terms_inside_the_vgg_layers_match_the_separate_calls(dtype, sta
             d = [squared_distance(f, t) if w else None for f, t, w in zip(net(x), targets, weights)]
         loss = sum(w * w * t for w, t in zip(weights, d) if t is not None)
         assert loss.shape == (starts,)
-        (loss * torch.arange(1, starts + 1)).sum().backward()
+        (loss * torch.tensor([1.0, 1.7])[:starts]).sum().backward()
         out.append((loss.detach().double(), x.grad.double()))
     tol = 1e-5 if dtype == torch.float32 else 2e-2
     for a, b in zip(*out):
