@@ -277,6 +277,12 @@ def _channel_affine(x: torch.Tensor, scale: torch.Tensor | None,
                         None if shift is None else shift.to(stat), False, 0.0, 0.0)
 
 
+def _demodulation(styles: torch.Tensor, wsq: torch.Tensor) -> torch.Tensor:
+    """The unfused form's demodulation coefficients ``[N, O]`` from the styles ``[N, I]`` and
+    ``wsq [I, O] = sum_kk W[o, i]²``: ``sum_{i,k,k} (W[o,i,k,k] s[n,i])² = sum_i s[n,i]² wsq``."""
+    return torch.rsqrt(styles.square() @ wsq + DEMOD_EPS)
+
+
 class _TransposedConvStride2(torch.autograd.Function):
     """``conv_transpose2d(x, weight, stride=2)`` for a frozen ``weight [I, O, k, k]``, computed
     as the input gradient of the stride-2 convolution with that weight (the same arithmetic:
@@ -436,9 +442,7 @@ class ModulatedConv(nn.Module):
         else:
             x = F.conv2d(x, wt, padding=self.kernel_size // 2)  # [N, O, H, W]
         if self.demodulate:
-            # sum_{i,k,k} (W[o,i,k,k] s[n,i])^2 = sum_i s[n,i]^2 sum_kk W[o,i]^2
-            dcoef = torch.rsqrt(styles.square() @ wsq + DEMOD_EPS)  # [N, O]
-            x = x * dcoef[:, :, None, None]
+            x = x * _demodulation(styles, wsq)[:, :, None, None]
         return x
 
     def _frozen_single(self, x: torch.Tensor, styles: torch.Tensor,
@@ -460,7 +464,7 @@ class ModulatedConv(nn.Module):
         else:
             x = F.conv2d(x, wt, padding=self.kernel_size // 2)  # [1, O, H, W]
         gain = LRELU_GAIN if self.activation == "lrelu" else 1.0
-        scale = torch.rsqrt(styles.square() @ wsq + DEMOD_EPS)[0] if self.demodulate else None
+        scale = _demodulation(styles, wsq)[0] if self.demodulate else None
         if gain != 1.0:
             scale = (torch.full_like(self.bias, gain) if scale is None else scale * gain)
         x = _channel_affine(x, scale, self.bias * gain if gain != 1.0 else self.bias)

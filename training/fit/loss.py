@@ -90,8 +90,8 @@ def _distance(f: torch.Tensor, t: torch.Tensor, s: int) -> tuple[torch.Tensor, t
 def _distance_grad(g: torch.Tensor | None, d: torch.Tensor, g_sums: torch.Tensor | None,
                    s: int) -> torch.Tensor | None:
     """``g + 2 g_sums[i] d`` per start block ``i`` (the gradient of :func:`_distance`'s sums
-    added to a gradient ``g`` of ``f`` from elsewhere; either may be None), in ``d``'s layout.
-    On a CPU one pass (``add`` with ``alpha``) instead of a product and an accumulation."""
+    added to a gradient ``g`` of ``f`` from elsewhere; either may be None), in ``d``'s layout:
+    one pass (``add`` with ``alpha``) instead of a product and an accumulation."""
     if g_sums is None:
         return g
     scale = 2 * g_sums
@@ -104,8 +104,6 @@ def _distance_grad(g: torch.Tensor | None, d: torch.Tensor, g_sums: torch.Tensor
         for i in range(s):
             torch.mul(d[i * v:(i + 1) * v], scale[i], out=out[i * v:(i + 1) * v])
         return out
-    if d.device.type != "cpu":
-        return g + d * scale.to(d.dtype).repeat_interleave(v).reshape(-1, *[1] * (d.ndim - 1))
     if s == 1:
         return torch.add(g, d, alpha=float(scale[0]))
     out = torch.empty_like(d)
@@ -198,7 +196,8 @@ def feature_distances(extractor: nn.Module, images: torch.Tensor, targets: Seque
     the layer's output in the backward; other extractors run forward, then the distances.
     """
     s = images.shape[0] // targets[0].shape[0]
-    used = [layer_weights is None or float(w) != 0 for w in (layer_weights or [1] * len(targets))]
+    used = ([True] * len(targets) if layer_weights is None
+            else [float(w) != 0 for w in layer_weights])
     if not isinstance(extractor, VGGFeatures):
         return [squared_distance(f, t) if u else None
                 for f, t, u in zip(extractor(images), targets, used)]
