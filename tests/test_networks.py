@@ -317,6 +317,21 @@ def test_precomputed_weights_give_the_same_maps_and_gradients(dtype, channels_la
         G = G.to(memory_format=torch.channels_last)
     P = precompute_weights(copy.deepcopy(G))
     assert any(m._precomputed is not None for m in P.modules() if hasattr(m, "_precomputed"))
+    # a channels_last copy runs its layers of at most 16 channels (the 32² ones here) NCHW
+    formats = {(m.in_channels, m.out_channels, m.kernel_size): m._memory_format
+               for m in P.modules() if hasattr(m, "_precomputed")}
+    for (cin, cout, _), f in formats.items():
+        assert f == (torch.channels_last if channels_last and max(cin, cout) > 16
+                     else torch.contiguous_format), (cin, cout, f)
+    if channels_last:
+        assert {torch.channels_last, torch.contiguous_format} <= set(formats.values())
+    seen = []   # each layer's output is in its format (a 1x1 weight's strides could decide it)
+    for m in P.modules():
+        if hasattr(m, "_precomputed"):
+            m.register_forward_hook(lambda mod, args, y: seen.append(
+                (y.is_contiguous(memory_format=mod._memory_format)
+                 and (mod._memory_format == torch.contiguous_format or not y.is_contiguous()),
+                 mod.extra_repr())))
     assert all(float(m.noise_strength) != 0 for m in P.modules() if hasattr(m, "noise_strength"))
     g = torch.Generator().manual_seed(3)
     w = torch.randn(1, G.config.num_ws, G.config.w_dim, generator=g)
@@ -328,6 +343,7 @@ def test_precomputed_weights_give_the_same_maps_and_gradients(dtype, channels_la
         m = M.synthesis(x, nz, fused_modconv=False)
         m.double().square().mean().backward()
         out.append([m.detach().double(), x.grad.double()] + [n.grad.double() for n in nz])
+    assert seen and all(ok for ok, _ in seen), [r for ok, r in seen if not ok]
 
     def rel(a, b):
         return float((a - b).norm() / b.norm())

@@ -383,6 +383,8 @@ class ModulatedConv(nn.Module):
             self.noise_strength = nn.Parameter(torch.zeros([]))
         self.weight_gain = 1.0 / math.sqrt(in_channels * kernel_size * kernel_size)
         self._precomputed: tuple[torch.Tensor, torch.Tensor] | None = None  # precompute()
+        self._memory_format: torch.memory_format | None = None  # precompute(): _frozen_single's
+        self._fir_weight: torch.Tensor | None = None             # precompute(): fir, that format
         self.one_sample_path = True  # precomputed, one sample: _frozen_single (False: unfused)
         if up:
             # FIR after the transposed conv: gain 4 (= up**2), padding 1 on every side.
@@ -424,15 +426,25 @@ class ModulatedConv(nn.Module):
         return wt, wsq
 
     @torch.no_grad()
-    def precompute(self) -> None:
+    def precompute(self, memory_format: torch.memory_format | None = None) -> None:
         """Compute the weight-only terms of the unfused form once, for a copy whose weights will
         not change again (a fit's frozen generator, :func:`precompute_weights`): they are
-        otherwise recomputed, and the transposed weight copied, at every call. Same values."""
+        otherwise recomputed, and the transposed weight copied, at every call. Same values.
+
+        ``memory_format`` (``torch.channels_last`` or ``torch.contiguous_format``; default:
+        the weight's) is the one the one-sample path (:meth:`_frozen_single`) runs this layer
+        in: it converts its input to it."""
         self._precomputed = None
+        if memory_format is None:
+            memory_format = (torch.channels_last if _strictly_channels_last(self.weight)
+                             else torch.contiguous_format)
         wt, wsq = self._weight_terms()
-        self._precomputed = (wt.contiguous(memory_format=torch.channels_last)
-                             if self.weight.is_contiguous(memory_format=torch.channels_last)
-                             else wt.contiguous(), wsq.contiguous())
+        self._memory_format = memory_format
+        # clone, not contiguous: a 1x1 or depthwise weight of a channels_last copy is also
+        # "contiguous", and its strides would still make the convolution's output channels_last
+        self._precomputed = (wt.clone(memory_format=memory_format), wsq.contiguous())
+        if self.up:
+            self._fir_weight = self.fir.clone(memory_format=memory_format)
 
     def _unfused(self, x: torch.Tensor, styles: torch.Tensor) -> torch.Tensor:
         wt, wsq = self._weight_terms()
@@ -454,13 +466,13 @@ class ModulatedConv(nn.Module):
         for ``g > 0``) and the activation in place. Same values as :meth:`forward`'s other path
         up to rounding."""
         wt, wsq = self._weight_terms()
-        x = _channel_affine(x, styles[0], None)
+        x = _channel_affine(x.contiguous(memory_format=self._memory_format), styles[0], None)
         if self.up:
             if x.dtype == torch.bfloat16 and x.device.type == "cpu":  # [1, O, 2H+1, 2W+1]
                 x = _TransposedConvStride2.apply(x, wt)
             else:   # fp32 (as fast) or a GPU (not measured): conv_transpose2d
                 x = F.conv_transpose2d(x, wt, stride=2)
-            x = fir_filter(x, self.fir, self._fir_pad)  # [1, O, 2H, 2W]
+            x = fir_filter(x, self._fir_weight, self._fir_pad)  # [1, O, 2H, 2W]
         else:
             x = F.conv2d(x, wt, padding=self.kernel_size // 2)  # [1, O, H, W]
         gain = LRELU_GAIN if self.activation == "lrelu" else 1.0
@@ -834,14 +846,35 @@ class Discriminator(nn.Module):
         return self.out(x)  # [N, 1]
 
 
-def precompute_weights(module: nn.Module) -> nn.Module:
+# A channels_last CPU copy's layers with at most this many input and output channels run NCHW
+# in the one-sample path: the default model's 256² layers (8 channels) and its 128² ones (16).
+# There, channels_last ran slower on two threads than on one (the per-channel passes, e.g. the
+# batch-norm kernel's backward, split 8 channels badly): the default generator's forward and
+# backward took 59 ms channels_last against 39 ms with this rule (bf16 and fp32 alike, 2
+# threads, Intel Xeon AMX); 47-49 ms either way on one thread. The paper's generator (128 or
+# more channels) is unchanged: NCHW made it slower (260 -> 395 ms for its 128 -> 9 ToRGB).
+NCHW_MAX_CHANNELS = 16
+
+
+def precompute_weights(module: nn.Module, nchw_max_channels: int = NCHW_MAX_CHANNELS) -> nn.Module:
     """Call :meth:`ModulatedConv.precompute` on every modulated convolution of ``module`` (a
     frozen copy that is only evaluated from now on, in its final dtype and memory format) and
-    return it. Training a module after this would use stale weights: only for copies."""
-    for m in module.modules():
-        if isinstance(m, ModulatedConv):
-            m.precompute()
+    return it. Training a module after this would use stale weights: only for copies.
+
+    In a channels_last copy on a CPU, a layer with at most ``nchw_max_channels`` input and
+    output channels runs NCHW in the one-sample path (:data:`NCHW_MAX_CHANNELS`)."""
+    convs = [m for m in module.modules() if isinstance(m, ModulatedConv)]
+    # the copy's format, from its 3x3 weights (a 1x1 weight's strides fit both formats)
+    cl = any(_strictly_channels_last(m.weight) for m in convs)
+    for m in convs:
+        small = (m.weight.device.type == "cpu"
+                 and max(m.in_channels, m.out_channels) <= nchw_max_channels)
+        m.precompute(torch.channels_last if cl and not small else torch.contiguous_format)
     return module
+
+
+def _strictly_channels_last(t: torch.Tensor) -> bool:
+    return t.is_contiguous(memory_format=torch.channels_last) and not t.is_contiguous()
 
 
 def count_parameters(module: nn.Module) -> int:
