@@ -67,11 +67,11 @@ def upsample_maps(maps: np.ndarray, resolution: int) -> np.ndarray:
 
 def render_views(maps: torch.Tensor, views: Views, clamps: M.Clamps) -> torch.Tensor:
     """Render ``S`` materials ``[S, 9, R, R]`` at every view: ``[S * V, 3, R, R]`` (start-major)."""
-    s, v = maps.shape[0], len(views)
-    if s > 1:
-        maps = maps.repeat_interleave(v, 0)
-    return render_flash(maps, None, None, views.light_power, views.image_size, clamps=clamps,
-                        geometry=views.geometry(s))
+    # each material broadcast over the views (decoding S·V repeated maps cost V times more)
+    g = views.geometry(1)
+    out = [render_flash(maps[i:i + 1], None, None, views.light_power, views.image_size,
+                        clamps=clamps, geometry=g) for i in range(maps.shape[0])]
+    return out[0] if len(out) == 1 else torch.cat(out)
 
 
 def _distance(f: torch.Tensor, t: torch.Tensor, s: int) -> tuple[torch.Tensor, torch.Tensor]:
