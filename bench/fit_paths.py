@@ -1,6 +1,7 @@
 """The fit's fast paths against the general ones, alternating in one process; prints JSON.
 
     python bench/fit_paths.py [--precisions fp32,bf16] [--views 9] [--threads N] [--rounds 8]
+                              [--model paper|CHECKPOINT]
 
 A fit evaluates a frozen copy of the generator for one start at a time and the VGG-19 feature
 loss against fixed targets, and takes faster paths for both than the general code:
@@ -12,7 +13,11 @@ loss against fixed targets, and takes faster paths for both than the general cod
   gradient); ``precomputed``: that copy with ``one_sample_path`` off (the weight terms
   precomputed, the unfused form per layer: the fit before the one-sample path); ``general``:
   the same weights in the same dtype and memory format without precomputation
-  (``device.model_copy``: the unfused form that training and export use).
+  (``device.model_copy``: the unfused form that training and export use);
+  ``all_channels_last``: the fit's copy with every layer channels_last (before the layers of at
+  most ``networks.NCHW_MAX_CHANNELS`` channels ran NCHW; the same as ``fast`` for the paper's
+  generator, whose layers all have more). ``--model models/default/model.pt`` times the
+  default model instead of the paper-size one.
 * ``features``: VGG-19 to relu4_2 on ``--views`` views at 256², forward and input gradient of
   the four feature terms. ``fast``: ``fit.loss.feature_distances`` (each term inside its layer,
   its gradient added in one pass); ``general``: the features, then ``squared_distance``.
@@ -39,11 +44,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fit_speed import _vgg  # noqa: E402
 
 from mgan_runtime.sysinfo import cpu_info, retain_freed_memory  # noqa: E402
+from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint  # noqa: E402
 from mgan_training.device import model_copy, precision_dtype  # noqa: E402
 from mgan_training.fit import mean_latent  # noqa: E402
 from mgan_training.fit.engine import generator_copy  # noqa: E402
 from mgan_training.fit.loss import feature_distances, squared_distance  # noqa: E402
-from mgan_training.networks import Generator, GeneratorConfig  # noqa: E402
+from mgan_training.networks import Generator, GeneratorConfig, precompute_weights  # noqa: E402
 
 
 def _alternate(fns: dict, rounds: int) -> dict:
@@ -75,7 +81,8 @@ def generator_paths(G, precision: str, rounds: int) -> dict:
         if hasattr(m, "one_sample_path"):
             m.one_sample_path = False
     copies = {"fast": generator_copy(G, precision, True), "precomputed": pre,
-              "general": model_copy(G, precision, True)}
+              "general": model_copy(G, precision, True),
+              "all_channels_last": precompute_weights(model_copy(G, precision, True), 0)}
 
     def run(M):
         def f():
@@ -112,12 +119,18 @@ def main(argv=None) -> int:
     p.add_argument("--views", type=int, default=9)
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--rounds", type=int, default=8)
+    p.add_argument("--model", default="paper",
+                   help="paper (the paper's generator, random weights) or a checkpoint path "
+                        "(models/default/model.pt: the default model)")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     allocator = retain_freed_memory()
     torch.manual_seed(0)
-    G = Generator(GeneratorConfig()).requires_grad_(False)
+    if args.model == "paper":
+        G = Generator(GeneratorConfig()).requires_grad_(False)
+    else:
+        G = generator_from_checkpoint(load_checkpoint(args.model)).eval().requires_grad_(False)
     vgg = _vgg()
     results = []
     for prec in [s for s in args.precisions.split(",") if s]:
@@ -128,7 +141,8 @@ def main(argv=None) -> int:
     print(json.dumps({"benchmark": "fit_paths",
                       "machine": {"cpu": cpu_info(), "threads": torch.get_num_threads(),
                                   "allocator": allocator, "torch": torch.__version__},
-                      "setup": {"views": args.views, "rounds": args.rounds},
+                      "setup": {"views": args.views, "rounds": args.rounds,
+                                "model": args.model},
                       "results": results}, indent=2))
     return 0
 
