@@ -196,3 +196,27 @@ def test_precomputed_geometry_gives_the_same_image(rng):
     a = TR.render_flash(torch.from_numpy(maps), None, None, power, size, geometry=tgeo)
     b = TR.render_flash(torch.from_numpy(maps), cam, light, power, size)
     torch.testing.assert_close(a, b)
+
+
+def test_torch_gamma_encoding_and_its_one_pass_gradient():
+    """``gamma_encode`` is ``clamp(L, OUT_MIN, 1) ** (1 / 2.2)``, and its backward equals
+    autograd's through clamp and pow: zero where the clamp clips (below OUT_MIN, above 1),
+    passing at the bounds themselves as clamp's does; a second derivative raises rather than
+    being wrong."""
+    from mgan_runtime.render import OUT_MIN
+    x = torch.tensor([-1.0, 0.0, OUT_MIN / 2, OUT_MIN, 1e-3, 0.2, 0.7, 1.0, 1.0 + 1e-9, 3.0],
+                     dtype=torch.float64)
+    a = x.clone().requires_grad_(True)
+    b = x.clone().requires_grad_(True)
+    ya = TR.gamma_encode(a)
+    yb = b.clamp(OUT_MIN, 1.0) ** (1 / M.GAMMA)
+    torch.testing.assert_close(ya, yb, rtol=0, atol=0)
+    g = torch.linspace(0.5, 2.0, len(x), dtype=torch.float64)
+    ya.backward(g)
+    yb.backward(g)
+    torch.testing.assert_close(a.grad, b.grad, rtol=1e-12, atol=0)
+    assert a.grad[0] == 0 and a.grad[-1] == 0 and a.grad[3] > 0 and a.grad[7] > 0
+    c = torch.full((3,), 0.3, dtype=torch.float64, requires_grad=True)
+    (gc,) = torch.autograd.grad(TR.gamma_encode(c).sum(), c, create_graph=True)
+    with pytest.raises(RuntimeError):
+        gc.sum().backward()

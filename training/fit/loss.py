@@ -167,17 +167,19 @@ def sum_of_squares(x: torch.Tensor) -> torch.Tensor:
     ``SUM_CHUNK`` elements (at least ``SUM_MIN_CHUNKS`` of them) in ``x``'s dtype, accumulated in
     float32 inside each, then their squares summed in float32; small tensors in float32.
     Measured 7x faster on a bf16 ``[9, 64, 256, 256]`` than ``vector_norm(x, dtype=float32)``
-    (which makes a float32 copy) and closer to the float64 sum (3e-5 against 2e-3 relative)."""
+    (which makes a float32 copy) and closer to the float64 sum (3e-5 against 2e-3 relative).
+    A float64 tensor is summed in float64."""
     if x.ndim == 4 and x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous():
         x = x.permute(0, 2, 3, 1)                 # memory order: reshape below is then a view
+    acc = torch.float64 if x.dtype == torch.float64 else torch.float32   # float64 stays float64
     flat = x.reshape(-1)
     size = min(SUM_CHUNK, flat.numel() // SUM_MIN_CHUNKS)
     if size < 16:
-        return flat.float().square().sum()
+        return flat.to(acc).square().sum()
     n = flat.numel() // size * size
-    total = torch.linalg.vector_norm(flat[:n].view(-1, size), dim=1).float().square().sum()
+    total = torch.linalg.vector_norm(flat[:n].view(-1, size), dim=1).to(acc).square().sum()
     if n < flat.numel():
-        total = total + flat[n:].float().square().sum()
+        total = total + flat[n:].to(acc).square().sum()
     return total
 
 
@@ -290,7 +292,8 @@ class FitLoss:
         v = len(self.views)
         s = renders.shape[0] // v
         photos = self.views.images
-        pixel = (renders.reshape(s, v, *photos.shape[1:]) - photos).square().mean(dim=(1, 2, 3, 4))
+        # per start: the mean of (render - photo)² (:func:`squared_distance`: one pass back)
+        pixel = squared_distance(renders, photos) / photos.numel()
         if self.extractor is None:
             return self.pixel_weight * pixel, pixel, torch.zeros_like(pixel)
         subset = self.feature_subset(iteration)
