@@ -627,6 +627,15 @@ def test_cli_resume_continues(files, tmp_path, capsys):
     assert load_latent(out / "synth" / "latent.npz").extra["fit_iterations"] == 18
     code, stdout, _ = run_cli(base + ["--iters", 18, "--resume"], capsys)
     assert code == 0 and "already fitted" in stdout
+    # killed after report.json but before its last file (the viewer): the folder is marked
+    # incomplete and a resume must finish it, not skip it as already fitted
+    from mgan_runtime.outputs import begin_incomplete, state_of
+    (out / "synth" / "index.html").unlink()
+    begin_incomplete(out / "synth", "mgan-fit", "resume")
+    assert state_of(out / "synth") == "incomplete"
+    code, stdout, err = run_cli(base + ["--iters", 18, "--resume"], capsys)
+    assert code == 0 and "already fitted" not in stdout, err
+    assert state_of(out / "synth") == "complete" and (out / "synth" / "index.html").is_file()
 
 
 def test_cli_nan_stops_with_one_line_and_keeps_the_best(files, tmp_path, capsys, monkeypatch):

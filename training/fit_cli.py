@@ -70,7 +70,13 @@ from mgan_runtime.errors import CaptureError, MganError
 from mgan_runtime.fileio import jsonable, read_json, write_image, write_json
 from mgan_runtime.latent import Latent, clamps_extra, save_latent
 from mgan_runtime.mapio import load_maps, maps_to_images
-from mgan_runtime.outputs import begin_incomplete, check_target, files_under, finish_incomplete
+from mgan_runtime.outputs import (
+    begin_incomplete,
+    check_target,
+    files_under,
+    finish_incomplete,
+    state_of,
+)
 from mgan_runtime.preview import image_grid
 from mgan_runtime.sysinfo import cpu_info, retain_freed_memory
 
@@ -565,7 +571,10 @@ def _prepare_jobs(args, resolution: int) -> list[_Job]:
                 rep = out / "report.json"
                 if rep.is_file():
                     prev = read_json(rep, MganError)
-                    if prev.get("status") == "done" and job.resume.iteration >= args.iters:
+                    # only a complete output is skipped: a run killed after its report but
+                    # before its last file left the folder marked incomplete, and is redone
+                    if (prev.get("status") == "done" and job.resume.iteration >= args.iters
+                            and state_of(out) == "complete"):
                         job.skip = f"already fitted ({job.resume.iteration} iterations)"
         jobs.append(job)
     return jobs
