@@ -1,7 +1,8 @@
 """Torch GGX flash renderer: the differentiable twin of ``mgan_runtime.render``.
 
 Same model, functions and signatures as the numpy reference (see its docstring for the
-formulas); gradients come from autograd, in float32 or float64, on any device. Constants and
+formulas); gradients come from autograd (the gamma encoding's backward is written out,
+:func:`gamma_encode`), in float32 or float64, on any device. Constants and
 the channel layout are imported from the runtime so that both sides share one definition.
 """
 
