@@ -446,6 +446,12 @@ class ModulatedConv(nn.Module):
         if self.up:
             self._fir_weight = self.fir.clone(memory_format=memory_format)
 
+    @property
+    def one_sample_ready(self) -> bool:
+        """Whether an unfused call with one input and one latent takes :meth:`_frozen_single`
+        (the weights are precomputed and ``one_sample_path`` is on)."""
+        return self._precomputed is not None and self.one_sample_path
+
     def _unfused(self, x: torch.Tensor, styles: torch.Tensor) -> torch.Tensor:
         wt, wsq = self._weight_terms()
         x = x * styles[:, :, None, None]  # [N, I, H, W]
@@ -492,7 +498,7 @@ class ModulatedConv(nn.Module):
         fused_modconv: bool = True,
     ) -> torch.Tensor:
         styles = self.affine(w)  # [N, I]
-        if (self._precomputed is not None and self.one_sample_path and not fused_modconv
+        if (self.one_sample_ready and not fused_modconv
                 and x.shape[0] == 1 and styles.shape[0] == 1):
             return self._frozen_single(x, styles, noise)
         x = self._fused(x, styles) if fused_modconv else self._unfused(x, styles)

@@ -271,17 +271,13 @@ def _synth(G, w_plus, noise, fused):
     one-sample path (:func:`generator_copy`) are synthesized one at a time: that path is faster
     than the general form at batch S, and the rest of the loss still sees the batch."""
     dt = next(G.parameters()).dtype
-    if w_plus.shape[0] > 1 and not fused and w_plus.device.type == "cpu" and _one_sample(G):
+    if (w_plus.shape[0] > 1 and not fused and w_plus.device.type == "cpu"
+            and G.synthesis.layers[0].one_sample_ready):
         return torch.cat([_synth(G, w_plus[s:s + 1], [n[s:s + 1] if n.shape[0] > 1 else n
                                                       for n in noise], fused)
                           for s in range(w_plus.shape[0])])
     maps = G.synthesis(w_plus.to(dt), [n.to(dt) for n in noise], fused_modconv=fused)
     return maps.float()
-
-
-def _one_sample(G) -> bool:
-    first = G.synthesis.layers[0]
-    return getattr(first, "_precomputed", None) is not None and first.one_sample_path
 
 
 @torch.no_grad()
