@@ -43,9 +43,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from fit_speed import _vgg  # noqa: E402
 
-from mgan_runtime.sysinfo import cpu_info, retain_freed_memory  # noqa: E402
+from mgan_runtime.sysinfo import retain_freed_memory  # noqa: E402
 from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint  # noqa: E402
-from mgan_training.device import model_copy, precision_dtype  # noqa: E402
+from mgan_training.device import cpu_kernels, model_copy, precision_dtype  # noqa: E402
 from mgan_training.fit import mean_latent  # noqa: E402
 from mgan_training.fit.engine import generator_copy  # noqa: E402
 from mgan_training.fit.loss import feature_distances, squared_distance  # noqa: E402
@@ -139,7 +139,7 @@ def main(argv=None) -> int:
                         "features": feature_paths(vgg, prec, args.views, args.rounds)})
         print(json.dumps(results[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"benchmark": "fit_paths",
-                      "machine": {"cpu": cpu_info(), "threads": torch.get_num_threads(),
+                      "machine": {"cpu": cpu_kernels(), "threads": torch.get_num_threads(),
                                   "allocator": allocator, "torch": torch.__version__},
                       "setup": {"views": args.views, "rounds": args.rounds,
                                 "model": args.model},

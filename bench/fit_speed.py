@@ -62,7 +62,8 @@ import torch
 from torch import nn
 
 from mgan_runtime.capture import Capture, grid_views
-from mgan_runtime.sysinfo import cpu_has_native_bf16, cpu_info, free_cores, retain_freed_memory
+from mgan_runtime.sysinfo import cpu_has_native_bf16, free_cores, retain_freed_memory
+from mgan_training.device import cpu_kernels
 from mgan_training.fit import (
     FitConfig,
     Views,
@@ -480,7 +481,7 @@ def main(argv=None) -> int:
     vgg = _vgg().to(device)
     views = _capture(G, device, args.views)
     load0 = os.getloadavg()
-    cpu = cpu_info()
+    cpu = cpu_kernels()
     print(json.dumps({"cpu": cpu, "threads": torch.get_num_threads(), "allocator": allocator}),
           file=sys.stderr, flush=True)
 

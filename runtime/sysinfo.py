@@ -19,6 +19,12 @@ ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx_vnni", "avx512f", "avx
              "avx512vl", "avx512_vnni", "avx512_bf16", "avx512_fp16", "amx_tile", "amx_bf16",
              "amx_int8", "neon", "asimd", "sve")
 NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+# oneDNN (PyTorch's CPU convolutions) uses no instruction set above ONEDNN_MAX_CPU_ISA (older
+# name DNNL_MAX_CPU_ISA) where it is set; these caps leave it no bf16 arithmetic, so bf16 is then
+# emulated even on a CPU with NATIVE_BF16_FLAGS (21x slower than fp32 under AVX2 on an AMX Xeon)
+ONEDNN_ISA_ENV = ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA")
+ONEDNN_CAPS_WITHOUT_BF16 = ("SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE",
+                            "AVX512_CORE_VNNI")
 # glibc mallopt parameters (malloc.h)
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_MAX = -1, -2, -4
 ALLOCATOR_ENV = "MGAN_MALLOC"          # "system" leaves the C allocator as it is
@@ -49,10 +55,19 @@ def cpu_flags() -> set[str]:
     return _flags(_cpuinfo())
 
 
+def native_bf16_flags(flags: set[str] | None = None) -> list[str]:
+    """Which of :data:`NATIVE_BF16_FLAGS` the CPU has (``flags``: default :func:`cpu_flags`),
+    sorted; none where :func:`onednn_isa_cap` keeps oneDNN from using them."""
+    if onednn_isa_cap() in ONEDNN_CAPS_WITHOUT_BF16:
+        return []
+    return sorted((cpu_flags() if flags is None else flags) & set(NATIVE_BF16_FLAGS))
+
+
 def cpu_has_native_bf16() -> bool:
-    """Whether the CPU computes bf16 in hardware (AMX-BF16 or AVX512-BF16). Without them, bf16
-    convolutions are emulated, many times slower than fp32."""
-    return bool(cpu_flags() & set(NATIVE_BF16_FLAGS))
+    """Whether the CPU computes bf16 in hardware (AMX-BF16 or AVX512-BF16) and oneDNN may use
+    it (:func:`native_bf16_flags`). Without, bf16 convolutions are emulated, many times slower
+    than fp32."""
+    return bool(native_bf16_flags())
 
 
 def usable_cores() -> int:
@@ -72,15 +87,31 @@ def usable_cores() -> int:
     return max(1, n)
 
 
+def onednn_isa_cap() -> str | None:
+    """The instruction-set cap that oneDNN obeys (``ONEDNN_MAX_CPU_ISA``, else
+    ``DNNL_MAX_CPU_ISA``; upper case), None where neither is set or it is ``ALL``/``DEFAULT``."""
+    for name in ONEDNN_ISA_ENV:
+        value = os.environ.get(name, "").strip().upper()
+        if value:
+            return None if value in ("ALL", "DEFAULT") else value
+    return None
+
+
 def cpu_info() -> dict:
     """``{"model", "machine", "cores", "usable_cores", "isa"}``: the CPU model name,
     architecture, logical cores, the cores this process may use (:func:`usable_cores`) and
-    which of :data:`ISA_FLAGS` it has (for benchmark output and reports)."""
+    which of :data:`ISA_FLAGS` it has (for benchmark output and reports); with
+    ``"onednn_max_isa"`` added where the convolutions are capped below the CPU's own
+    instruction set (:func:`onednn_isa_cap`), which then decides their speed."""
     info = _cpuinfo()                               # /proc/cpuinfo read once
     model = info.get("model name") or platform.processor() or platform.machine()
     flags = _flags(info)
-    return {"model": model, "machine": platform.machine(), "cores": os.cpu_count() or 1,
-            "usable_cores": usable_cores(), "isa": [f for f in ISA_FLAGS if f in flags]}
+    out = {"model": model, "machine": platform.machine(), "cores": os.cpu_count() or 1,
+           "usable_cores": usable_cores(), "isa": [f for f in ISA_FLAGS if f in flags]}
+    cap = onednn_isa_cap()
+    if cap is not None:
+        out["onednn_max_isa"] = cap
+    return out
 
 
 def _cpu_times() -> tuple[int, int] | None:

@@ -22,9 +22,15 @@ def test_cpu_info_names_model_and_isa():
         assert set(info["isa"]) <= sysinfo.cpu_flags()
 
 
-def test_requested_precisions_pass_and_bad_ones_fail():
+def test_requested_precisions_pass_and_bad_ones_fail(monkeypatch, caplog):
     assert F.choose_precision("fp32", CPU) == ("fp32", "requested")
     assert F.choose_precision("bf16", CPU)[0] == "bf16"
+    monkeypatch.setattr(device, "cpu_flags", lambda: {"avx2", "fma"})
+    precision, why = F.choose_precision("bf16", CPU)     # honoured, with a warning: emulated
+    assert precision == "bf16" and "no native bf16" in why
+    with caplog.at_level("WARNING"):
+        assert F.resolve_precision("bf16", CPU) == "bf16"
+    assert "emulated" in caplog.text
     with pytest.raises(F.MganError, match="precision"):
         F.choose_precision("fp16", CPU)
 
@@ -35,6 +41,66 @@ def test_auto_is_fp32_without_native_bf16(monkeypatch):
     precision, why = F.choose_precision("auto", CPU, 256, lambda p: called.append(p) or 1.0)
     assert precision == "fp32" and "no native bf16" in why
     assert called == []                      # no measurement where bf16 is emulated
+
+
+def test_auto_is_fp32_where_onednn_is_capped_below_bf16(monkeypatch):
+    """ONEDNN_MAX_CPU_ISA=AVX2 on a CPU with AMX: oneDNN then has no bf16 arithmetic (bf16
+    convolutions 21x slower than fp32 on an AMX Xeon), whatever /proc/cpuinfo says."""
+    monkeypatch.setattr(device, "cpu_flags", lambda: {"avx2", "amx_bf16", "avx512_bf16"})
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "avx2")
+    called = []
+    precision, why = F.choose_precision("auto", CPU, 256, lambda p: called.append(p) or 1.0)
+    assert precision == "fp32" and "capped at AVX2" in why and called == []
+    assert sysinfo.cpu_info()["onednn_max_isa"] == "AVX2"
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_AMX")     # a cap that keeps AMX
+    assert F.choose_precision("auto", CPU, 256, {"fp32": 1.0, "bf16": 0.4}.get)[0] == "bf16"
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
+    monkeypatch.setenv("DNNL_MAX_CPU_ISA", "AVX512_CORE")           # the older name
+    assert sysinfo.onednn_isa_cap() == "AVX512_CORE"
+    assert sysinfo.native_bf16_flags({"amx_bf16"}) == []
+    monkeypatch.setenv("DNNL_MAX_CPU_ISA", "ALL")
+    assert sysinfo.onednn_isa_cap() is None and "onednn_max_isa" not in sysinfo.cpu_info()
+    assert sysinfo.native_bf16_flags({"amx_bf16", "avx2"}) == ["amx_bf16"]
+
+
+def test_bf16_features_run_where_onednn_has_no_bf16():
+    """On an AVX2-only CPU (here: oneDNN capped at AVX2) oneDNN's fused bf16 convolution
+    raises; ``--precision bf16`` must still run the VGG feature loss (PyTorch's own bf16
+    path) with the same values as fp32 up to bf16 rounding, and auto must take fp32."""
+    import subprocess
+    import sys
+    code = """
+import torch
+from mgan_training import vgg as V
+from mgan_training import fit as F
+from mgan_training.fit.loss import feature_distances
+assert not V.onednn_bf16_available()
+print(F.choose_precision("auto", torch.device("cpu"), 256)[0])
+state = {k: v for k, v in V.random_vgg_state("caffe", seed=1).items()
+         if k.split(".")[0] in V.USED_CONVS}
+g = torch.Generator().manual_seed(0)
+x0 = torch.rand(2, 3, 32, 32, generator=g)
+t0 = torch.rand(2, 3, 32, 32, generator=g)
+out = []
+for dt in (torch.float32, torch.bfloat16):
+    net = V.VGGFeatures(state, "torchvision").to(dt).to(memory_format=torch.channels_last)
+    x = x0.to(dt).contiguous(memory_format=torch.channels_last).requires_grad_(True)
+    with torch.no_grad():
+        targets = net(t0.to(dt).contiguous(memory_format=torch.channels_last))
+    assert V.conv_relu_fusable(net.conv1_1, x) == (dt == torch.float32)
+    loss = sum(d.sum() for d in feature_distances(net, x, targets))
+    loss.backward()
+    out.append((float(loss), x.grad.double()))
+(l32, g32), (l16, g16) = out
+assert abs(l16 - l32) <= 0.05 * l32, (l16, l32)
+assert float((g16 - g32).norm() / g32.norm()) < 0.1
+print("ok")
+"""
+    env = dict(os.environ, ONEDNN_MAX_CPU_ISA="AVX2", OMP_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.split() == ["fp32", "ok"]
 
 
 def test_auto_measures_and_never_picks_the_slower_path(monkeypatch):

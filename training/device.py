@@ -9,7 +9,15 @@ import torch
 from torch import nn
 
 from mgan_runtime.errors import MganError
-from mgan_runtime.sysinfo import NATIVE_BF16_FLAGS, cpu_flags, cpu_has_native_bf16
+from mgan_runtime.sysinfo import (
+    NATIVE_BF16_FLAGS,
+    ONEDNN_CAPS_WITHOUT_BF16,
+    cpu_flags,
+    cpu_has_native_bf16,
+    cpu_info,
+    native_bf16_flags,
+    onednn_isa_cap,
+)
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +56,10 @@ def choose_precision(precision: str, device: torch.device, resolution: int = 256
     if precision != "auto":
         if precision not in PRECISIONS:
             raise MganError(f"precision must be auto, fp32 or bf16, found {precision!r}")
+        if precision == "bf16" and device.type == "cpu" and not native_bf16_flags(cpu_flags()):
+            return precision, ("requested, but this CPU has no native bf16 (or oneDNN may not use "
+                               "it): emulated, 20x or more slower than fp32 (--precision auto "
+                               "takes fp32 here)")
         return precision, "requested"
     if resolution < BF16_MIN_RESOLUTION:
         return "fp32", (f"working resolution {resolution} < {BF16_MIN_RESOLUTION}: bf16 "
@@ -57,8 +69,12 @@ def choose_precision(precision: str, device: torch.device, resolution: int = 256
             return "fp32", "this CUDA device has no bf16"
         native = f"{torch.cuda.get_device_name(device)} has bf16"
     else:
-        flags = sorted(cpu_flags() & set(NATIVE_BF16_FLAGS))
+        flags = native_bf16_flags(cpu_flags())
         if not flags:
+            cap = onednn_isa_cap()
+            if cap in ONEDNN_CAPS_WITHOUT_BF16 and cpu_flags() & set(NATIVE_BF16_FLAGS):
+                return "fp32", (f"oneDNN is capped at {cap} by the environment, which has no "
+                                f"bf16 arithmetic: bf16 would be emulated, many times slower")
             return "fp32", "this CPU has no native bf16 (no amx_bf16 or avx512_bf16): bf16 " \
                            "would be emulated, many times slower"
         native = f"the CPU has {' and '.join(flags)}"
@@ -76,9 +92,34 @@ def resolve_precision(precision: str, device: torch.device, resolution: int = 25
     """``"auto"`` -> "bf16" or "fp32" by :func:`choose_precision` (the reason is logged);
     "fp32" and "bf16" pass."""
     chosen, reason = choose_precision(precision, device, resolution, probe)
-    if precision == "auto":
-        log.info("precision auto -> %s: %s", chosen, reason)
+    log_precision(precision, chosen, reason)
     return chosen
+
+
+def log_precision(requested: str, chosen: str, reason: str) -> None:
+    """Log :func:`choose_precision`'s decision: "auto" at info level, a requested precision
+    only when it is a bad choice here (a warning)."""
+    if requested == "auto":
+        log.info("precision auto -> %s: %s", chosen, reason)
+    elif reason != "requested":
+        log.warning("--precision %s: %s", chosen, reason)
+
+
+def onednn_bf16_available() -> bool:
+    """Whether oneDNN runs bf16 convolutions on this CPU at all (AVX-512 BW/VL/DQ or
+    AVX-NE-CONVERT, as oneDNN finds it under ``ONEDNN_MAX_CPU_ISA``). An AVX2-only CPU has
+    neither: oneDNN's fused bf16 call raises there, and bf16 goes through PyTorch's slow path."""
+    check = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(check is not None and check())
+
+
+def cpu_kernels() -> dict:
+    """What PyTorch's CPU kernels use here, for reports and benchmarks: :func:`cpu_info` with
+    ``"aten_isa"`` (the vector instruction set ATen's own kernels were dispatched to, e.g.
+    AVX512 or AVX2; ``ATEN_CPU_CAPABILITY`` can lower it) and ``"onednn_bf16"`` (whether oneDNN
+    runs bf16 convolutions at all)."""
+    return {**cpu_info(), "aten_isa": torch.backends.cpu.get_cpu_capability(),
+            "onednn_bf16": onednn_bf16_available()}
 
 
 def precision_dtype(precision: str) -> torch.dtype:

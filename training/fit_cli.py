@@ -78,7 +78,9 @@ from mgan_runtime.outputs import (
     state_of,
 )
 from mgan_runtime.preview import image_grid
-from mgan_runtime.sysinfo import cpu_info, retain_freed_memory
+from mgan_runtime.sysinfo import retain_freed_memory
+
+from .device import cpu_kernels
 
 # the inputs and the fit-state file live in the fit package; their names stay importable here
 from .fit.inputs import (  # noqa: F401
@@ -377,7 +379,7 @@ def _fit_one(ctx: _Context, job: _Job) -> tuple[int, str]:
         "seconds_per_iteration": report["stages"][0]["seconds_per_iteration"],
         "device": str(ctx.device), "precision": ctx.precision,
         "precision_reason": ctx.precision_reason, "torch": torch.__version__,
-        "threads": torch.get_num_threads(), "cpu": cpu_info(), "allocator": ctx.allocator,
+        "threads": torch.get_num_threads(), "cpu": cpu_kernels(), "allocator": ctx.allocator,
         "rank": ctx.rank,
     })
     write_json(out / "report.json", jsonable(report))
@@ -628,8 +630,7 @@ def _run(args) -> int:
         if G is not None and args.precision == "auto" else None
     ctx.precision, ctx.precision_reason = F.choose_precision(args.precision, device, resolution,
                                                              probe)
-    if args.precision == "auto":
-        log.info("precision auto -> %s: %s", ctx.precision, ctx.precision_reason)
+    F.log_precision(args.precision, ctx.precision, ctx.precision_reason)
     with _sigint_to(ctx.abort, quiet=args.quiet):
         if G is not None:
             names = ["mean"] if args.embed or args.init_maps or args.init == "mean" else \

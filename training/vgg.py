@@ -61,6 +61,8 @@ from torch import nn
 
 from mgan_runtime.errors import ModelError
 
+from .device import onednn_bf16_available
+
 log = logging.getLogger(__name__)
 
 FEATURE_LAYERS = ("relu1_1", "relu1_2", "relu3_2", "relu4_2")
@@ -262,10 +264,13 @@ def random_vgg_state(layout: str, seed: int = 0, classifier: bool = False) -> di
 
 def conv_relu_fusable(conv: nn.Conv2d, x: torch.Tensor, fuse: bool = True) -> bool:
     """Whether :func:`conv_relu` takes oneDNN's fused path for ``conv`` and ``x``: a CPU with
-    PyTorch's fused convolution, float32 or bf16, a frozen convolution."""
+    PyTorch's fused convolution, float32 or bf16 (where oneDNN runs bf16:
+    :func:`onednn_bf16_available`), a frozen convolution."""
     return (fuse and x.device.type == "cpu" and torch.backends.mkldnn.is_available()
             and getattr(torch.ops.mkldnn, "_convolution_pointwise", None) is not None
-            and x.dtype in (torch.float32, torch.bfloat16) and not conv.weight.requires_grad)
+            and (x.dtype == torch.float32
+                 or (x.dtype == torch.bfloat16 and onednn_bf16_available()))
+            and not conv.weight.requires_grad)
 
 
 def fused_conv_relu(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:

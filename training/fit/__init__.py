@@ -71,6 +71,7 @@ from ..device import (  # noqa: F401
     PRECISIONS,
     choose_precision,
     cpu_has_fast_bf16,
+    log_precision,
     model_copy,
     precision_dtype,
     resolve_device,
