@@ -23,6 +23,9 @@ NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 # name DNNL_MAX_CPU_ISA) where it is set; these caps leave it no bf16 arithmetic, so bf16 is then
 # emulated even on a CPU with NATIVE_BF16_FLAGS (21x slower than fp32 under AVX2 on an AMX Xeon)
 ONEDNN_ISA_ENV = ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA")
+# the variables that cap the kernels' instruction set: oneDNN's, MKL's (matrix products) and
+# ATen's own vector kernels (all three set to AVX2 make an AVX-512 CPU run an AVX2 CPU's code)
+ISA_CAP_ENV = ONEDNN_ISA_ENV + ("MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY")
 ONEDNN_CAPS_WITHOUT_BF16 = ("SSE41", "AVX", "AVX2", "AVX2_VNNI", "AVX2_VNNI_2", "AVX512_CORE",
                             "AVX512_CORE_VNNI")
 # glibc mallopt parameters (malloc.h)
@@ -100,17 +103,17 @@ def onednn_isa_cap() -> str | None:
 def cpu_info() -> dict:
     """``{"model", "machine", "cores", "usable_cores", "isa"}``: the CPU model name,
     architecture, logical cores, the cores this process may use (:func:`usable_cores`) and
-    which of :data:`ISA_FLAGS` it has (for benchmark output and reports); with
-    ``"onednn_max_isa"`` added where the convolutions are capped below the CPU's own
-    instruction set (:func:`onednn_isa_cap`), which then decides their speed."""
+    which of :data:`ISA_FLAGS` it has (for benchmark output and reports); with ``"isa_caps"``
+    added where the environment caps the libraries' kernels below the CPU's own instruction set
+    (:data:`ISA_CAP_ENV` that are set, with their values), which then decides their speed."""
     info = _cpuinfo()                               # /proc/cpuinfo read once
     model = info.get("model name") or platform.processor() or platform.machine()
     flags = _flags(info)
     out = {"model": model, "machine": platform.machine(), "cores": os.cpu_count() or 1,
            "usable_cores": usable_cores(), "isa": [f for f in ISA_FLAGS if f in flags]}
-    cap = onednn_isa_cap()
-    if cap is not None:
-        out["onednn_max_isa"] = cap
+    caps = {k: os.environ[k] for k in ISA_CAP_ENV if os.environ.get(k, "").strip()}
+    if caps:
+        out["isa_caps"] = caps
     return out
 
 

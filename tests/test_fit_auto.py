@@ -51,7 +51,7 @@ def test_auto_is_fp32_where_onednn_is_capped_below_bf16(monkeypatch):
     called = []
     precision, why = F.choose_precision("auto", CPU, 256, lambda p: called.append(p) or 1.0)
     assert precision == "fp32" and "capped at AVX2" in why and called == []
-    assert sysinfo.cpu_info()["onednn_max_isa"] == "AVX2"
+    assert sysinfo.cpu_info()["isa_caps"]["ONEDNN_MAX_CPU_ISA"] == "avx2"
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_AMX")     # a cap that keeps AMX
     assert F.choose_precision("auto", CPU, 256, {"fp32": 1.0, "bf16": 0.4}.get)[0] == "bf16"
     monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
@@ -59,7 +59,7 @@ def test_auto_is_fp32_where_onednn_is_capped_below_bf16(monkeypatch):
     assert sysinfo.onednn_isa_cap() == "AVX512_CORE"
     assert sysinfo.native_bf16_flags({"amx_bf16"}) == []
     monkeypatch.setenv("DNNL_MAX_CPU_ISA", "ALL")
-    assert sysinfo.onednn_isa_cap() is None and "onednn_max_isa" not in sysinfo.cpu_info()
+    assert sysinfo.onednn_isa_cap() is None
     assert sysinfo.native_bf16_flags({"amx_bf16", "avx2"}) == ["amx_bf16"]
 
 
