@@ -21,7 +21,8 @@ ISA_FLAGS = ("sse4_2", "avx", "avx2", "fma", "f16c", "avx_vnni", "avx512f", "avx
 NATIVE_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 # oneDNN (PyTorch's CPU convolutions) uses no instruction set above ONEDNN_MAX_CPU_ISA (older
 # name DNNL_MAX_CPU_ISA) where it is set; these caps leave it no bf16 arithmetic, so bf16 is then
-# emulated even on a CPU with NATIVE_BF16_FLAGS (21x slower than fp32 under AVX2 on an AMX Xeon)
+# emulated even on a CPU with NATIVE_BF16_FLAGS (a fit iteration 23x slower than fp32 under AVX2
+# on an AMX Xeon)
 ONEDNN_ISA_ENV = ("ONEDNN_MAX_CPU_ISA", "DNNL_MAX_CPU_ISA")
 # the variables that cap the kernels' instruction set: oneDNN's, MKL's (matrix products) and
 # ATen's own vector kernels (all three set to AVX2 make an AVX-512 CPU run an AVX2 CPU's code)

@@ -45,7 +45,8 @@ def test_auto_is_fp32_without_native_bf16(monkeypatch):
 
 def test_auto_is_fp32_where_onednn_is_capped_below_bf16(monkeypatch):
     """ONEDNN_MAX_CPU_ISA=AVX2 on a CPU with AMX: oneDNN then has no bf16 arithmetic (bf16
-    convolutions 21x slower than fp32 on an AMX Xeon), whatever /proc/cpuinfo says."""
+    convolutions 8x and a fit iteration 23x slower than fp32 on an AMX Xeon), whatever
+    /proc/cpuinfo says."""
     monkeypatch.setattr(device, "cpu_flags", lambda: {"avx2", "amx_bf16", "avx512_bf16"})
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "avx2")
     called = []
