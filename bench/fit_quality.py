@@ -1,6 +1,7 @@
 """Fitting quality against ground truth: GAN prior vs per-pixel baseline; prints JSON.
 
     python bench/fit_quality.py [--model CKPT] [--iters 2000] [--refine N] [--vgg FILE] [--pictures DIR]
+    python bench/fit_quality.py --feature-views 3 --no-baseline --vgg FILE   # the cheaper schedule
     python bench/fit_quality.py --merge A.json B.json
     python bench/fit_quality.py --study fallback      # effect of the weight-free feature term
 
@@ -21,6 +22,11 @@ and ``--prior none`` (per-pixel Adam, the classic baseline, with the same loss a
 ``--iters`` + N iterations) in the same run. The real yellow_box capture is fitted the same way
 (held-out RMSE only: it has no ground truth).
 
+``--feature-views K`` also fits "gan-fvK", the latent fit with ``mgan-fit``'s opt-in cheaper
+schedule (the feature loss of K views per iteration, in turn), from the same starts, and reports
+``feature_views_over_exact``: its mean held-out and map RMSE over the exact loss's "gan" (kept
+only if the held-out ratio is at most 1.03). ``--no-baseline`` leaves out the per-pixel fits.
+
 ``--pictures DIR`` writes one sheet per material (held-out photos, then ground truth and each
 method's maps with its held-out renders). ``--merge A.json B.json`` combines runs over disjoint
 materials with the same model and setup (for example one process per core).
@@ -38,6 +44,7 @@ held-out RMSE of each.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -139,9 +146,18 @@ def fit_both(cap: Capture, ctx: dict) -> dict:
             out[name] = {"maps": rr.maps, "status": rr.status,
                          "seconds": out["gan"]["seconds"] + extra + time.perf_counter() - t,
                          **({"chosen": chosen} if name == "gan+refine" else {})}
-    t = time.perf_counter()
-    p = F.fit_pixels(views, ctx["pixel_cfg"], ctx["extractor"])
-    out["none"] = {"maps": p.maps, "seconds": time.perf_counter() - t, "status": p.status}
+    k = ctx.get("feature_views", 0)
+    if k:
+        # the opt-in cheaper schedule (mgan-fit --feature-views K) from the same starts
+        t = time.perf_counter()
+        rk = F.fit_latent(ctx["G"], views, dataclasses.replace(ctx["fit_cfg"], feature_views=k),
+                          ctx["extractor"], ctx["starts"])
+        out[f"gan-fv{k}"] = {"maps": rk.maps, "seconds": time.perf_counter() - t,
+                             "start": rk.start, "status": rk.status}
+    if ctx.get("baseline", True):
+        t = time.perf_counter()
+        p = F.fit_pixels(views, ctx["pixel_cfg"], ctx["extractor"])
+        out["none"] = {"maps": p.maps, "seconds": time.perf_counter() - t, "status": p.status}
     return out
 
 
@@ -168,7 +184,8 @@ def benchmark(args) -> dict:
            "fit_cfg": F.FitConfig(iterations=args.iters, precision=precision,
                                   select_iterations=min(80, max(1, args.iters // 4))),
            "pixel_cfg": F.PixelFitConfig(iterations=args.iters + args.refine, precision=precision),
-           "refine": args.refine, "plain_refine": args.plain_refine}
+           "refine": args.refine, "plain_refine": args.plain_refine,
+           "feature_views": args.feature_views, "baseline": not args.no_baseline}
     geo = yellow_box_geometry()
     n_proc = args.procedural
     library = [a for a in args.library.split(",") if a] if args.library is not None \
@@ -209,6 +226,7 @@ def benchmark(args) -> dict:
         "setup": {"geometry": "yellow_box calibration (optim_latent_256.json), 9 views",
                   "fitted_views": FIT_VIEWS, "holdout_views": HOLDOUT, "iterations": args.iters,
                   "refine_iterations": args.refine, "baseline_iterations": args.iters + args.refine,
+                  "feature_views": args.feature_views,
                   "resolution": res, "precision": precision, "device": str(device),
                   "procedural_seeds": f"[{BENCH_SEED[0]}, {BENCH_SEED[1]}, i]",
                   "map_rmse": "RMSE of the encoded map images: albedo, normal (n+1)/2, roughness, specular"},
@@ -246,15 +264,22 @@ def summarize(rows: list[dict]) -> dict:
         means[prior] = {"heldout_rmse": _mean(pr, "heldout_rmse"),
                         "map_rmse": {k: _mean(pr, "map_rmse", k) for k in
                                      ("albedo", "normal", "roughness", "specular", "mean")}}
-    ratio = {}
-    for m in methods:
-        if m != "none":
-            ratio[m] = {"heldout_rmse": means[m]["heldout_rmse"] / means["none"]["heldout_rmse"],
-                        "map_rmse": means[m]["map_rmse"]["mean"] / means["none"]["map_rmse"]["mean"]}
-    return {"num_materials": len(rows), "mean": means, "ratio_gan_over_none": ratio,
-            "target": {"ratio_at_most": 0.8,
-                       "met": {m: r["heldout_rmse"] <= 0.8 and r["map_rmse"] <= 0.8
-                               for m, r in ratio.items()}}}
+    def ratios(base):
+        return {m: {"heldout_rmse": means[m]["heldout_rmse"] / means[base]["heldout_rmse"],
+                    "map_rmse": means[m]["map_rmse"]["mean"] / means[base]["map_rmse"]["mean"]}
+                for m in methods if m != base} if base in methods else {}
+    ratio = ratios("none")
+    out = {"num_materials": len(rows), "mean": means, "ratio_gan_over_none": ratio,
+           "target": {"ratio_at_most": 0.8,
+                      "met": {m: r["heldout_rmse"] <= 0.8 and r["map_rmse"] <= 0.8
+                              for m, r in ratio.items()}}}
+    cheaper = [m for m in methods if m.startswith("gan-fv")]
+    if cheaper and "gan" in methods:
+        # the issue's rule for the cheaper schedule: held-out error within 3 % of the exact loss
+        exact = ratios("gan")
+        out["feature_views_over_exact"] = {
+            m: {**exact[m], "within_3_percent": exact[m]["heldout_rmse"] <= 1.03} for m in cheaper}
+    return out
 
 
 def merge(paths: list[str]) -> dict:
@@ -343,6 +368,12 @@ def main(argv=None) -> int:
                    "of N/3 more; the baseline gets iters + N)")
     p.add_argument("--plain-refine", action="store_true", help="with --refine: also both "
                    "refinements without the choice (gan+refine-regularized, gan+refine-plain)")
+    p.add_argument("--feature-views", type=int, default=0, metavar="K",
+                   help="also report 'gan-fvK': the latent fit with mgan-fit's opt-in cheaper "
+                   "schedule --feature-views K, from the same starts, and its ratio to the exact "
+                   "loss's 'gan' (the issue's rule: held-out RMSE within 3 %%)")
+    p.add_argument("--no-baseline", action="store_true",
+                   help="leave out the per-pixel baseline ('none')")
     p.add_argument("--skip-real", action="store_true", help="leave out the yellow_box capture")
     p.add_argument("--pictures", metavar="DIR", help="write one sheet per material here: "
                    "held-out photos, then maps and held-out renders of each method")

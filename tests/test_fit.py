@@ -829,6 +829,18 @@ def test_bench_fit_quality_smoke(files, tmp_path):
     assert {"heldout_rmse", "map_rmse"} <= set(out["materials"][0]["gan"])
     assert set(out["mean"]) == {"gan", "none"} and "met" in out["target"]
     assert set(out["real_capture"]) >= {"gan", "none"}
+    # the cheaper schedule against the exact loss, without the baseline
+    res = subprocess.run([sys.executable, str(REPO / "bench" / "fit_quality.py"), "--model",
+                          str(files["ckpt"]), "--iters", "3", "--procedural", "1", "--library", "",
+                          "--feature-views", "2", "--no-baseline", "--skip-real", "--threads", "1"],
+                         capture_output=True, text=True, timeout=300, env=env)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert set(out["mean"]) == {"gan", "gan-fv2"} and out["ratio_gan_over_none"] == {}
+    fv = out["feature_views_over_exact"]["gan-fv2"]
+    assert fv["within_3_percent"] == (fv["heldout_rmse"] <= 1.03)
+    assert fv["heldout_rmse"] == pytest.approx(out["mean"]["gan-fv2"]["heldout_rmse"]
+                                               / out["mean"]["gan"]["heldout_rmse"])
 
 
 @pytest.mark.slow
