@@ -4,7 +4,8 @@
 #   ITERS (default 500; the paper's 2000 is mgan-fit's default), REFINE (refinement iterations,
 #   default mgan-fit's: 300),
 #   THREADS (default: all cores), FEATURE_VIEWS (mgan-fit --feature-views: with VGG-19 weights
-#   present, 3 runs the quickstart in under 5 minutes on 2 cores instead of 5-6)
+#   present, 3 runs the quickstart in under 5 minutes on 2 cores of an AMX Xeon instead of 5-6;
+#   on an AVX2-only CPU the exact VGG loss takes about 35 minutes there, README "On an AVX2-only CPU")
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
