@@ -3,12 +3,22 @@
 # model (models/default/), fitting views 0-6 of examples/metalplates006 and evaluating 7-8.
 #   ITERS (default 500; the paper's 2000 is mgan-fit's default), REFINE (refinement iterations,
 #   default mgan-fit's: 300),
-#   THREADS (default: all cores), FEATURE_VIEWS (mgan-fit --feature-views: with VGG-19 weights
-#   present, 3 runs the quickstart in under 5 minutes on 2 cores of an AMX Xeon instead of 5-6;
-#   on an AVX2-only CPU the exact VGG loss takes about 35 minutes there, README "On an AVX2-only CPU")
+#   THREADS (default: all cores), FEATURE_VIEWS (mgan-fit --feature-views K; default: 3 when a
+#   VGG-19 file is found, else unset). With VGG-19 weights the exact feature loss (FEATURE_VIEWS=0)
+#   took 5:09 on 2 cores of an AMX Xeon and would take about 35 minutes on an AVX2-only CPU; the
+#   feature loss of 3 views per iteration had held-out RMSE 0.99x the exact loss's on
+#   bench/fit_quality.py (README, "--feature-views"). The fallback loss (no VGG file) always
+#   covers every view.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
+if [ -z "${FEATURE_VIEWS+set}" ]; then
+  VGG=$(.venv/bin/python -c "from mgan_training.vgg import find_vgg_weights as f; print(f() or '')")
+  if [ -n "$VGG" ]; then
+    FEATURE_VIEWS=3
+    echo "quickstart: VGG-19 weights found ($VGG): the feature loss of 3 views per iteration (FEATURE_VIEWS=0 for all 7)"
+  fi
+fi
 .venv/bin/mgan-fit examples/metalplates006 --views 0-6 --holdout 7,8 \
     --iters "${ITERS:-500}" ${REFINE:+--refine "$REFINE"} ${THREADS:+--threads "$THREADS"} ${FEATURE_VIEWS:+--feature-views "$FEATURE_VIEWS"} \
     --out out/quickstart --force
