@@ -13,7 +13,13 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
 if [ -z "${FEATURE_VIEWS+set}" ]; then
-  VGG=$(.venv/bin/python -c "from mgan_training.vgg import find_vgg_weights as f; print(f() or '')")
+  VGG=$(.venv/bin/python -c "
+import sys
+from mgan_training.vgg import find_vgg_weights
+try:
+    print(find_vgg_weights() or '')
+except Exception as e:   # MGAN_VGG names a missing file
+    sys.exit(f'quickstart: {e}')")
   if [ -n "$VGG" ]; then
     FEATURE_VIEWS=3
     echo "quickstart: VGG-19 weights found ($VGG): the feature loss of 3 views per iteration (FEATURE_VIEWS=0 for all 7)"
