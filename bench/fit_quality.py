@@ -146,7 +146,7 @@ def fit_both(cap: Capture, ctx: dict) -> dict:
             out[name] = {"maps": rr.maps, "status": rr.status,
                          "seconds": out["gan"]["seconds"] + extra + time.perf_counter() - t,
                          **({"chosen": chosen} if name == "gan+refine" else {})}
-    k = ctx.get("feature_views", 0)
+    k = ctx["feature_views"]
     if k:
         # the opt-in cheaper schedule (mgan-fit --feature-views K) from the same starts
         t = time.perf_counter()
@@ -154,7 +154,7 @@ def fit_both(cap: Capture, ctx: dict) -> dict:
                           ctx["extractor"], ctx["starts"])
         out[f"gan-fv{k}"] = {"maps": rk.maps, "seconds": time.perf_counter() - t,
                              "start": rk.start, "status": rk.status}
-    if ctx.get("baseline", True):
+    if ctx["baseline"]:
         t = time.perf_counter()
         p = F.fit_pixels(views, ctx["pixel_cfg"], ctx["extractor"])
         out["none"] = {"maps": p.maps, "seconds": time.perf_counter() - t, "status": p.status}

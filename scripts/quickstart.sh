@@ -15,10 +15,11 @@ scripts/setup.sh
 if [ -z "${FEATURE_VIEWS+set}" ]; then
   VGG=$(.venv/bin/python -c "
 import sys
+from mgan_runtime.errors import ModelError
 from mgan_training.vgg import find_vgg_weights
 try:
     print(find_vgg_weights() or '')
-except Exception as e:   # MGAN_VGG names a missing file
+except ModelError as e:   # MGAN_VGG names a missing file
     sys.exit(f'quickstart: {e}')")
   if [ -n "$VGG" ]; then
     FEATURE_VIEWS=3

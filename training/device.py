@@ -11,7 +11,6 @@ from torch import nn
 from mgan_runtime.errors import MganError
 from mgan_runtime.sysinfo import (
     NATIVE_BF16_FLAGS,
-    ONEDNN_CAPS_WITHOUT_BF16,
     cpu_flags,
     cpu_has_native_bf16,
     cpu_info,
@@ -69,12 +68,13 @@ def choose_precision(precision: str, device: torch.device, resolution: int = 256
             return "fp32", "this CUDA device has no bf16"
         native = f"{torch.cuda.get_device_name(device)} has bf16"
     else:
-        flags = native_bf16_flags(cpu_flags())
+        hardware = cpu_flags()
+        flags = native_bf16_flags(hardware)
         if not flags:
-            cap = onednn_isa_cap()
-            if cap in ONEDNN_CAPS_WITHOUT_BF16 and cpu_flags() & set(NATIVE_BF16_FLAGS):
-                return "fp32", (f"oneDNN is capped at {cap} by the environment, which has no "
-                                f"bf16 arithmetic: bf16 would be emulated, many times slower")
+            if hardware & set(NATIVE_BF16_FLAGS):     # the CPU has them: the cap took them away
+                return "fp32", (f"oneDNN is capped at {onednn_isa_cap()} by the environment, "
+                                f"which has no bf16 arithmetic: bf16 would be emulated, many "
+                                f"times slower")
             return "fp32", "this CPU has no native bf16 (no amx_bf16 or avx512_bf16): bf16 " \
                            "would be emulated, many times slower"
         native = f"the CPU has {' and '.join(flags)}"
