@@ -32,8 +32,9 @@ What it prints:
   - ``fp32``, ``fp32-cl``, ``bf16``, ``bf16-cl``: our loop, one start, at that precision and
     memory format; ``bf16-cl-x2-rows`` / ``fp32-cl-x2-rows``: the two-start warm-up (the starts
     one after the other in each iteration, the CPU default); ``bf16-cl-x2``: as one batch;
-    ``fp32-cl-fv3``, ``bf16-cl-fv3``: the opt-in cheaper schedule ``--feature-views 3`` (the
-    feature loss of 3 views per iteration, in turn; the pixel loss of all);
+    ``fp32-cl-fvK``, ``bf16-cl-fvK`` (K = 1, 2, 3): the opt-in cheaper schedule
+    ``--feature-views K`` (the feature loss of K views per iteration, in turn; the pixel loss
+    of all);
   - ``default``: what ``mgan-fit`` does with no flags: ``--threads auto``, ``--precision
     auto`` (its probe included), the two starts for ``select_iterations`` iterations, then one.
     Its ``seconds_per_iteration_2000`` is the average over a 2000-iteration fit from the
@@ -85,10 +86,10 @@ CONFIGS = {
     "bf16-cl-x2": dict(precision="bf16", channels_last=True, starts=2, batch_starts=True),
     "bf16-cl-x2-rows": dict(precision="bf16", channels_last=True, starts=2, batch_starts=False),
     "fp32-cl-x2-rows": dict(precision="fp32", channels_last=True, starts=2, batch_starts=False),
-    # the opt-in cheaper schedule (mgan-fit --feature-views 3): VGG on 3 views per iteration
-    "fp32-cl-fv3": dict(precision="fp32", channels_last=True, feature_views=3),
-    "bf16-cl-fv3": dict(precision="bf16", channels_last=True, feature_views=3),
 }
+# the opt-in cheaper schedule (mgan-fit --feature-views K): VGG on K views per iteration
+CONFIGS.update({f"{p}-cl-fv{k}": dict(precision=p, channels_last=True, feature_views=k)
+                for p in ("fp32", "bf16") for k in (1, 2, 3)})
 SPECIAL = ("authors", "default")
 
 

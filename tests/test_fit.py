@@ -847,11 +847,11 @@ def test_bench_fit_quality_smoke(files, tmp_path):
 def test_bench_fit_speed_smoke():
     env = dict(os.environ, OMP_NUM_THREADS="1")
     res = subprocess.run([sys.executable, str(REPO / "bench" / "fit_speed.py"), "--resolution", "32",
-                          "--iters", "1", "--warmup", "1", "--configs", "fp32,bf16-cl-x2",
+                          "--iters", "1", "--warmup", "1", "--configs", "fp32,bf16-cl-x2,fp32-cl-fv2",
                           "--threads", "1"], capture_output=True, text=True, timeout=300, env=env)
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
-    assert [r["config"] for r in out["results"]] == ["fp32", "bf16-cl-x2"]
+    assert [r["config"] for r in out["results"]] == ["fp32", "bf16-cl-x2", "fp32-cl-fv2"]
     assert all(r["seconds_per_iteration"] > 0 for r in out["results"])
 
 

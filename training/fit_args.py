@@ -87,7 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--feature-views", type=int, default=0, metavar="K",
                    help="opt-in cheaper schedule of the latent fit: the feature loss on K views "
                    "per iteration, in turn (the pixel loss stays on every view); default 0: "
-                   "every view, the exact loss")
+                   "every view, the exact loss. 2 or 3 kept the held-out error within 1 %% of "
+                   "the exact loss's on 4 held-out materials (README)")
     g.add_argument("--vgg-pool", choices=("max", "avg"), default="max", help="VGG pooling")
     g.add_argument("--pixel-weight", type=float, default=1.0, help="lambda1 (default 1)")
     g.add_argument("--feature-weight", type=float,
