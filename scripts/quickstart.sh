@@ -3,12 +3,12 @@
 # model (models/default/), fitting views 0-6 of examples/metalplates006 and evaluating 7-8.
 #   ITERS (default 500; the paper's 2000 is mgan-fit's default), REFINE (refinement iterations,
 #   default mgan-fit's: 300),
-#   THREADS (default: all cores), FEATURE_VIEWS (mgan-fit --feature-views K; default: 3 when a
+#   THREADS (default: all cores), FEATURE_VIEWS (mgan-fit --feature-views K; default: 2 when a
 #   VGG-19 file is found, else unset). With VGG-19 weights the exact feature loss (FEATURE_VIEWS=0)
 #   took 5:09 on 2 cores of an AMX Xeon and would take about 35 minutes on an AVX2-only CPU; the
-#   feature loss of 3 views per iteration had held-out RMSE 0.99x the exact loss's on
-#   bench/fit_quality.py (README, "--feature-views"). The fallback loss (no VGG file) always
-#   covers every view.
+#   feature loss of 2 views per iteration took 2:54 there and had held-out RMSE 1.003x the exact
+#   loss's on bench/fit_quality.py (README, "--feature-views"). The fallback loss (no VGG file)
+#   always covers every view.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
@@ -22,8 +22,8 @@ try:
 except ModelError as e:   # MGAN_VGG names a missing file
     sys.exit(f'quickstart: {e}')")
   if [ -n "$VGG" ]; then
-    FEATURE_VIEWS=3
-    echo "quickstart: VGG-19 weights found ($VGG): the feature loss of 3 views per iteration (FEATURE_VIEWS=0 for all 7)"
+    FEATURE_VIEWS=2
+    echo "quickstart: VGG-19 weights found ($VGG): the feature loss of 2 views per iteration (FEATURE_VIEWS=0 for all 7)"
   fi
 fi
 .venv/bin/mgan-fit examples/metalplates006 --views 0-6 --holdout 7,8 \
