@@ -6,9 +6,9 @@
 #   THREADS (default: all cores), FEATURE_VIEWS (mgan-fit --feature-views K; default: 2 when a
 #   VGG-19 file is found, else unset). With VGG-19 weights the exact feature loss (FEATURE_VIEWS=0)
 #   took 5:09 on 2 cores of an AMX Xeon and would take about 35 minutes on an AVX2-only CPU; the
-#   feature loss of 2 views per iteration took 2:54 there and had held-out RMSE 1.003x the exact
-#   loss's on bench/fit_quality.py (README, "--feature-views"). The fallback loss (no VGG file)
-#   always covers every view.
+#   feature loss of 2 views per iteration took 2:54 on that Xeon (about 12 minutes on AVX2 code
+#   paths) and had held-out RMSE 1.003x the exact loss's on bench/fit_quality.py (README,
+#   "--feature-views"). The fallback loss (no VGG file) always covers every view.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 scripts/setup.sh
