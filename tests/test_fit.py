@@ -177,6 +177,20 @@ def test_find_vgg_weights_and_fallback(tmp_path, caplog):
     assert net.kind == "pyramid" and "weight-free" in caplog.text
     with pytest.raises(ModelError, match="no VGG-19 weights"):
         V.load_feature_extractor(environ=env, fallback=False)
+    # "none" turns VGG off where a file would be found (the hub cache, MGAN_VGG), quietly
+    found = {"TORCH_HOME": str(tmp_path), "MGAN_VGG": str(hub / V.CAFFE_FILE)}
+    assert V.find_vgg_weights(environ=found) == hub / V.CAFFE_FILE
+    assert V.find_vgg_weights("none", environ=found) is None
+    assert V.find_vgg_weights(environ={**found, "MGAN_VGG": "none"}) is None
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="mgan_training.vgg"):
+        assert V.load_feature_extractor("none", environ=found).kind == "pyramid"
+        assert V.load_feature_extractor(environ={**found, "MGAN_VGG": "none"}).kind == "pyramid"
+    assert "turned off" in caplog.text and "no VGG-19 weights found" not in caplog.text
+    assert V.load_feature_extractor(environ=found).kind == "vgg19-caffe"
+    (tmp_path / "none").mkdir()   # "./none" still names a path (here not a file)
+    with pytest.raises(ModelError, match="not found"):
+        V.find_vgg_weights("./none", environ=found)
 
 
 def test_pyramid_features():

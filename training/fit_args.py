@@ -83,7 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="refinement iterations per doubling of --out-res (default 20)")
     g = p.add_argument_group("loss")
     g.add_argument("--vgg", help="VGG-19 weights (vgg19-dcbb9e9d.pth or vgg_conv.pt; default "
-                   "$MGAN_VGG, then torch hub's cache; without: a weight-free fallback)")
+                   "$MGAN_VGG, then torch hub's cache; without: a weight-free fallback). 'none' "
+                   "(or MGAN_VGG=none): the weight-free loss even where a file is found, many "
+                   "times faster on a CPU without native bf16")
     g.add_argument("--feature-views", type=int, default=0, metavar="K",
                    help="opt-in cheaper schedule of the latent fit: the feature loss on K views "
                    "per iteration, in turn (the pixel loss stays on every view); default 0: "

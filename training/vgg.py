@@ -81,6 +81,7 @@ USED_CONVS = tuple(c[0] for c in VGG19_CONVS[:10])       # conv1_1 ... conv4_2
 TORCHVISION_FILE = "vgg19-dcbb9e9d.pth"
 CAFFE_FILE = "vgg_conv.pt"
 ENV_VAR = "MGAN_VGG"
+NO_VGG = "none"   # --vgg none / MGAN_VGG=none: the weight-free loss, even where a file is found
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)    # RGB
 IMAGENET_STD = (0.229, 0.224, 0.225)     # RGB (the authors' newer code had 0.255 for blue)
@@ -166,22 +167,31 @@ def check_vgg_state(state, source: str = "VGG weights") -> str:
     return layout
 
 
+def vgg_turned_off(path: str | os.PathLike | None, environ: Mapping[str, str]) -> bool:
+    """Whether ``path`` (``--vgg``), or without it ``MGAN_VGG``, is ``none`` (:data:`NO_VGG`)."""
+    return (str(path) if path is not None else environ.get(ENV_VAR)) == NO_VGG
+
+
 def find_vgg_weights(path: str | os.PathLike | None = None,
                      environ: Mapping[str, str] | None = None) -> Path | None:
     """Locate a VGG-19 weights file without downloading anything.
 
     Args:
-        path: an explicit file (``--vgg``); it must exist.
+        path: an explicit file (``--vgg``); it must exist. ``"none"`` (:data:`NO_VGG`): no
+            file, whatever the environment and the cache hold (``./none`` names a file).
         environ: environment (default ``os.environ``); ``MGAN_VGG`` names a file that must
-            exist; ``TORCH_HOME`` moves torch hub's cache.
+            exist, or is ``none`` as above; ``TORCH_HOME`` moves torch hub's cache.
 
     Returns:
-        The file, or None when no explicit path is given and none is in the hub cache.
+        The file, or None when ``none`` is asked for, or no explicit path is given and none is
+        in the hub cache.
 
     Raises:
         ModelError: an explicit path or ``MGAN_VGG`` that is not a file.
     """
     env = os.environ if environ is None else environ
+    if vgg_turned_off(path, env):
+        return None
     if path is not None:
         p = Path(path)
         if not p.is_file():
@@ -461,8 +471,11 @@ def load_feature_extractor(
         if not fallback:
             raise ModelError(f"no VGG-19 weights: give a weights file, set {ENV_VAR}, or put "
                              f"{TORCHVISION_FILE} in torch hub's checkpoints folder")
-        log.warning("no VGG-19 weights found (weights file, %s, torch hub cache): using the "
-                    "weight-free pyramid feature loss instead", ENV_VAR)
+        if vgg_turned_off(path, os.environ if environ is None else environ):
+            log.info("VGG-19 turned off (%s): the weight-free pyramid feature loss", NO_VGG)
+        else:
+            log.warning("no VGG-19 weights found (weights file, %s, torch hub cache): using the "
+                        "weight-free pyramid feature loss instead", ENV_VAR)
         return PyramidFeatures()
     state, layout = load_vgg_state(found)
     log.info("VGG-19 weights: %s (%s layout)", found, layout)
