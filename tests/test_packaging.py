@@ -15,21 +15,22 @@ def test_every_subpackage_is_listed_in_setup_cfg():
     listed = set(cfg["options"]["packages"].split())
     mapping = dict(line.split(" = ") for line in
                    cfg["options"]["package_dir"].strip().splitlines())
-    assert mapping == {v: k for k, v in FOLDERS.items()}
+    # each package lives in a folder of its own name under its root: import path = file path
+    assert mapping == {name: f"{root}/{name}" for root, name in FOLDERS.items()}
     found = set()
-    for folder, name in FOLDERS.items():
-        for init in (REPO / folder).rglob("__init__.py"):
-            rel = init.parent.relative_to(REPO / folder)
-            found.add(".".join((name,) + rel.parts))
+    for root, name in FOLDERS.items():
+        assert not (REPO / root / "__init__.py").exists(), f"{root}/ is a root, not a package"
+        for init in (REPO / root / name).rglob("__init__.py"):
+            rel = init.parent.relative_to(REPO / root)
+            found.add(".".join(rel.parts))
     assert found == listed, f"unlisted: {found - listed}, stale: {listed - found}"
 
 
 def runtime_modules():
     mods = []
-    for py in sorted((REPO / "runtime").rglob("*.py")):
+    for py in sorted((REPO / "runtime" / "mgan_runtime").rglob("*.py")):
         rel = py.relative_to(REPO / "runtime").with_suffix("")
-        parts = [p for p in rel.parts if p != "__init__"]
-        mods.append(".".join(["mgan_runtime"] + parts))
+        mods.append(".".join(p for p in rel.parts if p != "__init__"))
     return mods
 
 

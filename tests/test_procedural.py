@@ -239,7 +239,8 @@ def test_noise_fields_normalized_and_streaked():
 
 
 def test_module_does_not_import_torch():
-    path = REPO / "training" / "procedural"      # the package alone, not mgan_training's init
+    # the package alone, not mgan_training's init
+    path = REPO / "training" / "mgan_training" / "procedural"
     code = (
         "import importlib.util, sys\n"
         f"spec = importlib.util.spec_from_file_location('proc', r'{path / '__init__.py'}', "

@@ -12,7 +12,7 @@ from mgan_runtime.errors import CaptureError, ModelError
 DEFAULT_MODEL = Path("models") / "default"
 
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
+REPO_ROOT = Path(__file__).resolve().parents[3]
 
 
 MAX_VIEWS = 25
