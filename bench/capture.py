@@ -40,7 +40,7 @@ def _material(rng: np.random.Generator, res: int) -> np.ndarray:
 def main(argv=None) -> int:
     import cv2
 
-    from mgan_runtime import rectify as RC
+    from mgan_runtime import rectify as rectify_pkg
     from mgan_runtime.render import render_flash
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     size, depth, W, H = 10.0, 0.1, args.width, args.height
     f = 0.78 * W                                   # a 65 degree horizontal field of view
     K = ((f, 0.0, (W - 1) / 2), (0.0, f, (H - 1) / 2), (0.0, 0.0, 1.0))
-    intr = RC.Intrinsics(K, (-0.08, 0.04, 0.0, 0.0, 0.0), W, H)
+    intr = rectify_pkg.Intrinsics(K, (-0.08, 0.04, 0.0, 0.0, 0.0), W, H)
     extent, mres = 9.0, 512
     maps = _material(rng, mres)
     t_synth = time.perf_counter()
@@ -66,22 +66,22 @@ def main(argv=None) -> int:
             a = 2 * np.pi * k / max(args.photos, 1)
             r = 0.0 if k == 0 else 4.0
             cam = np.array([r * np.cos(a), r * np.sin(a), 16.0 + rng.uniform(-1, 1)])
-            pose = RC.look_at(cam, (rng.uniform(-.3, .3), rng.uniform(-.3, .3), 0),
+            pose = rectify_pkg.look_at(cam, (rng.uniform(-.3, .3), rng.uniform(-.3, .3), 0),
                               rng.uniform(-8, 8))
             c = cam + [0, 0, depth]
             truth.append(c)
             mat = render_flash(maps, c[None], c[None], 1500.0, extent)[0]
-            photo = RC.simulate_photo(intr, pose, size, depth, mat, extent, supersample=1)
+            photo = rectify_pkg.simulate_photo(intr, pose, size, depth, mat, extent, supersample=1)
             hwc = np.transpose(photo, (1, 2, 0))[:, :, ::-1]
             hwc = np.clip(hwc * 255 + rng.normal(0, 2.0, hwc.shape) + 0.5, 0, 255)
             ok, buf = cv2.imencode(".jpg", hwc.astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, 92])
             (raw / f"IMG_{k:04d}.jpg").write_bytes(buf.tobytes())
         t_synth = time.perf_counter() - t_synth
 
-        files = RC.list_photos(raw)
-        config = RC.RectifyConfig(size=size, depth=depth, resolution=args.resolution)
+        files = rectify_pkg.list_photos(raw)
+        config = rectify_pkg.RectifyConfig(size=size, depth=depth, resolution=args.resolution)
         t0 = time.perf_counter()
-        result = RC.process_raw_photos(files, config)
+        result = rectify_pkg.process_raw_photos(files, config)
         t_total = time.perf_counter() - t0
         n = len(files)
         used = len(result.report.used)

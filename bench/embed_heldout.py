@@ -27,12 +27,12 @@ import numpy as np
 import torch
 from fit_quality import LIBRARY, heldout_library  # noqa: E402  (bench/ is on sys.path)
 
-from mgan_runtime import maps as M
+from mgan_runtime import maps as svbrdf_maps
 from mgan_runtime.errors import MganError
 from mgan_runtime.fileio import resize, write_image
 from mgan_runtime.mapio import load_maps
 from mgan_runtime.sysinfo import cpu_info
-from mgan_training import fit as F
+from mgan_training import fit as fitting
 
 
 def main(argv=None) -> int:
@@ -61,17 +61,17 @@ def main(argv=None) -> int:
     except MganError as e:
         print(f"embed_heldout: error: {e}", file=sys.stderr)
         return 2
-    cfg = F.EmbedConfig(iterations=args.iters)
+    cfg = fitting.EmbedConfig(iterations=args.iters)
     rows, pairs = [], []
     t0 = time.perf_counter()
     for name, gt in targets:
         t = time.perf_counter()
-        results = F.embed_maps(G, gt, cfg)
+        results = fitting.embed_maps(G, gt, cfg)
         row = {"material": name, "seconds": round(time.perf_counter() - t, 1)}
         for r in results:
-            row[r.space] = F.map_rmse(r.maps, M.clamp(gt, cfg.clamps))
+            row[r.space] = fitting.map_rmse(r.maps, svbrdf_maps.clamp(gt, cfg.clamps))
         rows.append(row)
-        pairs += [M.clamp(gt, cfg.clamps), results[-1].maps]
+        pairs += [svbrdf_maps.clamp(gt, cfg.clamps), results[-1].maps]
         print(json.dumps({"material": name, **{s: round(row[s]["mean"], 4) for s in ("w", "w+", "w+n")}}),
               file=sys.stderr, flush=True)
     spaces = [r.space for r in results] if targets else []

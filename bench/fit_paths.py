@@ -41,7 +41,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from fit_speed import _vgg  # noqa: E402
+from fit_speed import bench_vgg  # noqa: E402
 
 from mgan_runtime.sysinfo import retain_freed_memory  # noqa: E402
 from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint  # noqa: E402
@@ -131,7 +131,7 @@ def main(argv=None) -> int:
         G = Generator(GeneratorConfig()).requires_grad_(False)
     else:
         G = generator_from_checkpoint(load_checkpoint(args.model)).eval().requires_grad_(False)
-    vgg = _vgg()
+    vgg = bench_vgg()
     results = []
     for prec in [s for s in args.precisions.split(",") if s]:
         results.append({"precision": prec,

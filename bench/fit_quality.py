@@ -16,7 +16,7 @@ positions, light power, image size). Each is fitted with views 0-6 and evaluated
 (held-out RMSE, gamma space) and on the maps (RMSE of albedo, normal (n+1)/2, roughness,
 specular), with ``--prior gan`` (latent fit through the model), with ``--refine N`` also
 "gan+refine" (that fit, then N iterations of ``mgan-fit``'s refinement: the regularized
-``F.refine_config`` or the plain pixel loss, chosen by a held-back fitted view as ``mgan-fit``
+``fitting.refine_config`` or the plain pixel loss, chosen by a held-back fitted view as ``mgan-fit``
 does; with ``--plain-refine`` also both, "gan+refine-regularized" and "gan+refine-plain"),
 and ``--prior none`` (per-pixel Adam, the classic baseline, with the same loss and
 ``--iters`` + N iterations) in the same run. The real yellow_box capture is fitted the same way
@@ -54,7 +54,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mgan_runtime import maps as M
+from mgan_runtime import maps as svbrdf_maps
 from mgan_runtime.capture import Capture, grid_views, load_capture
 from mgan_runtime.errors import MganError
 from mgan_runtime.fileio import write_image
@@ -62,7 +62,7 @@ from mgan_runtime.mapio import load_maps
 from mgan_runtime.metrics import rmse
 from mgan_runtime.render import render_flash as np_render
 from mgan_runtime.sysinfo import cpu_info
-from mgan_training import fit as F
+from mgan_training import fit as fitting
 from mgan_training.vgg import PyramidFeatures, load_feature_extractor
 
 REPO = Path(__file__).resolve().parents[1]
@@ -123,26 +123,26 @@ def heldout_rmse(maps, cap: Capture, clamps) -> float:
 
 
 def fit_both(cap: Capture, ctx: dict) -> dict:
-    views = F.Views.from_capture(cap.select(FIT_VIEWS), ctx["device"])
+    views = fitting.Views.from_capture(cap.select(FIT_VIEWS), ctx["device"])
     out = {}
     t = time.perf_counter()
-    r = F.fit_latent(ctx["G"], views, ctx["fit_cfg"], ctx["extractor"], ctx["starts"])
+    r = fitting.fit_latent(ctx["G"], views, ctx["fit_cfg"], ctx["extractor"], ctx["starts"])
     out["gan"] = {"maps": r.maps, "seconds": time.perf_counter() - t, "start": r.start,
                   "status": r.status}
     if ctx["refine"]:
-        # mgan-fit's refinement (F.refine_config: pulled toward the latent's maps and, where no
+        # mgan-fit's refinement (fitting.refine_config: pulled toward the latent's maps and, where no
         # fitted highlight was seen, toward the seen specular behaviour); with --plain-refine
         # also the pixel loss alone, as before
-        reg = F.refine_config(ctx["refine"])
-        cfg, choice = F.choose_refinement(views, r.maps, reg)           # as mgan-fit
+        reg = fitting.refine_config(ctx["refine"])
+        cfg, choice = fitting.choose_refinement(views, r.maps, reg)           # as mgan-fit
         chosen = choice["chosen"]
         variants = [("gan+refine", cfg, choice["seconds"])]
         if ctx.get("plain_refine"):
-            plain = F.plain_refinement(reg)
+            plain = fitting.plain_refinement(reg)
             variants += [("gan+refine-regularized", reg, 0.0), ("gan+refine-plain", plain, 0.0)]
         for name, cfg, extra in variants:
             t = time.perf_counter()
-            rr = F.fit_pixels(views, cfg, None, r.maps, stage="refine")
+            rr = fitting.fit_pixels(views, cfg, None, r.maps, stage="refine")
             out[name] = {"maps": rr.maps, "status": rr.status,
                          "seconds": out["gan"]["seconds"] + extra + time.perf_counter() - t,
                          **({"chosen": chosen} if name == "gan+refine" else {})}
@@ -150,13 +150,13 @@ def fit_both(cap: Capture, ctx: dict) -> dict:
     if k:
         # the opt-in cheaper schedule (mgan-fit --feature-views K) from the same starts
         t = time.perf_counter()
-        rk = F.fit_latent(ctx["G"], views, dataclasses.replace(ctx["fit_cfg"], feature_views=k),
+        rk = fitting.fit_latent(ctx["G"], views, dataclasses.replace(ctx["fit_cfg"], feature_views=k),
                           ctx["extractor"], ctx["starts"])
         out[f"gan-fv{k}"] = {"maps": rk.maps, "seconds": time.perf_counter() - t,
                              "start": rk.start, "status": rk.status}
     if ctx["baseline"]:
         t = time.perf_counter()
-        p = F.fit_pixels(views, ctx["pixel_cfg"], ctx["extractor"])
+        p = fitting.fit_pixels(views, ctx["pixel_cfg"], ctx["extractor"])
         out["none"] = {"maps": p.maps, "seconds": time.perf_counter() - t, "status": p.status}
     return out
 
@@ -170,20 +170,20 @@ def benchmark(args) -> dict:
     from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint
     from mgan_training.fit_cli import resolve_model_path
 
-    device = F.resolve_device(args.device)
+    device = fitting.resolve_device(args.device)
     model_path = resolve_model_path(args.model)
     ckpt = load_checkpoint(model_path)
     G = generator_from_checkpoint(ckpt, source=str(model_path)).to(device).eval().requires_grad_(False)
     res = G.config.resolution
     extractor = load_feature_extractor(args.vgg)
     # as mgan-fit: bf16 only where native and measured faster on this model and loss
-    probe = F.precision_probe(G, extractor, device) if args.precision == "auto" else None
-    precision = F.resolve_precision(args.precision, device, res, probe)
-    starts = F.initial_latents(G, ckpt.get("latents"), seed=0)
+    probe = fitting.precision_probe(G, extractor, device) if args.precision == "auto" else None
+    precision = fitting.resolve_precision(args.precision, device, res, probe)
+    starts = fitting.initial_latents(G, ckpt.get("latents"), seed=0)
     ctx = {"device": device, "G": G, "extractor": extractor, "starts": starts,
-           "fit_cfg": F.FitConfig(iterations=args.iters, precision=precision,
+           "fit_cfg": fitting.FitConfig(iterations=args.iters, precision=precision,
                                   select_iterations=min(80, max(1, args.iters // 4))),
-           "pixel_cfg": F.PixelFitConfig(iterations=args.iters + args.refine, precision=precision),
+           "pixel_cfg": fitting.PixelFitConfig(iterations=args.iters + args.refine, precision=precision),
            "refine": args.refine, "plain_refine": args.plain_refine,
            "feature_views": args.feature_views, "baseline": not args.no_baseline}
     geo = yellow_box_geometry()
@@ -197,8 +197,8 @@ def benchmark(args) -> dict:
         fits = fit_both(cap, ctx)
         row = {"material": name}
         for prior, f in fits.items():
-            row[prior] = {"heldout_rmse": heldout_rmse(f["maps"], cap, M.FULL_RANGE),
-                          "map_rmse": F.map_rmse(f["maps"], gt), "seconds": f["seconds"],
+            row[prior] = {"heldout_rmse": heldout_rmse(f["maps"], cap, svbrdf_maps.FULL_RANGE),
+                          "map_rmse": fitting.map_rmse(f["maps"], gt), "seconds": f["seconds"],
                           "status": f["status"], **({"start": f["start"]} if "start" in f else {}),
                           **({"chosen": f["chosen"]} if "chosen" in f else {})}
         rows.append(row)
@@ -212,7 +212,8 @@ def benchmark(args) -> dict:
     if not args.skip_real and YELLOW_BOX.is_dir():
         cap = load_capture(YELLOW_BOX, res)
         fits = fit_both(cap, ctx)
-        real = {p: {"heldout_rmse": heldout_rmse(f["maps"], cap, M.FULL_RANGE), "seconds": f["seconds"]}
+        real = {p: {"heldout_rmse": heldout_rmse(f["maps"], cap, svbrdf_maps.FULL_RANGE),
+                    "seconds": f["seconds"]}
                 for p, f in fits.items()}
         real["capture"] = str(YELLOW_BOX)
         if args.pictures:
@@ -249,7 +250,7 @@ def save_sheet(path: Path, maps: list[np.ndarray], cap: Capture) -> None:
     for m in maps:
         imgs = maps_to_images(m)
         r = np_render(m, hold.camera_pos, hold.light_pos, hold.light_power, hold.image_size,
-                      clamps=M.FULL_RANGE)
+                      clamps=svbrdf_maps.FULL_RANGE)
         rows.append([imgs[k] for k in ("albedo", "normal", "roughness", "specular")] + list(r))
     path.parent.mkdir(parents=True, exist_ok=True)
     write_image(path, image_grid(rows, pad=2, fill=1.0))
@@ -315,20 +316,21 @@ def fallback_study(args) -> dict:
     gan_rows = []
     for seed in range(args.targets):
         g = torch.Generator().manual_seed(100 + seed)
-        mean = F.mean_latent(G)
+        mean = fitting.mean_latent(G)
         with torch.no_grad():
             w = G.mapping(torch.randn(1, G.config.z_dim, generator=g))[:, None]
-            code = F.LatentCode(mean.w_plus + 0.6 * (w - mean.w_plus), G.make_noise(1, "random", generator=g))
+            code = fitting.LatentCode(mean.w_plus + 0.6 * (w - mean.w_plus),
+                                      G.make_noise(1, "random", generator=g))
             maps = G.synthesis(code.w_plus, code.noise)[0].numpy()
         cap = render_capture(maps, {"camera_pos": pos, "light_pos": pos, "light_power": np.full(3, 1500.0),
                                     "image_size": 6.848})
-        views = F.Views.from_capture(cap.select(FIT_VIEWS))
+        views = fitting.Views.from_capture(cap.select(FIT_VIEWS))
         row = {"target": seed}
         for fw in weights:
-            r = F.fit_latent(G, views, F.FitConfig(iterations=args.iters, feature_weight=fw), net,
+            r = fitting.fit_latent(G, views, fitting.FitConfig(iterations=args.iters, feature_weight=fw), net,
                              {"mean": mean})
-            row[f"w={fw:g}"] = {"heldout_rmse": heldout_rmse(r.maps, cap, M.FULL_RANGE),
-                                "map_rmse": F.map_rmse(r.maps, M.clamp(maps))["mean"]}
+            row[f"w={fw:g}"] = {"heldout_rmse": heldout_rmse(r.maps, cap, svbrdf_maps.FULL_RANGE),
+                                "map_rmse": fitting.map_rmse(r.maps, svbrdf_maps.clamp(maps))["mean"]}
         gan_rows.append(row)
         print(json.dumps(row), file=sys.stderr, flush=True)
     # per pixel on the bundled example (a real material, not in any generator's range)
@@ -336,12 +338,12 @@ def fallback_study(args) -> dict:
     res = args.pixel_resolution
     cap = load_capture(ex, res)
     gt = load_maps(ex / "maps", res)
-    views = F.Views.from_capture(cap.select(FIT_VIEWS))
+    views = fitting.Views.from_capture(cap.select(FIT_VIEWS))
     px = {}
     for fw in weights:
-        r = F.fit_pixels(views, F.PixelFitConfig(iterations=args.iters, feature_weight=fw), net)
-        px[f"w={fw:g}"] = {"heldout_rmse": heldout_rmse(r.maps, cap, M.FULL_RANGE),
-                           "map_rmse": F.map_rmse(r.maps, gt)["mean"]}
+        r = fitting.fit_pixels(views, fitting.PixelFitConfig(iterations=args.iters, feature_weight=fw), net)
+        px[f"w={fw:g}"] = {"heldout_rmse": heldout_rmse(r.maps, cap, svbrdf_maps.FULL_RANGE),
+                           "map_rmse": fitting.map_rmse(r.maps, gt)["mean"]}
     mean = {k: {m: float(np.mean([row[k][m] for row in gan_rows])) for m in ("heldout_rmse", "map_rmse")}
             for k in gan_rows[0] if k != "target"}
     return {"study": "fallback feature term (weight-free pyramid) vs none",

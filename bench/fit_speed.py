@@ -93,7 +93,7 @@ CONFIGS.update({f"{p}-cl-fv{k}": dict(precision=p, channels_last=True, feature_v
 SPECIAL = ("authors", "default")
 
 
-def _vgg(seed: int = 0) -> VGGFeatures:
+def bench_vgg(seed: int = 0) -> VGGFeatures:
     state = random_vgg_state("torchvision", seed)
     # through the real loader's renaming (torchvision keys -> conv names), without a file
     import tempfile
@@ -479,7 +479,7 @@ def main(argv=None) -> int:
     with torch.no_grad():
         for layer in G.synthesis.layers:
             layer.noise_strength.fill_(0.1)
-    vgg = _vgg().to(device)
+    vgg = bench_vgg().to(device)
     views = _capture(G, device, args.views)
     load0 = os.getloadavg()
     cpu = cpu_kernels()

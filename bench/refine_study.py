@@ -98,15 +98,15 @@ def main(argv=None) -> int:
     import numpy as np
     import torch
 
-    from mgan_runtime import maps as M
+    from mgan_runtime import maps as svbrdf_maps
     from mgan_runtime.capture import load_capture
     from mgan_runtime.mapio import load_maps
     from mgan_runtime.sysinfo import cpu_info
-    from mgan_training import fit as F
+    from mgan_training import fit as fitting
     from mgan_training.fit.outputs import evaluate
 
     torch.set_num_threads(args.threads)
-    clamps = M.PAPER_CLAMPS
+    clamps = svbrdf_maps.PAPER_CLAMPS
     rows = []
     for name in args.captures.split(","):
         cap_dir = CAPTURES / name
@@ -122,25 +122,25 @@ def main(argv=None) -> int:
         row = {"capture": name, "latent": {"heldout_rmse": m0["holdout"]["mean_rmse"],
                                            "fitted_rmse": m0["fitted"]["mean_rmse"]},
                "clipped": clipped_pixels(cap.images, renders)}
-        hold_views = F.Views.from_capture(cap.select(HOLD))
+        hold_views = fitting.Views.from_capture(cap.select(HOLD))
         for cname in args.configs.split(","):
             over, val = CONFIGS[cname]
-            cfg = F.PixelFitConfig(iterations=args.iters, lr=args.lr, feature_weight=0.0,
+            cfg = fitting.PixelFitConfig(iterations=args.iters, lr=args.lr, feature_weight=0.0,
                                    clamps=clamps, **over)
             fit = FIT if val is None else FIT[:-1]
-            views = F.Views.from_capture(cap.select(fit))
+            views = fitting.Views.from_capture(cap.select(fit))
             t0 = time.perf_counter()
             if val is None:
                 # the held-out MSE through the run (a second, identical run: the first keeps the
                 # maps of the lowest fitted-view MSE, as mgan-fit does, the second only traces)
-                r = F.fit_pixels(views, cfg, None, start, stage=cname)
+                r = fitting.fit_pixels(views, cfg, None, start, stage=cname)
                 kept, chosen = r.maps, r.best_iteration
-                trace = F.fit_pixels(views, dataclasses.replace(cfg, validation_every=25), None,
+                trace = fitting.fit_pixels(views, dataclasses.replace(cfg, validation_every=25), None,
                                      start, validation=hold_views).validation["history"] \
                     if args.trace else []
             else:
-                vviews = F.Views.from_capture(cap.select([FIT[-1]]))
-                r = F.fit_pixels(views, cfg, None, start, validation=vviews, stage=cname)
+                vviews = fitting.Views.from_capture(cap.select([FIT[-1]]))
+                r = fitting.fit_pixels(views, cfg, None, start, validation=vviews, stage=cname)
                 trace = r.validation["history"]
                 kept, chosen = r.maps, r.best_iteration
             _, m = evaluate(kept, cap, FIT, HOLD, clamps)

@@ -37,7 +37,7 @@ def main():
     import torch
 
     from mgan_runtime.render import render_flash, render_flash_vjp
-    from mgan_training import render as TR
+    from mgan_training import render as torch_render
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -53,20 +53,20 @@ def main():
     for name, light in (("collocated", cam), ("separate_light", light_sep)):
         np_ms = timeit(lambda light=light: render_flash(maps, cam, light, 1500, 10.88), args.repeats)
         with torch.no_grad():
-            t_ms = timeit(lambda light=light: TR.render_flash(maps_t, cam, light, 1500, 10.88),
+            t_ms = timeit(lambda light=light: torch_render.render_flash(maps_t, cam, light, 1500, 10.88),
                           args.repeats)
         res[name] = {"numpy_ms_per_view": 1e3 * np_ms / n, "torch_ms_per_view": 1e3 * t_ms / n,
                      "torch_over_numpy": t_ms / np_ms}
 
-    geo = TR.flash_geometry(cam, cam, 10.88, r, r)
+    geo = torch_render.flash_geometry(cam, cam, 10.88, r, r)
     with torch.no_grad():
-        t_geo = timeit(lambda: TR.render_flash(maps_t, None, None, 1500, 10.88, geometry=geo),
+        t_geo = timeit(lambda: torch_render.render_flash(maps_t, None, None, 1500, 10.88, geometry=geo),
                        args.repeats)
     res["collocated"]["torch_precomputed_geometry_ms_per_view"] = 1e3 * t_geo / n
 
     def torch_fb():
         m = maps_t.clone().requires_grad_(True)
-        TR.render_flash(m, None, None, 1500, 10.88, geometry=geo).backward(
+        torch_render.render_flash(m, None, None, 1500, 10.88, geometry=geo).backward(
             torch.from_numpy(grad))
 
     vjp = timeit(lambda: render_flash_vjp(maps, cam, cam, 1500, 10.88, grad), args.repeats)
@@ -77,7 +77,7 @@ def main():
     # what a fit iteration did before: the direction fields recomputed in every render
     def torch_fb_per_call():
         m = maps_t.clone().requires_grad_(True)
-        TR.render_flash(m, cam, cam, 1500, 10.88).backward(torch.from_numpy(grad))
+        torch_render.render_flash(m, cam, cam, 1500, 10.88).backward(torch.from_numpy(grad))
 
     tpc = timeit(torch_fb_per_call, args.repeats)
     res["gradient"]["torch_fwd_bwd_geometry_per_call_ms_per_view"] = 1e3 * tpc / n
@@ -90,7 +90,7 @@ def main():
         return torch.linalg.cross(nrm, geo.h, dim=1).square().sum(1, keepdim=True)
 
     def by_components():
-        return TR.cross_norm2(nrm, geo.h)
+        return torch_render.cross_norm2(nrm, geo.h)
 
     assert torch.allclose(by_linalg(), by_components(), atol=1e-6)
     t_lin, t_comp = timeit(by_linalg, args.repeats), timeit(by_components, args.repeats)

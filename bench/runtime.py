@@ -94,12 +94,12 @@ def baked_synthesis_onnx(G, w_plus, path):
     import warnings
 
     import torch
-    import torch.nn.functional as F
     from torch import nn
+    from torch.nn import functional
 
     from mgan_export.onnx_export import parity_inputs
     from mgan_runtime.latent import noise_name
-    from mgan_training.networks import (
+    from mgan_training.layers import (
         DEMOD_EPS,
         LRELU_GAIN,
         LRELU_SLOPE,
@@ -126,13 +126,13 @@ def baked_synthesis_onnx(G, w_plus, path):
 
         def forward(self, x, noise=None):
             if self.up:
-                x = fir_filter(F.conv_transpose2d(x, self.weight, stride=2), self.fir, self.fir_pad)
+                x = fir_filter(functional.conv_transpose2d(x, self.weight, stride=2), self.fir, self.fir_pad)
             else:
-                x = F.conv2d(x, self.weight, padding=self.pad)
+                x = functional.conv2d(x, self.weight, padding=self.pad)
             if noise is not None and self.noise_strength is not None:
                 x = x + noise * self.noise_strength
             x = x + self.bias
-            return F.leaky_relu(x, LRELU_SLOPE) * LRELU_GAIN if self.lrelu else x
+            return functional.leaky_relu(x, LRELU_SLOPE) * LRELU_GAIN if self.lrelu else x
 
     class BakedSynthesis(nn.Module):
         def __init__(self):

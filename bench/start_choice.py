@@ -47,7 +47,7 @@ from fit_quality import (  # noqa: E402
 
 from mgan_runtime.capture import load_capture  # noqa: E402
 from mgan_runtime.sysinfo import cpu_info, retain_freed_memory  # noqa: E402
-from mgan_training import fit as F  # noqa: E402
+from mgan_training import fit as fitting  # noqa: E402
 from mgan_training.fit.optim import choose_start  # noqa: E402
 from mgan_training.vgg import load_feature_extractor  # noqa: E402
 
@@ -90,9 +90,9 @@ def main(argv=None) -> int:
     ckpt = load_checkpoint(model_path)
     G = generator_from_checkpoint(ckpt, source=str(model_path)).eval().requires_grad_(False)
     extractor = load_feature_extractor(None)
-    starts = F.initial_latents(G, ckpt.get("latents"), seed=0)
-    base = F.FitConfig()
-    cfg = F.FitConfig(iterations=args.iters, select_iterations=args.iters, precision="fp32")
+    starts = fitting.initial_latents(G, ckpt.get("latents"), seed=0)
+    base = fitting.FitConfig()
+    cfg = fitting.FitConfig(iterations=args.iters, select_iterations=args.iters, precision="fp32")
     rows = []
     caps = captures(G.config.resolution, args.procedural)
     caps = caps[args.skip:]
@@ -100,10 +100,10 @@ def main(argv=None) -> int:
         caps = caps[:args.limit]
     t0 = time.perf_counter()
     for name, cap in caps:
-        views = F.Views.from_capture(cap.select(FIT_VIEWS))
+        views = fitting.Views.from_capture(cap.select(FIT_VIEWS))
         hist = {}
         for start, code in starts.items():
-            r = F.fit_latent(G, views, cfg, extractor, {start: code})
+            r = fitting.fit_latent(G, views, cfg, extractor, {start: code})
             hist[start] = list(r.history["pixel"])
         final, final_scores = choose_start(hist, base.select_window)
         best = min(final_scores.values())

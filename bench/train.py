@@ -35,25 +35,25 @@ def measure(config_name, batch, variants, iters, warmup, device):
     """Phase times (median seconds) of each variant (precision, channels_last)."""
     import torch
 
-    from mgan_training import train as T
+    from mgan_training import train as training_loop
 
-    G_cfg, D_cfg, base = T.CONFIGS[config_name]
-    ds = T.open_dataset("procedural", G_cfg.resolution, 0)
+    G_cfg, D_cfg, base = training_loop.CONFIGS[config_name]
+    ds = training_loop.open_dataset("procedural", G_cfg.resolution, 0)
     real = torch.from_numpy(np.stack([ds[i] for i in range(batch)]))
     runs = []
     for precision, cl in variants:
         cfg = dataclasses.replace(base, batch=batch, precision=precision, channels_last=cl)
-        tr = T.Trainer(G_cfg, D_cfg, cfg, device=device)
+        tr = training_loop.Trainer(G_cfg, D_cfg, cfg, device=device)
         runs.append({"trainer": tr, "precision": precision, "channels_last": cl,
-                     "times": {p: [] for p in T.Trainer.PHASES}})
+                     "times": {p: [] for p in training_loop.Trainer.PHASES}})
     for r in runs:
         for _ in range(warmup):
-            for p in T.Trainer.PHASES:
+            for p in training_loop.Trainer.PHASES:
                 r["trainer"].run_phase(p, real)
     _sync(device)
     for _ in range(iters):
         for r in runs:
-            for p in T.Trainer.PHASES:
+            for p in training_loop.Trainer.PHASES:
                 _sync(device)
                 t0 = time.perf_counter()
                 r["trainer"].run_phase(p, real)

@@ -2,37 +2,42 @@
 # Quickstart: install, then run the main job on the bundled example: mgan-fit with the default
 # model (models/default/), fitting views 0-6 of examples/metalplates006 and evaluating 7-8.
 #   ITERS (default 500; the paper's 2000 is mgan-fit's default), REFINE (refinement iterations,
-#   default mgan-fit's: 300),
-#   THREADS (default: all cores), FEATURE_VIEWS (mgan-fit --feature-views K; default: 2 when a
-#   VGG-19 file is found, else unset). With VGG-19 weights the exact feature loss (FEATURE_VIEWS=0)
-#   took 5:09 on 2 cores of an AMX Xeon and would take about 35 minutes on an AVX2-only CPU; the
-#   feature loss of 2 views per iteration took 2:54 on that Xeon (about 12 minutes on AVX2 code
-#   paths) and had held-out RMSE 1.003x the exact loss's on bench/fit_quality.py (README,
-#   "--feature-views"). The fallback loss (no VGG file, or MGAN_VGG=none) always covers every
-#   view.
+#   default mgan-fit's: 300), THREADS (default: the free cores),
+#   BUDGET (default 300: seconds the whole script may take once installed),
+#   FEATURE_VIEWS (mgan-fit --feature-views K; 0: VGG-19 features of every view, the paper's
+#   loss). Unset, and with a VGG-19 file found (MGAN_VGG or torch hub's cache), the script
+#   measures on this machine what the VGG-19 loss would cost and takes the richest loss whose
+#   predicted time fits BUDGET: every view, 2 or 1 views per iteration, or else the weight-free
+#   loss (python -m mgan_training.loss_budget; it prints what it chose and why). Without a VGG
+#   file, or with MGAN_VGG=none, the fit uses the weight-free loss.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+started=$(date +%s)
 scripts/setup.sh
+ITERS="${ITERS:-500}"
 if [ -z "${FEATURE_VIEWS+set}" ]; then
   VGG=$(.venv/bin/python -c "
 import sys
 from mgan_runtime.errors import ModelError
-from mgan_runtime.sysinfo import cpu_has_native_bf16
 from mgan_training.vgg import find_vgg_weights
 try:
     found = find_vgg_weights()
 except ModelError as e:   # MGAN_VGG names a missing file
     sys.exit(f'quickstart: {e}')
-print(f'{found} {int(cpu_has_native_bf16())}' if found else '')")
+print(found or '')")
   if [ -n "$VGG" ]; then
-    FEATURE_VIEWS=2
-    echo "quickstart: VGG-19 weights found (${VGG% *}): the feature loss of 2 views per iteration (FEATURE_VIEWS=0 for all 7)"
-    if [ "${VGG##* }" = 0 ]; then
-      echo "quickstart: this CPU has no native bf16, so VGG runs in fp32: about 12 minutes on 2 AVX2 cores (MGAN_VGG=none: the weight-free loss, a few minutes)"
-    fi
+    echo "quickstart: VGG-19 weights found ($VGG); measuring what its loss costs here"
+    budget=$(( ${BUDGET:-300} - ($(date +%s) - started) - 10 ))   # 10 s for the outputs' margin
+    choice=$(.venv/bin/python -m mgan_training.loss_budget examples/metalplates006 --views 0-6 \
+        --iters "$ITERS" ${REFINE:+--refine "$REFINE"} ${THREADS:+--threads "$THREADS"} \
+        --budget "$budget")
+    case "$choice" in
+      "vgg "*) FEATURE_VIEWS="${choice#vgg }" ;;
+      *) export MGAN_VGG=none ;;
+    esac
   fi
 fi
 .venv/bin/mgan-fit examples/metalplates006 --views 0-6 --holdout 7,8 \
-    --iters "${ITERS:-500}" ${REFINE:+--refine "$REFINE"} ${THREADS:+--threads "$THREADS"} ${FEATURE_VIEWS:+--feature-views "$FEATURE_VIEWS"} \
+    --iters "$ITERS" ${REFINE:+--refine "$REFINE"} ${THREADS:+--threads "$THREADS"} ${FEATURE_VIEWS:+--feature-views "$FEATURE_VIEWS"} \
     --out out/quickstart --force
-echo "results: out/quickstart/metalplates006 (summary.png, report.json, maps/, renders/, latent.npz)"
+echo "results: out/quickstart/metalplates006 (index.html, summary.png, report.json, maps/, renders/, latent.npz) in $(( $(date +%s) - started )) s"

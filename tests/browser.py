@@ -17,9 +17,13 @@ As a script (also how ``docs/viewer.png`` is made):
 
 from __future__ import annotations
 
+import argparse
 import base64
+import fcntl
 import json
 import os
+import re
+import select
 import shutil
 import subprocess
 import sys
@@ -141,7 +145,6 @@ class Browser:
         from_child_r, from_child_w = os.pipe()
 
         def fds():                     # in the child: its fd 3 reads, fd 4 writes
-            import fcntl
             r = fcntl.fcntl(to_child_r, fcntl.F_DUPFD, 10)   # out of the way of 3 and 4
             w = fcntl.fcntl(from_child_w, fcntl.F_DUPFD, 10)
             os.dup2(r, 3)
@@ -199,7 +202,6 @@ class Browser:
     # -- protocol ---------------------------------------------------------------------------
 
     def _read_message(self, deadline: float) -> dict:
-        import select
         while b"\0" not in self._buf:
             left = deadline - time.monotonic()
             if left <= 0:
@@ -305,13 +307,11 @@ def net_log_page_requests(path: str | os.PathLike) -> list[str]:
 
 def net_log_urls(path: str | os.PathLike) -> list[str]:
     """Every http(s)/ws(s)/ftp URL in a Chromium net log (``--log-net-log``)."""
-    import re
     text = Path(path).read_text(errors="replace") if Path(path).is_file() else ""
     return sorted(set(re.findall(r'"((?:https?|wss?|ftp)://[^"]*)"', text)))
 
 
 def main(argv=None) -> int:
-    import argparse
     ap = argparse.ArgumentParser(description="Screenshot a page in headless Chromium.")
     ap.add_argument("page", help="HTML file")
     ap.add_argument("--hash", default="", help="URL fragment, e.g. view=3")

@@ -9,7 +9,7 @@ from helpers import require_shared
 
 def pytest_collection_modifyitems(config, items):
     try:
-        import torch
+        import torch  # optional: the runtime's tests run without it
         has_cuda = torch.cuda.is_available()
     except ImportError:
         has_cuda = False

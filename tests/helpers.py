@@ -1,10 +1,13 @@
 """Test helpers shared by several test files (importable: tests/ is on pytest's pythonpath)."""
 
+import json
 import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from mgan_runtime.capture import Capture, grid_views, save_capture
 
 REPO = Path(__file__).resolve().parents[1]
 # vendored with the tests: a few CC0 materials of the shared library, downscaled to 128 px
@@ -45,7 +48,6 @@ def random_maps(rng, n=1, size=32, dtype=np.float32):
 
 
 def yellow_box_geometry():
-    import json
     require_shared(YELLOW_BOX / "optim_latent_256.json")
     d = json.loads((YELLOW_BOX / "optim_latent_256.json").read_text())
     return (np.array(d["camera_pos"]), np.array(d["light_pos"]),
@@ -55,9 +57,10 @@ def yellow_box_geometry():
 def toy_fit_inputs(root: Path) -> dict:
     """A toy checkpoint (``ckpt``) and a 9-view 32 px synthetic capture of its mean material
     (``capture``, 16-bit, the 3x3 grid) under ``root``: tiny inputs for mgan-fit runs."""
+    # torch (about 1.7 s to import) only for the tests that fit: every test file imports this
+    # module, the torch-free ones included
     import torch
 
-    from mgan_runtime.capture import Capture, grid_views, save_capture
     from mgan_training.checkpoint import save_checkpoint
     from mgan_training.networks import toy_generator
     from mgan_training.render import render_flash

@@ -12,19 +12,21 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
+
+from mgan_export.onnx_export import export_bundle
+from mgan_training.checkpoint import save_checkpoint
+from mgan_training.networks import Generator, GeneratorConfig
+
 SMALL = dict(resolution=32, z_dim=32, w_dim=32, mapping_layers=2, fmaps_base=256, fmaps_max=32)
 
 
 def small_config(**overrides):
-    from mgan_training.networks import GeneratorConfig
     return GeneratorConfig(**{**SMALL, **overrides})
 
 
 def small_generator(seed: int = 0, **overrides):
     """A random small :class:`Generator` in eval mode (deterministic for a seed)."""
-    import torch
-
-    from mgan_training.networks import Generator
     torch.manual_seed(seed)
     G = Generator(small_config(**overrides))
     gen = torch.Generator().manual_seed(seed + 1)
@@ -40,7 +42,6 @@ def small_generator(seed: int = 0, **overrides):
 
 def small_latent(G, seed: int = 0):
     """``{"w_plus": [1, num_ws, w_dim], "noise": [...]}`` torch tensors for a checkpoint."""
-    import torch
     cfg = G.config
     gen = torch.Generator().manual_seed(seed + 2)
     with torch.no_grad():
@@ -51,7 +52,6 @@ def small_latent(G, seed: int = 0):
 
 def make_small_checkpoint(path, seed: int = 0, **overrides) -> Path:
     """Write the checkpoint of :func:`small_generator` (with latent ``low_roughness``)."""
-    from mgan_training.checkpoint import save_checkpoint
     G = small_generator(seed, **overrides)
     return save_checkpoint(path, G=G, latents={"low_roughness": small_latent(G, seed)})
 
@@ -67,7 +67,6 @@ def make_small_bundle(tmp_dir, seed: int = 0, name: str = "small-32") -> tuple[P
     Returns:
         ``(bundle_path, ckpt_path)``.
     """
-    from mgan_export.onnx_export import export_bundle
     tmp_dir = Path(tmp_dir)
     ckpt = make_small_checkpoint(tmp_dir / f"small-{seed}.pt", seed)
     bundle = tmp_dir / name

@@ -15,8 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from mgan_runtime import markers as MK
-from mgan_runtime import rectify as RC
+from mgan_runtime import markers, rectify
 from mgan_runtime.capture import load_capture
 from mgan_runtime.capture_cli import main
 from mgan_runtime.errors import MarkerError
@@ -60,9 +59,9 @@ def material_maps(n: int, extent: float, seed: int = 3) -> np.ndarray:
     return np.clip(maps, -1, 1)
 
 
-def true_intrinsics() -> RC.Intrinsics:
+def true_intrinsics() -> rectify.Intrinsics:
     K = ((F, 0.0, (W - 1) / 2), (0.0, F, (H - 1) / 2), (0.0, 0.0, 1.0))
-    return RC.Intrinsics(K, DIST, W, H)
+    return rectify.Intrinsics(K, DIST, W, H)
 
 
 @pytest.fixture(scope="module")
@@ -77,17 +76,17 @@ def scene():
         c = np.array([4.0 * gx + rng.uniform(-1, 1), 4.0 * gy + rng.uniform(-1, 1),
                       22.0 + rng.uniform(-2, 2)])
         target = (rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), 0.0)
-        poses.append(RC.look_at(c, target, roll_deg=rng.uniform(-10, 10)))
+        poses.append(rectify.look_at(c, target, roll_deg=rng.uniform(-10, 10)))
         cams.append(c + [0.0, 0.0, DEPTH])                 # capture frame: material z = 0
     cams = np.array(cams)
     material = render_flash(material_maps(MRES, EXTENT), cams, cams, 1500.0, EXTENT)
     photos = []
     for k, pose in enumerate(poses):
-        ph = RC.simulate_photo(intr, pose, SIZE, DEPTH, material[k], EXTENT)
+        ph = rectify.simulate_photo(intr, pose, SIZE, DEPTH, material[k], EXTENT)
         hwc = cv2.GaussianBlur(np.ascontiguousarray(ph.transpose(1, 2, 0)), (0, 0), 0.7)
         hwc = hwc + rng.normal(0.0, 0.01, hwc.shape).astype(np.float32)
         photos.append(np.clip(hwc.transpose(2, 0, 1), 0, 1))
-    crop = MK.DEFAULT_CROP * SIZE
+    crop = markers.DEFAULT_CROP * SIZE
     gt = render_flash(material_maps(RES, crop), cams, cams, 1500.0, crop)
     return {"intr": intr, "poses": poses, "cams": cams, "photos": photos, "gt": gt}
 
@@ -110,11 +109,11 @@ def with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
     return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + jpeg[2:]
 
 
-def occlude(chw: np.ndarray, pose: RC.Pose, ids, value: float = 0.45) -> np.ndarray:
+def occlude(chw: np.ndarray, pose: rectify.Pose, ids, value: float = 0.45) -> np.ndarray:
     """Cover tags ``ids`` (a finger, a shadow) with a flat grey patch a bit larger than them."""
     out = np.ascontiguousarray(chw.copy())
     intr = true_intrinsics()
-    corners = MK.marker_corners_3d(SIZE)
+    corners = markers.marker_corners_3d(SIZE)
     for k in ids:
         c = corners[k]
         grown = c.mean(0) + 1.3 * (c - c.mean(0))
@@ -154,13 +153,13 @@ def run_cli(args, capsys):
 
 
 def test_layout_is_the_authors():
-    c = MK.marker_corners_3d(SIZE)                               # [16, 4, 3]
+    c = markers.marker_corners_3d(SIZE)                          # [16, 4, 3]
     assert c.shape == (16, 4, 3)
     side = np.linalg.norm(c[:, 1] - c[:, 0], axis=1)
     np.testing.assert_allclose(side, SIZE / 9)                   # tags are size / 9 wide
     assert c[..., 0].min() == pytest.approx(-SIZE / 2)           # outer edges span size
     assert c[..., 1].max() == pytest.approx(SIZE / 2)
-    centres = MK.tag_centers(SIZE)
+    centres = markers.tag_centers(SIZE)
     # clockwise from the top-left: 0-4 top (left to right), 5-7 right (downwards),
     # 8-12 bottom (right to left), 13-15 left (upwards)
     assert np.all(np.diff(centres[0:5, 0]) > 0) and np.allclose(centres[0:5, 1], 4 * SIZE / 9)
@@ -170,14 +169,14 @@ def test_layout_is_the_authors():
 
 
 def test_frame_page_has_16_tags_at_the_printed_scale(tmp_path):
-    cfg = MK.FrameConfig(size=SIZE, paper="a4", dpi=300)
-    page = MK.frame_page(cfg)
+    cfg = markers.FrameConfig(size=SIZE, paper="a4", dpi=300)
+    page = markers.frame_page(cfg)
     assert page.shape == (3508, 2480)                            # A4 at 300 dpi
-    geo = MK.frame_page_geometry(cfg)
+    geo = markers.frame_page_geometry(cfg)
     ppc = geo["px_per_cm"]
-    det = RC.detect_markers(page)
+    det = rectify.detect_markers(page)
     assert det.ids.tolist() == list(range(16)) and det.corner_shift == 0
-    frame_cm = MK.marker_corners_3d(SIZE)[det.ids][..., :2].reshape(-1, 2)
+    frame_cm = markers.marker_corners_3d(SIZE)[det.ids][..., :2].reshape(-1, 2)
     u0, v0 = geo["origin"]
     expected = np.stack([u0 + frame_cm[:, 0] * ppc, v0 - frame_cm[:, 1] * ppc], 1) - 0.5
     assert np.abs(det.corners.reshape(-1, 2) - expected).max() < 1.0       # px at 300 dpi
@@ -195,36 +194,37 @@ def test_frame_page_has_16_tags_at_the_printed_scale(tmp_path):
     assert runs[-1] - runs[0] == pytest.approx(10 * ppc, abs=1.5)
     assert abs(runs[0] - x0) < 3
 
-    png = MK.write_frame(tmp_path / "frame.png", cfg).read_bytes()
+    png = markers.write_frame(tmp_path / "frame.png", cfg).read_bytes()
     i = png.index(b"pHYs")
     ppm_x, ppm_y, unit = struct.unpack(">IIB", png[i + 4:i + 13])
     assert (ppm_x, ppm_y, unit) == (11811, 11811, 1)            # 300 dpi in pixels / metre
     assert struct.unpack(">I", png[i + 13:i + 17])[0] == zlib.crc32(png[i:i + 13])
     assert np.array_equal(cv2.imread(str(tmp_path / "frame.png"), cv2.IMREAD_GRAYSCALE), page)
-    pdf = MK.write_frame(tmp_path / "frame.pdf", cfg).read_bytes()
+    pdf = markers.write_frame(tmp_path / "frame.pdf", cfg).read_bytes()
     assert pdf.startswith(b"%PDF-1.4") and pdf.rstrip().endswith(b"%%EOF")
     assert b"/MediaBox [0 0 595.2756 841.8898]" in pdf           # A4 in points
     xref = int(pdf[pdf.rindex(b"startxref") + 9:].split()[0])
     offsets = [int(line[:10]) for line in pdf[xref:].split(b"\n")[3:8]]
     for k, off in enumerate(offsets, 1):
         assert pdf[off:].startswith(f"{k} 0 obj".encode())
-    assert MK.frame_page(MK.FrameConfig(size=SIZE, paper="letter")).shape == (3300, 2550)
+    letter = markers.frame_page(markers.FrameConfig(size=SIZE, paper="letter"))
+    assert letter.shape == (3300, 2550)
     with pytest.raises(MarkerError, match="does not fit"):
-        MK.frame_page(MK.FrameConfig(size=25.0))
+        markers.frame_page(markers.FrameConfig(size=25.0))
 
 
 def test_corners_matched_by_id_even_for_turned_tags():
     """Tags printed turned by 90 degrees (another program's print) still match by id."""
     ppc = 18 * 16 / SIZE                                         # 32 px tags
-    img = MK.draw_frame(SIZE, ppc, 1.0, crop=0)
+    img = markers.draw_frame(SIZE, ppc, 1.0, crop=0)
     n = img.shape[0]
-    corners = MK.marker_corners_3d(SIZE)
+    corners = markers.marker_corners_3d(SIZE)
     for k in range(16):
         j0, i0 = (np.round(corners[k, 0, :2] * [ppc, -ppc] + n / 2)).astype(int)
         j1, i1 = (np.round(corners[k, 2, :2] * [ppc, -ppc] + n / 2)).astype(int)
         block = img[i0 - 2:i1 + 2, j0 - 2:j1 + 2]
         img[i0 - 2:i1 + 2, j0 - 2:j1 + 2] = np.rot90(block).copy()
-    det = RC.detect_markers(img)
+    det = rectify.detect_markers(img)
     assert det.ids.tolist() == list(range(16)) and det.corner_shift in (1, 3)
     expected = np.stack([corners[..., 0] * ppc, -corners[..., 1] * ppc], -1) + n / 2 - 0.5
     assert np.abs(det.corners - expected).max() < 1.0
@@ -304,12 +304,12 @@ def test_pipeline_recovers_cameras_and_rectified_images(scene, tmp_path, capsys)
 
 def test_16bit_png_input_gives_16bit_capture(scene, tmp_path):
     raw = write_views(tmp_path / "raw16", scene, bits=16)
-    files = RC.list_photos(raw)
-    result = RC.process_raw_photos(files, RC.RectifyConfig(size=SIZE, depth=DEPTH,
-                                                           resolution=64))
+    files = rectify.list_photos(raw)
+    result = rectify.process_raw_photos(files, rectify.RectifyConfig(size=SIZE, depth=DEPTH,
+                                                                     resolution=64))
     assert result.bits == 16 and all(p.bits == 16 for p in result.report.photos)
     assert position_errors(result.capture.camera_pos, scene["cams"]).max() < 0.01
-    RC.write_raw_capture(tmp_path / "cap", result)
+    rectify.write_raw_capture(tmp_path / "cap", result)
     img = cv2.imread(str(tmp_path / "cap" / "00.png"), cv2.IMREAD_UNCHANGED)
     assert img.dtype == np.uint16 and img.shape == (64, 64, 3)
 
@@ -329,8 +329,9 @@ def test_exif_rotated_jpegs(scene, tmp_path):
         else:
             data = encode(ph, ".jpg")
         (raw / f"IMG_{k:02d}.jpg").write_bytes(data)
-    result = RC.process_raw_photos(RC.list_photos(raw),
-                                   RC.RectifyConfig(size=SIZE, depth=DEPTH, resolution=64))
+    result = rectify.process_raw_photos(rectify.list_photos(raw),
+                                        rectify.RectifyConfig(size=SIZE, depth=DEPTH,
+                                                              resolution=64))
     assert len(result.report.used) == NUM_VIEWS
     assert all((p.width, p.height) == (W, H) and not p.rotated for p in result.report.photos)
     assert position_errors(result.capture.camera_pos, scene["cams"]).max() < 0.01
@@ -342,7 +343,7 @@ def test_photo_turned_sideways_is_turned_back(scene, tmp_path):
     raw = write_views(tmp_path / "raw_turned", scene)
     turned = np.rot90(scene["photos"][5], 1, axes=(1, 2))       # stored 90 degrees CCW
     (raw / "IMG_05.png").write_bytes(encode(np.ascontiguousarray(turned)))
-    result = RC.process_raw_photos(RC.list_photos(raw), RC.RectifyConfig(
+    result = rectify.process_raw_photos(rectify.list_photos(raw), rectify.RectifyConfig(
         size=SIZE, depth=DEPTH, resolution=32, flash_offset=(1.0, 0.0, 0.0)))
     rep = {p.file: p for p in result.report.photos}
     assert rep["IMG_05.png"].rotated and rep["IMG_05.png"].status == "used"
@@ -382,9 +383,9 @@ def test_wrong_size_scales_positions_consistently(scene, png_dir):
     """A wrong --size is not detectable (scale ambiguity): positions over the marker paper
     and image_size scale by the ratio, reprojection errors do not change; a size in mm
     instead of cm gives a warning."""
-    files = RC.list_photos(png_dir)
-    runs = {s: RC.process_raw_photos(files, RC.RectifyConfig(size=s, depth=DEPTH,
-                                                             resolution=32))
+    files = rectify.list_photos(png_dir)
+    runs = {s: rectify.process_raw_photos(files, rectify.RectifyConfig(size=s, depth=DEPTH,
+                                                                       resolution=32))
             for s in (SIZE, 1.2 * SIZE, 10 * SIZE)}
     right, wrong, mm = runs[SIZE], runs[1.2 * SIZE], runs[10 * SIZE]
     above = np.array([0.0, 0.0, DEPTH])
@@ -402,16 +403,16 @@ def test_wrong_size_scales_positions_consistently(scene, png_dir):
 def test_frame_of_another_layout_is_an_error(png_dir, monkeypatch):
     """Corners that no scale of the 16-tag layout explains (here: a print whose tags are 25 %
     larger than the layout says) leave every photo inconsistent: an error, not a capture."""
-    ours = MK.marker_corners_3d
+    ours = markers.marker_corners_3d
 
     def smaller_tags(size, z=0.0):
         c = ours(size, z)
         centre = c.mean(1, keepdims=True)
         return centre + 0.8 * (c - centre)
-    monkeypatch.setattr(MK, "marker_corners_3d", smaller_tags)
+    monkeypatch.setattr(markers, "marker_corners_3d", smaller_tags)
     with pytest.raises(MarkerError, match="do not fit the 16-tag frame layout"):
-        RC.process_raw_photos(RC.list_photos(png_dir),
-                              RC.RectifyConfig(size=SIZE, depth=DEPTH, resolution=32))
+        rectify.process_raw_photos(rectify.list_photos(png_dir),
+                                   rectify.RectifyConfig(size=SIZE, depth=DEPTH, resolution=32))
 
 
 # --------------------------------------------------------------------------------------------

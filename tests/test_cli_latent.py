@@ -175,17 +175,18 @@ def test_manifest_with_bad_graphs_is_one_error(bundle, tmp_path):
 def test_latent_decodes_with_the_clamps_it_was_fitted_with(bundle, samples, tmp_path):
     """A latent fitted with --clamps new records them: decoding it through a bundle with the
     paper's clamps keeps roughness down to -0.5 (clamped once, as fitted)."""
-    from mgan_runtime import maps as M
-    from mgan_runtime.cli import clamps_extra, latent_maps
+    from mgan_runtime.cli_common import latent_maps
+    from mgan_runtime.latent import clamps_extra
+    from mgan_runtime.maps import Clamps, clamp
     model = Model.load(bundle[0])
     lat = load_latent(samples / "seed0000" / "latent.npz")
     raw = model.synthesis(lat.w_plus, lat.noise)
-    own = M.Clamps(roughness=(0.0, 0.2))          # not the bundle's [-0.3, 1]
+    own = Clamps(roughness=(0.0, 0.2))          # not the bundle's [-0.3, 1]
     fitted = Latent(lat.w_plus, lat.noise, model=lat.model, model_sha256=lat.model_sha256,
                     extra=clamps_extra(own))
     got = latent_maps(fitted, model, "fitted")
-    np.testing.assert_allclose(got, M.clamp(raw, own), atol=1e-6)
-    assert not np.allclose(got, M.clamp(raw, model.clamps))
+    np.testing.assert_allclose(got, clamp(raw, own), atol=1e-6)
+    assert not np.allclose(got, clamp(raw, model.clamps))
     plain = Latent(lat.w_plus, lat.noise, model=lat.model, model_sha256=lat.model_sha256)
-    np.testing.assert_allclose(latent_maps(plain, model, "plain"), M.clamp(raw, model.clamps),
+    np.testing.assert_allclose(latent_maps(plain, model, "plain"), clamp(raw, model.clamps),
                                atol=1e-6)

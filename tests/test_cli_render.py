@@ -7,11 +7,11 @@ import sys
 import numpy as np
 import pytest
 
-from mgan_runtime import maps as M
 from mgan_runtime.capture import load_capture
 from mgan_runtime.cli import main
 from mgan_runtime.fileio import read_image, write_image
 from mgan_runtime.mapio import load_maps
+from mgan_runtime.maps import FULL_RANGE, clamp
 
 from helpers import MATERIALS, REPO, YELLOW_BOX, needs_shared
 
@@ -41,7 +41,7 @@ def test_synthetic_grid_capture_round_trip(tmp_path):
     np.testing.assert_allclose(cap.camera_pos[0], [-3, 3, 16])
     gt = load_maps(out / "maps")
     # the ground truth is what was rendered: a set of maps is drawn as it is (no preset clamp)
-    np.testing.assert_allclose(gt, M.clamp(load_maps(src, 64), M.FULL_RANGE),
+    np.testing.assert_allclose(gt, clamp(load_maps(src, 64), FULL_RANGE),
                                atol=1 / 65535 * 4)
     assert gt[5].min() < -0.3                     # glossy parts of the metal are kept
     assert json.loads((out / "maps" / "maps.json").read_text())["clamps"]["roughness"] == \
@@ -123,9 +123,7 @@ def test_a_source_named_like_a_sub_command(tmp_path, monkeypatch, capsys):
     assert main(["./sample", *args, "--out", "b"]) == 0
     assert sorted(p.name for p in (tmp_path / "a").glob("0*.png")) == \
         sorted(p.name for p in (tmp_path / "b").glob("0*.png")) != []
-    with pytest.raises(SystemExit) as e:          # argparse --help of the sample sub-command
-        main(["sample", "--help"])
-    assert e.value.code == 0 and "mgan-render sample" in capsys.readouterr().out
-    with pytest.raises(SystemExit):
-        main(["--help"])
+    assert main(["sample", "--help"]) == 0        # the sample sub-command's own help
+    assert "mgan-render sample" in capsys.readouterr().out
+    assert main(["--help"]) == 0
     assert "mgan-render render sample" in " ".join(capsys.readouterr().out.split())

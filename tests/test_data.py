@@ -6,12 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
-from mgan_runtime import maps as M
 from mgan_runtime.errors import DataError
 from mgan_runtime.mapio import load_maps
+from mgan_runtime.maps import decode, encode
 from mgan_runtime.render import render_flash
-from mgan_training import data as D
-from mgan_training import procedural as P
+from mgan_training import data, procedural
 
 from helpers import FORMATS, MATERIALS, SHARED_MATERIALS, needs_shared
 
@@ -26,11 +25,11 @@ def _render(maps):
 def _bumpy(size=64, seed=0, slope=2.5):
     """A glossy material with strong smooth normals (shading depends on their direction)."""
     rng = np.random.default_rng(seed)
-    h = P.noise_fields(rng, size, 1, slope=slope, fmin=2.0)[0] * 0.15
-    n = P.normals_from_height(h, 10.0 / size)
-    a = np.full((3, size, size), 0.4, np.float32) * (1 + 0.3 * P.noise_fields(rng, size, 1)[0])
+    h = procedural.noise_fields(rng, size, 1, slope=slope, fmin=2.0)[0] * 0.15
+    n = procedural.normals_from_height(h, 10.0 / size)
+    a = np.full((3, size, size), 0.4, np.float32) * (1 + 0.3 * procedural.noise_fields(rng, size, 1)[0])
     r = np.full((1, size, size), 0.3, np.float32)
-    return M.encode(a, n, r, np.full((3, size, size), 0.04, np.float32))
+    return encode(a, n, r, np.full((3, size, size), 0.04, np.float32))
 
 
 def _rotate_xy(maps, theta):
@@ -48,7 +47,7 @@ def _rotate_xy(maps, theta):
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_right_angle_rotation_commutes_with_flash_render(k):
     m = _bumpy(64)
-    r = D.transform_maps(m, 64, angle=k * math.pi / 2)
+    r = data.transform_maps(m, 64, angle=k * math.pi / 2)
     # the image content is np.rot90 (counter-clockwise on screen)
     rot = np.rot90(m, k, axes=(1, 2))
     np.testing.assert_array_equal(r[[0, 1, 2, 5, 6, 7, 8]], rot[[0, 1, 2, 5, 6, 7, 8]])
@@ -61,12 +60,12 @@ def test_right_angle_rotation_commutes_with_flash_render(k):
 
 def test_flip_commutes_with_flash_render():
     m = _bumpy(64, 1)
-    f = D.transform_maps(m, 64, flip=True)
+    f = data.transform_maps(m, 64, flip=True)
     np.testing.assert_allclose(_render(f), _render(m)[:, :, ::-1], atol=1e-5)
     np.testing.assert_array_equal(f[4], m[4][:, ::-1])
     np.testing.assert_array_equal(f[3], -m[3][:, ::-1])
     # flip then a quarter turn
-    g = D.transform_maps(m, 64, flip=True, angle=math.pi / 2)
+    g = data.transform_maps(m, 64, flip=True, angle=math.pi / 2)
     np.testing.assert_allclose(_render(g), np.rot90(_render(m)[:, :, ::-1], 1, axes=(1, 2)),
                                atol=1e-5)
 
@@ -74,10 +73,10 @@ def test_flip_commutes_with_flash_render():
 def test_arbitrary_rotation_approximately_commutes():
     m = _bumpy(96, 2, slope=3.0)
     theta = 0.6
-    r = D.transform_maps(m, 96, angle=theta)
+    r = data.transform_maps(m, 96, angle=theta)
     img = _render(m)
     pad = np.concatenate([img, np.zeros((6, 96, 96), np.float32)])
-    rotated_img = D.transform_maps(pad, 96, angle=theta)[:3]          # plain image rotation
+    rotated_img = data.transform_maps(pad, 96, angle=theta)[:3]          # plain image rotation
     yy, xx = np.mgrid[:96, :96]
     inside = (yy - 47.5) ** 2 + (xx - 47.5) ** 2 < 40 ** 2
     err = np.abs(_render(r) - rotated_img)[:, inside].mean()
@@ -86,11 +85,11 @@ def test_arbitrary_rotation_approximately_commutes():
 
 
 def test_identity_and_zoom():
-    m = P.sample_material(64, 0, "wood")
-    np.testing.assert_array_equal(D.transform_maps(m, 64), m)
+    m = procedural.sample_material(64, 0, "wood")
+    np.testing.assert_array_equal(data.transform_maps(m, 64), m)
     const = np.zeros((9, 64, 64), np.float32) + np.linspace(-0.5, 0.5, 9)[:, None, None]
     const[3:5] = 0.2
-    z = D.transform_maps(const, 16, zoom=3.0, angle=0.3)
+    z = data.transform_maps(const, 16, zoom=3.0, angle=0.3)
     assert z.shape == (9, 16, 16)
     np.testing.assert_allclose(z[[0, 1, 2, 5, 6, 7, 8]],
                                const[[0, 1, 2, 5, 6, 7, 8], :16, :16], atol=1e-5)
@@ -100,9 +99,9 @@ def test_identity_and_zoom():
 
 def test_random_crops_stay_inside_the_source():
     rng = np.random.default_rng(0)
-    cfg = D.AugmentConfig(scale=(0.3, 1.0))
+    cfg = data.AugmentConfig(scale=(0.3, 1.0))
     for _ in range(200):
-        p = D._random_transform_params(rng, 200, 160, 64, cfg)
+        p = data._random_transform_params(rng, 200, 160, 64, cfg)
         c, s = math.cos(p["angle"]), math.sin(p["angle"])
         half = 0.5 * 64 * p["zoom"]
         for u, v in ((-1, -1), (-1, 1), (1, -1), (1, 1)):
@@ -113,9 +112,9 @@ def test_random_crops_stay_inside_the_source():
 
 
 def test_random_transform_range_and_determinism():
-    m = P.sample_material(96, 3, "tiles")
-    a = D.random_transform(m, 48, np.random.default_rng(5))
-    b = D.random_transform(m, 48, np.random.default_rng(5))
+    m = procedural.sample_material(96, 3, "tiles")
+    a = data.random_transform(m, 48, np.random.default_rng(5))
+    b = data.random_transform(m, 48, np.random.default_rng(5))
     assert a.shape == (9, 48, 48) and a.dtype == np.float32
     assert np.array_equal(a, b)
     assert a.min() >= -1 and a.max() <= 1
@@ -124,23 +123,23 @@ def test_random_transform_range_and_determinism():
 
 def test_blend_in_range_and_endpoints():
     rng = np.random.default_rng(1)
-    a = P.sample_material(64, 1, "bricks")
-    b = P.sample_material(64, 2, "brushed_metal")
-    for mask in (0.0, 1.0, 0.3, D.random_blend_mask(64, rng, D.AugmentConfig(blend_mask_prob=1))):
-        out = D.blend_maps(a, b, mask)
+    a = procedural.sample_material(64, 1, "bricks")
+    b = procedural.sample_material(64, 2, "brushed_metal")
+    for mask in (0.0, 1.0, 0.3, data.random_blend_mask(64, rng, data.AugmentConfig(blend_mask_prob=1))):
+        out = data.blend_maps(a, b, mask)
         assert out.dtype == np.float32 and out.min() >= -1 and out.max() <= 1
         lo = np.minimum(a, b)[[0, 1, 2, 5, 6, 7, 8]] - 1e-6
         hi = np.maximum(a, b)[[0, 1, 2, 5, 6, 7, 8]] + 1e-6
         v = out[[0, 1, 2, 5, 6, 7, 8]]
         assert ((v >= lo) & (v <= hi)).all()
         assert (out[3] ** 2 + out[4] ** 2).max() < 1.0
-    np.testing.assert_allclose(D.blend_maps(a, b, 0.0), a, atol=1e-5)
-    np.testing.assert_allclose(D.blend_maps(a, b, 1.0), b, atol=1e-5)
-    mask = D.random_blend_mask(64, np.random.default_rng(3), D.AugmentConfig(blend_mask_prob=1))
+    np.testing.assert_allclose(data.blend_maps(a, b, 0.0), a, atol=1e-5)
+    np.testing.assert_allclose(data.blend_maps(a, b, 1.0), b, atol=1e-5)
+    mask = data.random_blend_mask(64, np.random.default_rng(3), data.AugmentConfig(blend_mask_prob=1))
     assert mask.shape == (64, 64) and mask.min() >= 0 and mask.max() <= 1
     assert 0.02 < mask.mean() < 0.98
     with pytest.raises(DataError):
-        D.blend_maps(a, b[:, :32, :32], 0.5)
+        data.blend_maps(a, b[:, :32, :32], 0.5)
 
 
 # --------------------------------------------------------------------------------------------
@@ -148,16 +147,16 @@ def test_blend_in_range_and_endpoints():
 
 
 def test_procedural_dataset_deterministic():
-    ds = D.ProceduralDataset(48, seed=3)
-    a, b = ds[7], D.ProceduralDataset(48, seed=3)[7]
+    ds = data.ProceduralDataset(48, seed=3)
+    a, b = ds[7], data.ProceduralDataset(48, seed=3)[7]
     assert a.shape == (9, 48, 48) and a.dtype == np.float32
     assert np.array_equal(a, b)
     assert not np.array_equal(a, ds[8])
-    assert not np.array_equal(a, D.ProceduralDataset(48, seed=4)[7])
-    only = D.ProceduralDataset(32, seed=0, families=["fabric", "wood"])
+    assert not np.array_equal(a, data.ProceduralDataset(48, seed=4)[7])
+    only = data.ProceduralDataset(32, seed=0, families=["fabric", "wood"])
     assert {only.family(i) for i in range(30)} == {"fabric", "wood"}
     with pytest.raises(ValueError):
-        D.ProceduralDataset(32, families=["lava"])
+        data.ProceduralDataset(32, families=["lava"])
     with pytest.raises(IndexError):
         ds[-1]
 
@@ -165,14 +164,14 @@ def test_procedural_dataset_deterministic():
 def _write_npy_materials(folder, sizes, seed=0):
     folder.mkdir(parents=True, exist_ok=True)
     for i, s in enumerate(sizes):
-        np.save(folder / f"m{i}.npy", P.sample_material(s, seed + i))
+        np.save(folder / f"m{i}.npy", procedural.sample_material(s, seed + i))
 
 
 def test_map_folder_dataset_npy(tmp_path):
     _write_npy_materials(tmp_path / "lib", [64, 64, 64])
     (tmp_path / "lib" / "notes.txt").write_text("not a material")
-    cfg = D.AugmentConfig(blend_prob=1.0, blend_mask_prob=0.5)
-    ds = D.MapFolderDataset(tmp_path / "lib", 32, seed=1, work_size=48, augment=cfg)
+    cfg = data.AugmentConfig(blend_prob=1.0, blend_mask_prob=0.5)
+    ds = data.MapFolderDataset(tmp_path / "lib", 32, seed=1, work_size=48, augment=cfg)
     assert ds.num_materials == 3 and len(ds) == 3 and ds.names == ["m0", "m1", "m2"]
     assert ds.material(0).shape == (9, 48, 48)
     items = [ds[i] for i in range(6)]
@@ -187,33 +186,33 @@ def test_map_folder_dataset_npy(tmp_path):
 
 def test_map_folder_native_sizes(tmp_path):
     _write_npy_materials(tmp_path / "same", [40, 40])
-    ds = D.MapFolderDataset(tmp_path / "same", 32, work_size=0, augment=D.NO_AUGMENT)
+    ds = data.MapFolderDataset(tmp_path / "same", 32, work_size=0, augment=data.NO_AUGMENT)
     np.testing.assert_allclose(ds.material(1), np.load(tmp_path / "same" / "m1.npy"),
                                atol=1e-3)                    # float16 cache
     _write_npy_materials(tmp_path / "mixed", [40, 48])
     with pytest.raises(DataError, match="mismatched material sizes"):
-        D.MapFolderDataset(tmp_path / "mixed", 32, work_size=0)
+        data.MapFolderDataset(tmp_path / "mixed", 32, work_size=0)
     with pytest.raises(DataError, match="smaller than the training resolution"):
-        D.MapFolderDataset(tmp_path / "same", 64, work_size=0)
+        data.MapFolderDataset(tmp_path / "same", 64, work_size=0)
 
 
 def test_empty_or_unreadable_folder_raises(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(DataError, match="no material found"):
-        D.MapFolderDataset(empty, 32)
+        data.MapFolderDataset(empty, 32)
     with pytest.raises(DataError, match="no such folder"):
-        D.MapFolderDataset(tmp_path / "missing", 32)
+        data.MapFolderDataset(tmp_path / "missing", 32)
     junk = tmp_path / "junk"
     junk.mkdir()
     (junk / "broken.png").write_bytes(b"not a png")
     (junk / "odd.png").write_bytes(cv2.imencode(".png", np.zeros((10, 17, 3), np.uint8))[1])
     with pytest.raises(DataError, match="no readable material among 2"):
-        D.MapFolderDataset(junk, 32)
+        data.MapFolderDataset(junk, 32)
     with pytest.raises(DataError, match="no Deschaintre 5-tile PNG"):
-        D.DeschaintreDataset(junk, 32)
+        data.DeschaintreDataset(junk, 32)
     with pytest.raises(DataError):
-        D.DeschaintreDataset(empty, 32)
+        data.DeschaintreDataset(empty, 32)
 
 
 def test_deschaintre_mismatched_tiles(tmp_path):
@@ -221,27 +220,27 @@ def test_deschaintre_mismatched_tiles(tmp_path):
         img = np.full((t, 5 * t, 3), 128, np.uint8)
         cv2.imwrite(str(tmp_path / f"{i}.png"), img)
     with pytest.raises(DataError, match="mismatched tile sizes"):
-        D.DeschaintreDataset(tmp_path, 16)
+        data.DeschaintreDataset(tmp_path, 16)
 
 
 def test_shared_library_handful():
     names = ["Bricks075B", "Metal055A", "Fabric_001", "blue_metal_plate"]
-    ds = D.MapFolderDataset(MATERIALS, 64, seed=0, names=names, work_size=128,
-                            augment=D.AugmentConfig(blend_prob=0.5))
+    ds = data.MapFolderDataset(MATERIALS, 64, seed=0, names=names, work_size=128,
+                            augment=data.AugmentConfig(blend_prob=0.5))
     assert sorted(ds.names) == sorted(names)
     for i in range(8):
         x = ds[i]
         assert x.shape == (9, 64, 64) and np.isfinite(x).all()
         assert x.min() >= -1 and x.max() <= 1
     metal = ds.material(ds.names.index("Metal055A"))
-    f0 = M.decode(metal, clamps=None).specular.mean()
+    f0 = decode(metal, clamps=None).specular.mean()
     assert f0 > 0.3                                          # metallic-roughness converted
 
 
 @pytest.mark.slow
 @needs_shared(SHARED_MATERIALS)
 def test_shared_library_all():
-    ds = D.MapFolderDataset(SHARED_MATERIALS, 128, seed=0)
+    ds = data.MapFolderDataset(SHARED_MATERIALS, 128, seed=0)
     assert ds.num_materials == 70, ds.failures
     for i in range(70):
         x = ds[i]
@@ -250,31 +249,31 @@ def test_shared_library_all():
 
 @needs_shared(DESCHAINTRE)
 def test_deschaintre_dataset():
-    ds = D.DeschaintreDataset(DESCHAINTRE, 256, seed=0, augment=D.NO_AUGMENT)
+    ds = data.DeschaintreDataset(DESCHAINTRE, 256, seed=0, augment=data.NO_AUGMENT)
     assert len(ds) == 15 and ds.tile_size == 256
     np.testing.assert_allclose(ds[2], load_maps(ds.files[2]), atol=1e-6)
-    aug = D.DeschaintreDataset(DESCHAINTRE, 128, seed=2, preload=False)
+    aug = data.DeschaintreDataset(DESCHAINTRE, 128, seed=2, preload=False)
     x, y = aug[0], aug[0]
     assert x.shape == (9, 128, 128) and np.array_equal(x, y)
     assert x.min() >= -1 and x.max() <= 1
 
 
 def test_mixed_dataset():
-    a = D.ProceduralDataset(32, seed=1, families=["fabric"])
-    b = D.ProceduralDataset(32, seed=2, families=["brushed_metal"])
-    mix = D.MixedDataset([a, b], weights=[1, 0], seed=5)
+    a = data.ProceduralDataset(32, seed=1, families=["fabric"])
+    b = data.ProceduralDataset(32, seed=2, families=["brushed_metal"])
+    mix = data.MixedDataset([a, b], weights=[1, 0], seed=5)
     for i in range(4):
-        f0 = M.decode(mix[i], clamps=None).specular.mean()
+        f0 = decode(mix[i], clamps=None).specular.mean()
         assert f0 < 0.1
-    mix = D.MixedDataset([a, b], weights=[1, 3], seed=5)
-    f0s = [M.decode(mix[i], clamps=None).specular.mean() for i in range(40)]
+    mix = data.MixedDataset([a, b], weights=[1, 3], seed=5)
+    f0s = [decode(mix[i], clamps=None).specular.mean() for i in range(40)]
     metals = sum(f > 0.2 for f in f0s)
     assert 20 < metals < 40
-    assert np.array_equal(mix[3], D.MixedDataset([a, b], weights=[1, 3], seed=5)[3])
+    assert np.array_equal(mix[3], data.MixedDataset([a, b], weights=[1, 3], seed=5)[3])
     with pytest.raises(DataError, match="mismatched resolutions"):
-        D.MixedDataset([a, D.ProceduralDataset(64)])
+        data.MixedDataset([a, data.ProceduralDataset(64)])
     with pytest.raises(ValueError):
-        D.MixedDataset([a, b], weights=[1, -1])
+        data.MixedDataset([a, b], weights=[1, -1])
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,9 +282,9 @@ def test_mixed_dataset():
 
 def test_batches_per_rank():
     torch = pytest.importorskip("torch")
-    ds = D.ProceduralDataset(32, seed=0)
-    r0 = D.BatchDataset(ds, 3, rank=0, world_size=2)
-    r1 = D.BatchDataset(ds, 3, rank=1, world_size=2)
+    ds = data.ProceduralDataset(32, seed=0)
+    r0 = data.BatchDataset(ds, 3, rank=0, world_size=2)
+    r1 = data.BatchDataset(ds, 3, rank=1, world_size=2)
     b = r0[1]
     assert isinstance(b, torch.Tensor) and b.dtype == torch.float32
     assert tuple(b.shape) == (3, 9, 32, 32)
@@ -295,16 +294,16 @@ def test_batches_per_rank():
         assert not (i0 & i1) and not (seen & (i0 | i1))
         seen |= i0 | i1
     assert not torch.equal(r0[0], r1[0])
-    assert torch.equal(r0[0], D.BatchDataset(ds, 3, rank=0, world_size=2)[0])
+    assert torch.equal(r0[0], data.BatchDataset(ds, 3, rank=0, world_size=2)[0])
     np.testing.assert_array_equal(r1.numpy_batch(0)[2], ds[r1.indices(0)[2]])
 
 
 def test_loader_resume_and_workers():
     pytest.importorskip("torch")
-    ds = D.ProceduralDataset(16, seed=4, families=["noise", "plaster"])
-    full = [b.clone() for b in D.make_loader(ds, 2, num_batches=4)]
+    ds = data.ProceduralDataset(16, seed=4, families=["noise", "plaster"])
+    full = [b.clone() for b in data.make_loader(ds, 2, num_batches=4)]
     assert len(full) == 4 and tuple(full[0].shape) == (2, 9, 16, 16)
-    resumed = list(D.make_loader(ds, 2, start_batch=2, num_batches=2))
+    resumed = list(data.make_loader(ds, 2, start_batch=2, num_batches=2))
     assert all((a == b).all() for a, b in zip(full[2:], resumed))
-    workers = list(D.make_loader(ds, 2, num_batches=4, num_workers=2))
+    workers = list(data.make_loader(ds, 2, num_batches=4, num_workers=2))
     assert all((a == b).all() for a, b in zip(full, workers))

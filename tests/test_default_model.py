@@ -9,7 +9,7 @@ import torch
 from mgan_runtime.model import Model
 from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint
 from mgan_training.digest import weights_digest
-from mgan_training.fit_cli import resolve_model_path
+from mgan_training.fit.inputs import resolve_model_path
 
 from helpers import REPO, SHARED_MATERIALS, needs_shared
 

@@ -12,9 +12,9 @@ ort = pytest.importorskip("onnxruntime")
 
 from mgan_export import cli  # noqa: E402
 from mgan_export.onnx_export import export_bundle  # noqa: E402
-from mgan_runtime import maps as M  # noqa: E402
 from mgan_runtime.errors import LatentError, ModelError  # noqa: E402
 from mgan_runtime.latent import Latent, load_latent, noise_name, save_latent  # noqa: E402
+from mgan_runtime.maps import CHANNEL_LAYOUT, PAPER_CLAMPS, Clamps  # noqa: E402
 from mgan_runtime.model import Model, graph_digest, manifest_digest, sha256_file  # noqa: E402
 from mgan_training.checkpoint import load_checkpoint, load_generator  # noqa: E402
 from mgan_training.digest import weights_digest  # noqa: E402
@@ -48,7 +48,6 @@ def bundle_copy(exported, tmp_path):
 
 def edit_manifest(bundle, fn, redigest=True):
     """Edit a bundle's manifest; ``redigest`` re-hashes it as a careful editor would."""
-    from mgan_runtime.model import manifest_digest
     p = bundle / "manifest.json"
     man = json.loads(p.read_text())
     fn(man)
@@ -92,8 +91,8 @@ def test_manifest(exported, model, G):
         == (32, 32, 32, cfg.num_ws, 9)
     assert [n["name"] for n in man["noise"]] == [noise_name(i) for i in range(cfg.num_layers)]
     assert [n["shape"] for n in man["noise"]] == [[-1, 1, r, r] for r in cfg.layer_resolutions]
-    assert man["channel_layout"] == M.CHANNEL_LAYOUT
-    assert M.Clamps.from_dict(man["clamps"]) == M.PAPER_CLAMPS
+    assert man["channel_layout"] == CHANNEL_LAYOUT
+    assert Clamps.from_dict(man["clamps"]) == PAPER_CLAMPS
     syn = man["graphs"]["synthesis"]
     assert list(syn["inputs"]) == ["w_plus"] + model.noise_names
     assert syn["outputs"] == {"maps": [-1, 9, 32, 32]}

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mgan_runtime import outputs as O
+from mgan_runtime import outputs as run_outputs
 
 from helpers import REPO
 
@@ -81,7 +81,7 @@ COMMANDS = {
 
 
 def _check_after_kill(name, result):
-    state = O.state_of(result)
+    state = run_outputs.state_of(result)
     assert state in COMMANDS[name][2], f"{name}: output {result} is {state} after a kill"
     if state == "incomplete" and name == "fit" and (result / "latent.npz").is_file():
         from mgan_runtime.errors import LatentError
@@ -98,7 +98,7 @@ def kill_and_rerun(name, inp, root: Path, kills: int, seed: int) -> dict:
     r = subprocess.run(cmd(inp, calib), env=ENV, capture_output=True, text=True, timeout=300)
     duration = time.perf_counter() - t
     assert r.returncode == 0, r.stderr[-2000:]
-    assert O.state_of(result_of(calib)) == "complete"
+    assert run_outputs.state_of(result_of(calib)) == "complete"
     rng = np.random.default_rng(seed)
     counts = {"kills": 0, "after_kill": {"absent": 0, "incomplete": 0, "complete": 0},
               "finished_before_kill": 0, "rerun_ok": 0, "run_seconds": round(duration, 2)}
@@ -131,7 +131,7 @@ def kill_and_rerun(name, inp, root: Path, kills: int, seed: int) -> dict:
         assert r.returncode == 0, f"{name} rerun after {state} (kill at {delay:.2f} s): " \
                                   f"{r.stderr[-2000:]}"
         final = result_of(out)
-        assert O.state_of(final) == "complete", f"{name}: {final} is {O.state_of(final)}"
+        assert run_outputs.state_of(final) == "complete", f"{name}: {final} is {run_outputs.state_of(final)}"
         assert not [p for p in final.parent.iterdir() if ".mgan-tmp-" in p.name
                     or ".mgan-old-" in p.name], "temporary sibling left behind"
         counts["rerun_ok"] += 1

@@ -8,7 +8,7 @@ torch = pytest.importorskip("torch")
 
 from mgan_runtime import sysinfo  # noqa: E402
 from mgan_training import device, fit_cli  # noqa: E402
-from mgan_training import fit as F  # noqa: E402
+from mgan_training import fit as fitting  # noqa: E402
 from mgan_training.networks import toy_generator  # noqa: E402
 
 CPU = torch.device("cpu")
@@ -23,22 +23,22 @@ def test_cpu_info_names_model_and_isa():
 
 
 def test_requested_precisions_pass_and_bad_ones_fail(monkeypatch, caplog):
-    assert F.choose_precision("fp32", CPU) == ("fp32", "requested")
-    assert F.choose_precision("bf16", CPU)[0] == "bf16"
+    assert fitting.choose_precision("fp32", CPU) == ("fp32", "requested")
+    assert fitting.choose_precision("bf16", CPU)[0] == "bf16"
     monkeypatch.setattr(device, "cpu_flags", lambda: {"avx2", "fma"})
-    precision, why = F.choose_precision("bf16", CPU)     # honoured, with a warning: emulated
+    precision, why = fitting.choose_precision("bf16", CPU)     # honoured, with a warning: emulated
     assert precision == "bf16" and "no native bf16" in why
     with caplog.at_level("WARNING"):
-        assert F.resolve_precision("bf16", CPU) == "bf16"
+        assert fitting.resolve_precision("bf16", CPU) == "bf16"
     assert "emulated" in caplog.text
-    with pytest.raises(F.MganError, match="precision"):
-        F.choose_precision("fp16", CPU)
+    with pytest.raises(fitting.MganError, match="precision"):
+        fitting.choose_precision("fp16", CPU)
 
 
 def test_auto_is_fp32_without_native_bf16(monkeypatch):
     monkeypatch.setattr(device, "cpu_flags", lambda: {"avx2", "fma"})
     called = []
-    precision, why = F.choose_precision("auto", CPU, 256, lambda p: called.append(p) or 1.0)
+    precision, why = fitting.choose_precision("auto", CPU, 256, lambda p: called.append(p) or 1.0)
     assert precision == "fp32" and "no native bf16" in why
     assert called == []                      # no measurement where bf16 is emulated
 
@@ -50,11 +50,11 @@ def test_auto_is_fp32_where_onednn_is_capped_below_bf16(monkeypatch):
     monkeypatch.setattr(device, "cpu_flags", lambda: {"avx2", "amx_bf16", "avx512_bf16"})
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "avx2")
     called = []
-    precision, why = F.choose_precision("auto", CPU, 256, lambda p: called.append(p) or 1.0)
+    precision, why = fitting.choose_precision("auto", CPU, 256, lambda p: called.append(p) or 1.0)
     assert precision == "fp32" and "capped at AVX2" in why and called == []
     assert sysinfo.cpu_info()["isa_caps"]["ONEDNN_MAX_CPU_ISA"] == "avx2"
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX512_CORE_AMX")     # a cap that keeps AMX
-    assert F.choose_precision("auto", CPU, 256, {"fp32": 1.0, "bf16": 0.4}.get)[0] == "bf16"
+    assert fitting.choose_precision("auto", CPU, 256, {"fp32": 1.0, "bf16": 0.4}.get)[0] == "bf16"
     monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
     monkeypatch.setenv("DNNL_MAX_CPU_ISA", "AVX512_CORE")           # the older name
     assert sysinfo.onednn_isa_cap() == "AVX512_CORE"
@@ -73,10 +73,10 @@ def test_bf16_features_run_where_onednn_has_no_bf16():
     code = """
 import torch
 from mgan_training import vgg as V
-from mgan_training import fit as F
+from mgan_training import fit as fitting
 from mgan_training.fit.loss import feature_distances
 assert not V.onednn_bf16_available()
-print(F.choose_precision("auto", torch.device("cpu"), 256)[0])
+print(fitting.choose_precision("auto", torch.device("cpu"), 256)[0])
 state = {k: v for k, v in V.random_vgg_state("caffe", seed=1).items()
          if k.split(".")[0] in V.USED_CONVS}
 g = torch.Generator().manual_seed(0)
@@ -107,16 +107,16 @@ print("ok")
 def test_auto_measures_and_never_picks_the_slower_path(monkeypatch):
     monkeypatch.setattr(device, "cpu_flags", lambda: {"avx2", "amx_bf16"})
     slow_bf16 = {"fp32": 1.0, "bf16": 0.95}.get
-    precision, why = F.choose_precision("auto", CPU, 256, slow_bf16)
+    precision, why = fitting.choose_precision("auto", CPU, 256, slow_bf16)
     assert precision == "fp32" and "not faster" in why and "bf16 0.95 s" in why
-    precision, why = F.choose_precision("auto", CPU, 256, {"fp32": 1.0, "bf16": 0.4}.get)
+    precision, why = fitting.choose_precision("auto", CPU, 256, {"fp32": 1.0, "bf16": 0.4}.get)
     assert precision == "bf16" and "amx_bf16" in why and "fp32 1 s" in why
-    assert F.choose_precision("auto", CPU, 64, slow_bf16)[0] == "fp32"   # small images
+    assert fitting.choose_precision("auto", CPU, 64, slow_bf16)[0] == "fp32"   # small images
 
 
 def test_precision_probe_times_both_precisions():
     G = toy_generator(seed=0)
-    probe = F.precision_probe(G, None, CPU, views=1, repeats=1)
+    probe = fitting.precision_probe(G, None, CPU, views=1, repeats=1)
     for p in ("fp32", "bf16"):
         t = probe(p)
         assert 0 < t < 30
@@ -135,7 +135,7 @@ def test_threads_auto_ignores_the_load_average(monkeypatch):
 def test_busy_cores_measures_a_busy_process():
     if sysinfo.busy_cores(0.05) is None:
         pytest.skip("no /proc/stat on this system")
-    import multiprocessing as mp
+    import multiprocessing
     import time
 
     def spin(seconds):
@@ -143,7 +143,7 @@ def test_busy_cores_measures_a_busy_process():
         while time.perf_counter() < end:
             pass
 
-    p = mp.get_context("fork").Process(target=spin, args=(1.5,))
+    p = multiprocessing.get_context("fork").Process(target=spin, args=(1.5,))
     p.start()
     try:
         time.sleep(0.2)

@@ -8,9 +8,9 @@ import subprocess
 import numpy as np
 import pytest
 
-from mgan_runtime import maps as M
 from mgan_runtime.fileio import read_image
 from mgan_runtime.gltf import write_gltf
+from mgan_runtime.maps import FULL_RANGE, decode, srgb_to_linear
 
 from helpers import REPO, random_maps
 
@@ -31,13 +31,13 @@ def test_textures_encode_the_maps(tmp_path, rng):
     mat = g["materials"][0]
     assert mat["extensions"]["KHR_materials_ior"]["ior"] == 0.0
     assert mat["pbrMetallicRoughness"]["metallicFactor"] == 0.0
-    d = M.decode(maps, M.FULL_RANGE)
+    d = decode(maps, FULL_RANGE)
     mr = read_image(tmp_path / "metallic_roughness.png")
     np.testing.assert_allclose(mr[1], d.roughness[0], atol=1 / 255)
     np.testing.assert_allclose(mr[2], 0)
-    spec = M.srgb_to_linear(read_image(tmp_path / "specular_color.png"))
+    spec = srgb_to_linear(read_image(tmp_path / "specular_color.png"))
     np.testing.assert_allclose(spec, d.specular, atol=0.01)
-    base = M.srgb_to_linear(read_image(tmp_path / "basecolor.png"))
+    base = srgb_to_linear(read_image(tmp_path / "basecolor.png"))
     np.testing.assert_allclose(base, d.albedo, atol=0.01)
     pos = g["accessors"][0]
     assert pos["max"][0] - pos["min"][0] == pytest.approx(0.06848)

@@ -9,7 +9,8 @@ import math
 
 import pytest
 import torch
-import torch.nn.functional as F
+from torch import serialization
+from torch.nn import functional
 
 from mgan_runtime.errors import CheckpointError
 from mgan_training import load_generator
@@ -20,6 +21,7 @@ from mgan_training.checkpoint import (
     write_checkpoint,
 )
 from mgan_training.cli import import_main
+from mgan_training.discriminator import Discriminator
 from mgan_training.legacy import (
     convert_official_state_dict,
     import_official,
@@ -28,7 +30,6 @@ from mgan_training.legacy import (
     official_key_table,
 )
 from mgan_training.networks import (
-    Discriminator,
     DiscriminatorConfig,
     Generator,
     GeneratorConfig,
@@ -100,11 +101,11 @@ def authors_synthesis(sd, w_plus, noise):
     """
 
     def lrelu(x):
-        return F.leaky_relu(x, 0.2) * math.sqrt(2.0)
+        return functional.leaky_relu(x, 0.2) * math.sqrt(2.0)
 
     def fir(x, kernel, pad):
         c = x.shape[1]
-        return F.conv2d(F.pad(x, pad), kernel.expand(c, 1, 4, 4), groups=c)
+        return functional.conv2d(functional.pad(x, pad), kernel.expand(c, 1, 4, 4), groups=c)
 
     def modconv(x, p, w, up=False, demod=True, nz=None, act=True):
         s = w @ sd[f"{p}.style.fc.weight"].t() / math.sqrt(512) + sd[f"{p}.style.bias"] + 1  # [I]
@@ -114,10 +115,10 @@ def authors_synthesis(sd, w_plus, noise):
         if demod:
             W = W / torch.sqrt(W.square().sum(dim=(0, 1, 2), keepdim=True) + 1e-8)
         if up:
-            y = F.conv_transpose2d(x, W.flip(0, 1).permute(2, 3, 0, 1), stride=2)
+            y = functional.conv_transpose2d(x, W.flip(0, 1).permute(2, 3, 0, 1), stride=2)
             y = fir(y, sd[f"{p}.filter.kernel"], (1, 1, 1, 1))
         else:
-            y = F.conv2d(x, W.permute(3, 2, 0, 1), padding=k // 2)
+            y = functional.conv2d(x, W.permute(3, 2, 0, 1), padding=k // 2)
         if nz is not None:
             y = y + nz * sd[f"{p}.noise_strength"]
         y = y + sd[f"{p}.bias"][None, :, None, None]
@@ -148,7 +149,7 @@ def authors_mapping(sd, z):
     x = x / torch.sqrt(x.square().mean(dim=1, keepdim=True) + 1e-8)
     for i in range(8):
         W, b = sd[f"mapping.dense{i}.fc.weight"].double(), sd[f"mapping.dense{i}.bias"].double()
-        x = F.leaky_relu(x @ W.t() / math.sqrt(512) * 0.01 + b * 0.01, 0.2) * math.sqrt(2.0)
+        x = functional.leaky_relu(x @ W.t() / math.sqrt(512) * 0.01 + b * 0.01, 0.2) * math.sqrt(2.0)
     return x
 
 
@@ -332,12 +333,11 @@ def test_bad_files_raise_checkpoint_error(tmp_path):
 
 def test_cuda_saved_files_load_on_cpu(tmp_path, monkeypatch):
     G, _, _ = _small_models()
-    import torch.serialization as ser
-    real_tag = ser.location_tag
-    monkeypatch.setattr(ser, "location_tag", lambda storage: "cuda:0")  # tag storages as CUDA
+    real_tag = serialization.location_tag
+    monkeypatch.setattr(serialization, "location_tag", lambda storage: "cuda:0")  # tag storages as CUDA
     save_checkpoint(tmp_path / "cuda.pt", G=G)
     torch.save([torch.ones(1, 1, r, r) for r in RES], tmp_path / "noise_cuda.pt")
-    monkeypatch.setattr(ser, "location_tag", real_tag)
+    monkeypatch.setattr(serialization, "location_tag", real_tag)
     if not torch.cuda.is_available():  # the authors' loader (no map_location) fails here
         with pytest.raises(RuntimeError, match="CUDA"):
             torch.load(tmp_path / "cuda.pt", weights_only=True)

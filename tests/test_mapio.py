@@ -1,14 +1,16 @@
 """Map files: our folder round trip, every layout load_maps reads, bad files."""
 
 import json
+import shutil
 
+import cv2
 import numpy as np
 import pytest
 
-from mgan_runtime import maps as M
 from mgan_runtime.errors import MapsError
 from mgan_runtime.fileio import read_image, write_image
 from mgan_runtime.mapio import load_maps, save_maps, tex_strip
+from mgan_runtime.maps import FULL_RANGE, decode, flip_normal_y
 from mgan_runtime.render import render_flash
 
 from helpers import FORMATS, MATERIALS, needs_shared, random_maps
@@ -23,13 +25,12 @@ def test_save_load_round_trip_8_and_16_bit(tmp_path, rng):
         np.testing.assert_allclose(got[[0, 1, 2, 5, 6, 7, 8]], maps[[0, 1, 2, 5, 6, 7, 8]],
                                    atol=2 * tol)
         # normals go through (n+1)/2 of the unit vector: compare the decoded normals
-        np.testing.assert_allclose(M.decode(got).normal, M.decode(maps).normal, atol=8 * tol)
+        np.testing.assert_allclose(decode(got).normal, decode(maps).normal, atol=8 * tol)
         meta = json.loads((out / "maps.json").read_text())
         assert meta["format"] == "mgan-maps" and meta["bits"] == bits
         assert set(meta["files"]) >= {"albedo.png", "normal.png", "roughness.png",
                                       "specular.png", "tex.png"}
     assert read_image(tmp_path / "m16" / "albedo.png").dtype == np.float32
-    import cv2
     raw = cv2.imread(str(tmp_path / "m16" / "albedo.png"), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16
     grey = cv2.imread(str(tmp_path / "m8" / "roughness.png"), cv2.IMREAD_UNCHANGED)
@@ -39,7 +40,7 @@ def test_save_load_round_trip_8_and_16_bit(tmp_path, rng):
 def test_exr_output_is_linear(tmp_path, rng):
     maps = random_maps(rng, 1, 16)[0]
     out = save_maps(tmp_path / "m", maps, exr=True)
-    d = M.decode(maps, M.FULL_RANGE)
+    d = decode(maps, FULL_RANGE)
     np.testing.assert_allclose(read_image(out / "albedo.exr"), d.albedo, atol=1e-6)
     np.testing.assert_allclose(read_image(out / "normal.exr"), d.normal, atol=1e-6)
     np.testing.assert_allclose(read_image(out / "roughness.exr", channels=1), d.roughness,
@@ -65,7 +66,7 @@ def test_official_strip_and_grid(tmp_path, rng):
     np.testing.assert_allclose(load_maps(tmp_path / "only"), a)
     write_image(tmp_path / "tex3.png", strip[:, :, :48])
     c = load_maps(tmp_path / "tex3.png")
-    np.testing.assert_allclose(M.decode(c).specular, 0.04, atol=2e-3)
+    np.testing.assert_allclose(decode(c).specular, 0.04, atol=2e-3)
 
 
 def test_numpy_files(tmp_path, rng):
@@ -95,10 +96,10 @@ def test_deschaintre_tiles_match_their_own_render():
 
         def err(m, photo=photo):
             return min(np.sqrt(np.mean((render_flash(m, [(0, 0, 2.414)], [(0, 0, 2.414)], p,
-                                                     2.0, clamps=M.FULL_RANGE)[0] - photo) ** 2))
+                                                     2.0, clamps=FULL_RANGE)[0] - photo) ** 2))
                        for p in (4, 8, 16))
 
-        flipped = M.flip_normal_y(t)
+        flipped = flip_normal_y(t)
         gamma_rough = t.copy()
         gamma_rough[5] = read_image(f)[:, :, 768:1024].mean(0) * 2 - 1
         assert err(t) < err(flipped) and err(t) < err(gamma_rough), f.name
@@ -113,7 +114,7 @@ def test_deschaintre_tiles_match_their_own_render():
 def test_pbr_library_folders(folder, metallic):
     t = load_maps(MATERIALS / folder, 64)
     assert t.shape == (9, 64, 64) and np.all(np.abs(t) <= 1)
-    d = M.decode(t, M.FULL_RANGE)
+    d = decode(t, FULL_RANGE)
     assert np.all(d.normal[2] > 0)
     if metallic:
         # metallic pixels: no diffuse, F0 = base colour (not the dielectric 0.04)
@@ -127,7 +128,6 @@ def test_pbr_library_folders(folder, metallic):
 def test_directx_normals_from_the_index_are_flipped(tmp_path):
     """Grass001's 'Normal.jpg' is DirectX per index.csv: the same file read as a bare folder
     (no index, OpenGL by default) has the opposite y."""
-    import shutil
     src = MATERIALS / "ambientcg" / "Grass001"
     dst = tmp_path / "Grass001"
     shutil.copytree(src, dst)

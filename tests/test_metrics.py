@@ -1,5 +1,6 @@
 """Image metrics: SSIM equals scikit-image's Gaussian SSIM; RMSE."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -8,7 +9,6 @@ from mgan_runtime.metrics import rmse, ssim
 
 def test_ssim_matches_scikit_image(rng):
     skm = pytest.importorskip("skimage.metrics")
-    import cv2
     a = np.stack([cv2.GaussianBlur(rng.uniform(0, 1, (40, 48)), (5, 5), 1) for _ in range(3)])
     b = np.clip(a + rng.normal(0, 0.05, a.shape), 0, 1)
     ref = skm.structural_similarity(a, b, gaussian_weights=True, sigma=1.5,

@@ -1,25 +1,30 @@
 """Generator / discriminator: sizes, hand-computed single layers (reference section 1.2),
 fused == unfused modulation, channels_last, truncation, w_avg, noise and shape checks."""
 
+import copy
 import math
 
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
+from torch.nn.functional import conv_transpose2d
 
 from mgan_runtime.errors import ModelError
+from mgan_training.discriminator import Discriminator, minibatch_std
+from mgan_training.layers import (
+    ModulatedConv,
+    TransposedConvStride2,
+    fir_kernel_2d,
+    fir_upsample_2x,
+)
 from mgan_training.networks import (
-    Discriminator,
     DiscriminatorConfig,
     Generator,
     GeneratorConfig,
-    ModulatedConv,
     count_parameters,
-    fir_kernel_2d,
-    fir_upsample_2x,
     make_noise,
-    minibatch_std,
+    precompute_weights,
+    toy_generator,
 )
 
 SMALL = GeneratorConfig(resolution=32, z_dim=32, w_dim=24, mapping_layers=3, fmaps_base=512, fmaps_max=16)
@@ -307,9 +312,6 @@ def test_precomputed_weights_give_the_same_maps_and_gradients(dtype, channels_la
     layers through the stride-2 convolution's input gradient) gives the maps and the gradients
     to W+ and to every noise map of the float64 module: within 1e-5 in fp32, and in bf16 no
     further from float64 than the path that recomputes its weight terms at every call."""
-    import copy
-
-    from mgan_training.networks import precompute_weights, toy_generator
     G = toy_generator(0).requires_grad_(False)
     R = copy.deepcopy(G).double()
     G = G.to(dtype)
@@ -363,9 +365,6 @@ def test_one_sample_path_of_every_layer_kind(demodulate, activation, up, noise):
     form in float64 (values and the gradients to the input, the latent and the noise) for every
     combination of demodulation, activation, up-sampling and noise; a batch-1 input with
     several latents takes the general form."""
-    import copy
-
-    from mgan_training.networks import ModulatedConv, precompute_weights
     torch.manual_seed(0)
     m = ModulatedConv(6, 5, 16, 3, up=up, demodulate=demodulate, activation=activation,
                       add_noise=noise).double().requires_grad_(False)
@@ -401,18 +400,17 @@ def test_transposed_conv_as_the_convolution_input_gradient(channels_last):
     """The bf16 fit path's up-sampling convolution: ``conv_transpose2d(x, W, stride=2)`` as the
     stride-2 convolution's input gradient, with that convolution as its backward: the same
     values as ``conv_transpose2d`` and a backward that passes gradcheck (float64)."""
-    from mgan_training.networks import _TransposedConvStride2
     g = torch.Generator().manual_seed(0)
     x = torch.randn(1, 4, 5, 5, generator=g, dtype=torch.float64)
     w = torch.randn(4, 3, 3, 3, generator=g, dtype=torch.float64)
     if channels_last:
         x = x.contiguous(memory_format=torch.channels_last)
     x.requires_grad_(True)
-    y = _TransposedConvStride2.apply(x, w)
+    y = TransposedConvStride2.apply(x, w)
     assert y.shape == (1, 3, 11, 11)
-    torch.testing.assert_close(y, F.conv_transpose2d(x, w, stride=2))
-    assert torch.autograd.gradcheck(lambda a: _TransposedConvStride2.apply(a, w), (x,))
+    torch.testing.assert_close(y, conv_transpose2d(x, w, stride=2))
+    assert torch.autograd.gradcheck(lambda a: TransposedConvStride2.apply(a, w), (x,))
     xb = x.detach().bfloat16().requires_grad_(True)
-    yb = _TransposedConvStride2.apply(xb, w.bfloat16())
-    torch.testing.assert_close(yb.double(), F.conv_transpose2d(xb.double(), w.bfloat16().double(),
+    yb = TransposedConvStride2.apply(xb, w.bfloat16())
+    torch.testing.assert_close(yb.double(), conv_transpose2d(xb.double(), w.bfloat16().double(),
                                                                stride=2), rtol=2e-2, atol=2e-2)

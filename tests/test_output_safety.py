@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 
-from mgan_runtime import outputs as O
+from mgan_runtime import outputs as run_outputs
 from mgan_runtime.capture import load_capture, save_capture
 from mgan_runtime.cli import main as render_main
 from mgan_runtime.errors import CaptureError, LatentError, MapsError, ModelError
@@ -83,10 +83,10 @@ def test_1_render_never_writes_into_a_folder_it_did_not_make(capture_copy, tmp_p
     # its own earlier output: refused without --force, replaced with it
     out = tmp_path / "o"
     args = [str(MAPS), "--views", "grid3x3", "--resolution", "32", "--out", str(out), "-q"]
-    assert render_main(args) == 0 and O.state_of(out) == "complete"
+    assert render_main(args) == 0 and run_outputs.state_of(out) == "complete"
     assert render_main(args) == 2
     assert "pass --force" in one_error(capsys.readouterr().err, "mgan-render")
-    assert render_main(args + ["--force"]) == 0 and O.state_of(out) == "complete"
+    assert render_main(args + ["--force"]) == 0 and run_outputs.state_of(out) == "complete"
     # --force never deletes a file the command did not write
     (out / "notes.txt").write_text("mine")
     assert render_main(args + ["--force"]) == 2
@@ -125,9 +125,9 @@ def test_3_refine_never_overwrites_the_capture_or_a_fit(capture_copy, tmp_path, 
     assert snapshot(capture_copy) == before
     # a fit's folder (mgan-fit's output) is not refine's to replace
     fit = tmp_path / "fit" / "c"
-    O.begin_incomplete(fit, "mgan-fit")
+    run_outputs.begin_incomplete(fit, "mgan-fit")
     _maps_latent(fit / "latent.npz")
-    O.finish_incomplete(fit, "mgan-fit")
+    run_outputs.finish_incomplete(fit, "mgan-fit")
     fit_before = snapshot(fit)
     for extra in ([], ["--force"]):
         assert render_main(["refine", str(fit / "latent.npz"), "--capture", str(capture_copy),
@@ -191,7 +191,7 @@ def test_5_fit_never_writes_into_a_capture(toy, tmp_path, capsys):
     out = tmp_path / "out"
     code, err = fit([toy["capture"], "--out", out, "--model", toy["ckpt"]] + FAST_FIT, capsys)
     assert code == 0, err
-    assert O.state_of(out / "cap") == "complete"
+    assert run_outputs.state_of(out / "cap") == "complete"
     (out / "cap" / "notes.txt").write_text("mine")
     code, err = fit([toy["capture"], "--out", out, "--model", toy["ckpt"], "--force"] + FAST_FIT,
                     capsys)
@@ -253,10 +253,10 @@ def test_6_a_killed_render_leaves_a_temporary_sibling_that_the_next_run_removes(
     stale = tmp_path / ".o.mgan-tmp-999999999-abcd"        # a pid that cannot be running
     stale.mkdir()
     (stale / "00.png").write_bytes(b"half")
-    assert O.state_of(out) == "absent"
+    assert run_outputs.state_of(out) == "absent"
     assert render_main([str(MAPS), "--views", "grid3x3", "--resolution", "32", "--out",
                         str(out), "-q"]) == 0
-    assert not stale.exists() and O.state_of(out) == "complete"
+    assert not stale.exists() and run_outputs.state_of(out) == "complete"
 
 
 def test_7_resume_refuses_another_model_or_views(toy, tmp_path, capsys):
@@ -384,16 +384,17 @@ def test_10_fractional_snapshot_kimg_gives_one_file_per_snapshot(tmp_path):
     pytest.importorskip("torch")
     import dataclasses
 
-    from mgan_training import train as T
-    from mgan_training.fit_cli import resolve_model_path
-    G, D, cfg = T.CONFIGS["tiny"]
+    from mgan_training import train as training_loop
+    from mgan_training.fit.inputs import resolve_model_path
+    G, D, cfg = training_loop.CONFIGS["tiny"]
     cfg = dataclasses.replace(cfg, kimg=0.012, tick_kimg=0.004, snapshot_kimg=0.004,
                               sample_kimg=0.004, latent_steps=0)
-    T.Trainer(G, D, cfg).train(T.open_dataset("procedural", G.resolution, cfg.seed), tmp_path)
+    dataset = training_loop.open_dataset("procedural", G.resolution, cfg.seed)
+    training_loop.Trainer(G, D, cfg).train(dataset, tmp_path)
     snaps = sorted(p.name for p in tmp_path.glob("network-snapshot-*.pt"))
     assert snaps == ["network-snapshot-000000.004.pt", "network-snapshot-000000.008.pt",
                      "network-snapshot-000000.012.pt"]
-    assert T.kimg_tag(2000) == "000002" and T.kimg_tag(2040) == "000002.040"
+    assert training_loop.kimg_tag(2000) == "000002" and training_loop.kimg_tag(2040) == "000002.040"
     (tmp_path / "latest.pt").unlink()
     # the newest by kimg, not by name ("000001" sorts after "000000.900" and before "000001.5")
     shutil.copy(tmp_path / snaps[0], tmp_path / "network-snapshot-000001.pt")
@@ -486,7 +487,7 @@ def test_12_relative_video_stays_inside_out(tmp_path, capsys):
     elsewhere = tmp_path / "v.mp4"
     assert render_main([str(MAPS), "--views", "grid3x3", "--resolution", "32", "--video",
                         str(elsewhere), "--frames", "4", "--out", str(out), "-q"]) == 0
-    assert elsewhere.is_file() and O.state_of(out) == "complete"
+    assert elsewhere.is_file() and run_outputs.state_of(out) == "complete"
     assert render_main([str(MAPS), "--views", "grid3x3", "--resolution", "32", "--video",
                         str(elsewhere), "--frames", "4", "--out", str(tmp_path / "o2"),
                         "-q"]) == 2                  # never replaced
@@ -530,7 +531,7 @@ def test_12_sample_and_vary_write_each_material_before_the_next(bundles, tmp_pat
     assert render_main([sub] + args) == 0
     per_seed = seen[-6:]
     assert per_seed == [0, 1, 2, 3, 4, 5]             # written as they come, not held
-    assert O.state_of(out) == "complete" and len(list(out.glob("seed*"))) == 6
+    assert run_outputs.state_of(out) == "complete" and len(list(out.glob("seed*"))) == 6
 
 
 # ---------------------------------------------------------------------------------------------
@@ -542,7 +543,7 @@ def test_readers_refuse_folders_marked_incomplete(tmp_path):
     shutil.copytree(MAPS, cap / "maps")
     lat = _maps_latent(cap / "latent.npz")
     load_capture(cap, 32), load_maps(cap / "maps"), load_latent(lat)
-    (cap / O.INCOMPLETE_FILE).write_text(json.dumps({"format": O.OWNER_FORMAT,
+    (cap / run_outputs.INCOMPLETE_FILE).write_text(json.dumps({"format": run_outputs.OWNER_FORMAT,
                                                      "command": "mgan-fit"}))
     with pytest.raises(CaptureError, match="marked incomplete"):
         load_capture(cap, 32)
@@ -555,32 +556,32 @@ def test_readers_refuse_folders_marked_incomplete(tmp_path):
 def test_check_target_rules(tmp_path):
     from mgan_runtime.errors import MganError
     out = tmp_path / "o"
-    assert O.check_target(out, "cmd") == "new"
+    assert run_outputs.check_target(out, "cmd") == "new"
     out.mkdir()
-    assert O.check_target(out, "cmd") == "new"               # empty
-    with O.staged_output(out, "cmd", "new") as tmp:
+    assert run_outputs.check_target(out, "cmd") == "new"               # empty
+    with run_outputs.staged_output(out, "cmd", "new") as tmp:
         (tmp / "a.txt").write_text("a")
-    assert O.owner(out)["files"] == ["a.txt"]
+    assert run_outputs.owner(out)["files"] == ["a.txt"]
     with pytest.raises(MganError, match="pass --force"):
-        O.check_target(out, "cmd")
+        run_outputs.check_target(out, "cmd")
     with pytest.raises(MganError, match="holds the output of cmd, not of other"):
-        O.check_target(out, "other", force=True)
-    assert O.check_target(out, "cmd", force=True) == "replace"
-    assert O.check_target(out, "cmd", resume=True) == "resume"
+        run_outputs.check_target(out, "other", force=True)
+    assert run_outputs.check_target(out, "cmd", force=True) == "replace"
+    assert run_outputs.check_target(out, "cmd", resume=True) == "resume"
     with pytest.raises(MganError, match="is the input"):
-        O.check_target(out, "cmd", force=True, inputs=[out])
+        run_outputs.check_target(out, "cmd", force=True, inputs=[out])
     with pytest.raises(MganError, match="holds the input"):
-        O.check_target(tmp_path, "cmd", inputs=[out / "a.txt"])
+        run_outputs.check_target(tmp_path, "cmd", inputs=[out / "a.txt"])
     (tmp_path / "f").write_text("x")
     with pytest.raises(MganError, match="not a folder"):
-        O.check_target(tmp_path / "f", "cmd", force=True)
+        run_outputs.check_target(tmp_path / "f", "cmd", force=True)
     # in place: .incomplete first, removed last
     run = tmp_path / "run"
-    O.begin_incomplete(run, "cmd")
-    assert O.state_of(run) == "incomplete" and O.owner(run)["command"] == "cmd"
+    run_outputs.begin_incomplete(run, "cmd")
+    assert run_outputs.state_of(run) == "incomplete" and run_outputs.owner(run)["command"] == "cmd"
     (run / "x.bin").write_bytes(b"1")
-    O.finish_incomplete(run, "cmd")
-    assert O.state_of(run) == "complete" and O.owner(run)["files"] == ["x.bin"]
+    run_outputs.finish_incomplete(run, "cmd")
+    assert run_outputs.state_of(run) == "complete" and run_outputs.owner(run)["files"] == ["x.bin"]
 
 
 def test_5_import_force_replaces_only_a_checkpoint(tmp_path, capsys):
@@ -596,14 +597,14 @@ def test_5_import_force_replaces_only_a_checkpoint(tmp_path, capsys):
 def test_5_force_on_an_old_fit_folder_keeps_the_users_files(tmp_path):
     """A fit folder from before owner files (fit_state.npz, no .mgan-output.json): --force
     replaces mgan-fit's files only; a file of the user's is reported, not deleted."""
-    from mgan_training.fit_cli import _legacy_fit
+    from mgan_training.fit_cli import legacy_fit_files
     old = tmp_path / "fit"
     (old / "maps").mkdir(parents=True)
     (old / "fit_state.npz").write_bytes(b"x")
     (old / "maps" / "albedo.png").write_bytes(b"x")
-    assert _legacy_fit(old) == ["fit_state.npz", "maps/albedo.png"]
-    assert O.check_target(old, "mgan-fit", force=True, legacy=_legacy_fit) == "replace"
+    assert legacy_fit_files(old) == ["fit_state.npz", "maps/albedo.png"]
+    assert run_outputs.check_target(old, "mgan-fit", force=True, legacy=legacy_fit_files) == "replace"
     (old / "my_notes.txt").write_text("mine")
     with pytest.raises(Exception, match="my_notes.txt"):
-        O.check_target(old, "mgan-fit", force=True, legacy=_legacy_fit)
+        run_outputs.check_target(old, "mgan-fit", force=True, legacy=legacy_fit_files)
     assert (old / "my_notes.txt").read_text() == "mine"

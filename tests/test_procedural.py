@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from mgan_runtime import maps as M
-from mgan_training import procedural as P
+from mgan_runtime.maps import decode
+from mgan_training import procedural
 
 from helpers import REPO
 
@@ -18,7 +18,7 @@ REQUIRED = ("tiles", "bricks", "wood", "stone", "noise", "scratched_metal", "bru
 
 
 def _material(family, seed, size=SIZE):
-    return P.synthesize_material(family, size, np.random.default_rng([seed, 7]))
+    return procedural.synthesize_material(family, size, np.random.default_rng([seed, 7]))
 
 
 def _lum(rgb):
@@ -26,12 +26,12 @@ def _lum(rgb):
 
 
 def test_families_listed():
-    assert set(REQUIRED) <= set(P.FAMILIES)
-    assert set(P.METAL_FAMILIES) | set(P.MIXED_FAMILIES) | set(P.DIELECTRIC_FAMILIES) \
-        == set(P.FAMILIES)
+    assert set(REQUIRED) <= set(procedural.FAMILIES)
+    assert set(procedural.METAL_FAMILIES) | set(procedural.MIXED_FAMILIES) \
+        | set(procedural.DIELECTRIC_FAMILIES) == set(procedural.FAMILIES)
 
 
-@pytest.mark.parametrize("family", P.FAMILIES)
+@pytest.mark.parametrize("family", procedural.FAMILIES)
 def test_contract_range_and_normals(family):
     for seed in SEEDS:
         mat = _material(family, seed)
@@ -42,21 +42,21 @@ def test_contract_range_and_normals(family):
         # the encoded x, y are those of a unit normal with z > 0
         xy2 = m[3] ** 2 + m[4] ** 2
         assert xy2.max() < 1.0
-        d = M.decode(m, clamps=None)
+        d = decode(m, clamps=None)
         assert d.normal[2].min() > 0.05
         np.testing.assert_allclose(np.linalg.norm(d.normal, axis=0), 1.0, atol=1e-5)
         # normals are derived from the height field that is returned with them
-        n = P.normals_from_height(mat.height, mat.width_cm / SIZE, mat.params["strength"])
+        n = procedural.normals_from_height(mat.height, mat.width_cm / SIZE, mat.params["strength"])
         np.testing.assert_allclose(m[3:5], n[:2], atol=1e-5)
         # not degenerate: some structure in every channel group
         assert m[0:3].std() > 1e-3 and m[5].std() > 1e-4
 
 
-@pytest.mark.parametrize("family", P.FAMILIES)
+@pytest.mark.parametrize("family", procedural.FAMILIES)
 def test_deterministic_and_seed_dependent(family):
-    a = P.sample_material(64, 11, family)
-    b = P.sample_material(64, 11, family)
-    c = P.sample_material(64, 12, family)
+    a = procedural.sample_material(64, 11, family)
+    b = procedural.sample_material(64, 11, family)
+    c = procedural.sample_material(64, 12, family)
     assert a.tobytes() == b.tobytes()
     assert not np.array_equal(a, c)
 
@@ -65,36 +65,36 @@ def test_no_global_rng_use():
     # the legacy global RNG on purpose: the test checks that nothing draws from it
     np.random.seed(0)  # noqa: NPY002
     state = np.random.get_state()[1].copy()  # noqa: NPY002
-    a = P.sample_material(48, 5)
+    a = procedural.sample_material(48, 5)
     np.random.seed(99)  # noqa: NPY002
-    b = P.sample_material(48, 5)
+    b = procedural.sample_material(48, 5)
     np.random.seed(0)  # noqa: NPY002
     assert np.array_equal(a, b)
     assert np.array_equal(np.random.get_state()[1], state)  # noqa: NPY002
 
 
 def test_family_drawn_from_seed():
-    fams = {P.choose_family(np.random.default_rng(s)) for s in range(200)}
-    assert fams == set(P.FAMILIES)
-    m = P.sample_material(32, 3)
+    fams = {procedural.choose_family(np.random.default_rng(s)) for s in range(200)}
+    assert fams == set(procedural.FAMILIES)
+    m = procedural.sample_material(32, 3)
     rng = np.random.default_rng(3)
-    assert np.array_equal(m, P.synthesize(P.choose_family(rng), 32, rng))
+    assert np.array_equal(m, procedural.synthesize(procedural.choose_family(rng), 32, rng))
 
 
 def test_bad_arguments():
     with pytest.raises(ValueError, match="unknown procedural family"):
-        P.synthesize("velvet", 64, np.random.default_rng(0))
+        procedural.synthesize("velvet", 64, np.random.default_rng(0))
     with pytest.raises(ValueError, match=">= 16"):
-        P.synthesize("tiles", 8, np.random.default_rng(0))
+        procedural.synthesize("tiles", 8, np.random.default_rng(0))
     with pytest.raises(ValueError):
-        P.choose_family(np.random.default_rng(0), ["tiles", "nope"])
+        procedural.choose_family(np.random.default_rng(0), ["tiles", "nope"])
 
 
-@pytest.mark.parametrize("family", P.METAL_FAMILIES)
+@pytest.mark.parametrize("family", procedural.METAL_FAMILIES)
 def test_metals_high_coloured_f0_low_diffuse(family):
     for seed in SEEDS:
         mat = _material(family, seed)
-        d = M.decode(mat.maps, clamps=None)
+        d = decode(mat.maps, clamps=None)
         clean = mat.masks.get("tarnish", np.zeros((SIZE, SIZE))) < 0.05
         f0 = d.specular[:, clean]
         assert f0.mean() > 0.35, mat.params
@@ -106,16 +106,16 @@ def test_metal_f0_is_coloured_for_gold_like_metals():
     # over many seeds some metals are clearly coloured (gold, copper, brass)
     tints = []
     for seed in range(12):
-        d = M.decode(_material("brushed_metal", seed, 32).maps, clamps=None)
+        d = decode(_material("brushed_metal", seed, 32).maps, clamps=None)
         f = d.specular.mean(axis=(1, 2))
         tints.append(f[0] - f[2])
     assert max(tints) > 0.3 and min(tints) < 0.1
 
 
-@pytest.mark.parametrize("family", P.DIELECTRIC_FAMILIES)
+@pytest.mark.parametrize("family", procedural.DIELECTRIC_FAMILIES)
 def test_dielectrics_grey_low_f0(family):
     for seed in SEEDS:
-        d = M.decode(_material(family, seed).maps, clamps=None)
+        d = decode(_material(family, seed).maps, clamps=None)
         assert d.specular.max() < 0.1 and d.specular.min() > 0.015
         assert np.abs(d.specular[0] - d.specular[2]).max() < 1e-4     # grey
         assert d.albedo.max() <= 1.0
@@ -124,7 +124,7 @@ def test_dielectrics_grey_low_f0(family):
 def test_paint_metal_only_where_chipped():
     for seed in range(6):
         mat = _material("paint", seed)
-        d = M.decode(mat.maps, clamps=None)
+        d = decode(mat.maps, clamps=None)
         paint = mat.masks["chip"] < 0.01
         assert paint.mean() > 0.3
         assert d.specular[:, paint].max() < 0.1
@@ -137,7 +137,7 @@ def test_paint_metal_only_where_chipped():
 def test_grout_rougher_and_recessed(family):
     for seed in SEEDS:
         mat = _material(family, seed, 192)
-        d = M.decode(mat.maps, clamps=None)
+        d = decode(mat.maps, clamps=None)
         g = mat.masks["grout"]
         grout, face = g > 0.8, g < 0.05
         assert grout.mean() > 0.01 and face.mean() > 0.5
@@ -164,7 +164,7 @@ def test_structure_correlates_with_reflectance(family, mask, check):
         hi, lo = w > 0.6, w < 0.05
         if hi.sum() < 20:
             continue
-        d = M.decode(mat.maps, clamps=None)
+        d = decode(mat.maps, clamps=None)
         if check == "rougher":
             assert d.roughness[0][hi].mean() > d.roughness[0][lo].mean() + 0.03
         else:
@@ -181,7 +181,7 @@ def test_scratches_are_grooves():
 def _anisotropy(maps):
     """Eigenvalue ratio and dominant gradient direction (image coords) of the height field
     implied by the normals: grad h = (-nx / nz, ny / nz) in (column, row)."""
-    d = M.decode(maps, clamps=None)
+    d = decode(maps, clamps=None)
     gx = -d.normal[0] / d.normal[2]
     gy = d.normal[1] / d.normal[2]
     J = np.array([[np.mean(gx * gx), np.mean(gx * gy)], [np.mean(gx * gy), np.mean(gy * gy)]])
@@ -215,25 +215,25 @@ def test_isotropic_families_are_not_streaked():
 def test_normals_from_height_conventions():
     S, pitch = 32, 0.1
     x = (np.arange(S) * pitch)[None, :].repeat(S, 0)        # rises to the right (+x)
-    n = P.normals_from_height(0.5 * x, pitch)
+    n = procedural.normals_from_height(0.5 * x, pitch)
     np.testing.assert_allclose(n[:, 8:-8, 8:-8].mean(axis=(1, 2)),
                                np.array([-0.5, 0, 1]) / np.sqrt(1.25), atol=1e-5)
     rows = x.T                                               # rises downwards (towards -y)
-    n = P.normals_from_height(0.5 * rows, pitch)
+    n = procedural.normals_from_height(0.5 * rows, pitch)
     np.testing.assert_allclose(n[:, 8:-8, 8:-8].mean(axis=(1, 2)),
                                np.array([0, 0.5, 1]) / np.sqrt(1.25), atol=1e-5)
     # strength scales the slope
-    n2 = P.normals_from_height(0.5 * x, pitch, strength=2.0)
+    n2 = procedural.normals_from_height(0.5 * x, pitch, strength=2.0)
     np.testing.assert_allclose(n2[0, 16, 16], -1 / np.sqrt(2), atol=1e-5)
 
 
 def test_noise_fields_normalized_and_streaked():
     rng = np.random.default_rng(0)
-    f = P.noise_fields(rng, 64, 3, slope=1.5)
+    f = procedural.noise_fields(rng, 64, 3, slope=1.5)
     assert f.shape == (3, 64, 64) and f.dtype == np.float32
     np.testing.assert_allclose(f.mean(axis=(1, 2)), 0, atol=1e-5)
     np.testing.assert_allclose(f.std(axis=(1, 2)), 1, atol=1e-4)
-    s = P.noise_fields(rng, 64, 1, slope=0.7, fmin=4, streak_angle=0.0, streak_sigma=1.0)[0]
+    s = procedural.noise_fields(rng, 64, 1, slope=0.7, fmin=4, streak_angle=0.0, streak_sigma=1.0)[0]
     gr, gc = np.gradient(s)
     assert np.mean(gr ** 2) > 10 * np.mean(gc ** 2)          # streaks along columns
 

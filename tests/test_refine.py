@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from mgan_runtime import maps as M
 from mgan_runtime.capture import load_capture
 from mgan_runtime.errors import MganError
 from mgan_runtime.mapio import load_maps
+from mgan_runtime.maps import PAPER_CLAMPS
 from mgan_runtime.refine import RefineConfig, refine_maps
 
 from helpers import REPO
@@ -32,7 +32,7 @@ def test_refine_reduces_the_image_error_and_respects_bounds(example):
     assert r.holdout_rmse_after < r.holdout_rmse_before
     assert r.iterations == len(r.loss_history) == len(seen) > 0
     assert r.loss_history[-1] < r.loss_history[0]
-    lo, hi = M.PAPER_CLAMPS.bounds()
+    lo, hi = PAPER_CLAMPS.bounds()
     assert np.all(r.maps >= lo[:, None, None] - 1e-6) and np.all(r.maps <= hi[:, None, None] + 1e-6)
     # albedo and roughness moved back towards the truth
     assert np.abs(r.maps[0:3] - gt[0:3]).mean() < np.abs(start[0:3] - gt[0:3]).mean()

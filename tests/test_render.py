@@ -5,10 +5,10 @@ import pytest
 import scipy.optimize
 import torch
 
-from mgan_runtime import maps as M
 from mgan_runtime.errors import CaptureError, MapsError
-from mgan_runtime.render import render_flash, render_flash_vjp
-from mgan_training import render as TR
+from mgan_runtime.maps import GAMMA, NEW_CODE_CLAMPS, PAPER_CLAMPS
+from mgan_runtime.render import OUT_MIN, flash_geometry, render_flash, render_flash_vjp
+from mgan_training import render as torch_render
 
 from helpers import random_maps, yellow_box_geometry
 
@@ -39,7 +39,7 @@ def test_golden_pixels(backend):
         if backend == "numpy":
             img = render_flash(t, [cam], [cam], 1500, 6.848)
         else:
-            img = TR.render_flash(torch.from_numpy(t), [cam], [cam], 1500, 6.848).numpy()
+            img = torch_render.render_flash(torch.from_numpy(t), [cam], [cam], 1500, 6.848).numpy()
         for (i, j), rgb in pixels.items():
             np.testing.assert_allclose(img[0, :, i, j], rgb, atol=1e-5, err_msg=f"{cam} {(i, j)}")
 
@@ -68,7 +68,7 @@ def test_closed_form_pixel(backend):
     if backend == "numpy":
         img = render_flash(t, cam, cam, 1500, 6.848)
     else:
-        img = TR.render_flash(torch.from_numpy(t), cam, cam, 1500, 6.848).numpy()
+        img = torch_render.render_flash(torch.from_numpy(t), cam, cam, 1500, 6.848).numpy()
     np.testing.assert_allclose(img[0, :, 128, 128], expected, atol=1e-5)
 
 
@@ -79,13 +79,14 @@ def test_numpy_equals_torch_at_capture_geometry(rng, collocated):
         light = light + rng.normal(0, 1.5, light.shape)
     maps = random_maps(rng, 1, 128)
     a = render_flash(maps, cam, light, power, size)
-    b = TR.render_flash(torch.from_numpy(maps), cam, light, power, size).numpy()
+    b = torch_render.render_flash(torch.from_numpy(maps), cam, light, power, size).numpy()
     assert a.shape == (9, 3, 128, 128)
     np.testing.assert_allclose(a, b, atol=1e-5)
     # one material per view, linear output
     maps9 = random_maps(rng, 9, 32)
     a = render_flash(maps9, cam, light, power, size, linear=True)
-    b = TR.render_flash(torch.from_numpy(maps9), cam, light, power, size, linear=True).numpy()
+    b = torch_render.render_flash(torch.from_numpy(maps9), cam, light, power, size,
+                                  linear=True).numpy()
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
@@ -104,9 +105,9 @@ def test_torch_gradcheck_float64(rng):
     maps = torch.from_numpy(random_maps(rng, 1, 6, np.float64)).requires_grad_(True)
     lp = torch.tensor(light[:3], dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(
-        lambda m, l: TR.render_flash(m, cam[:3], l, power, size, linear=True), (maps, lp))
+        lambda m, l: torch_render.render_flash(m, cam[:3], l, power, size, linear=True), (maps, lp))
     assert torch.autograd.gradcheck(
-        lambda m: TR.render_flash(m, cam[:3], cam[:3], power, size * 3), (maps,))
+        lambda m: torch_render.render_flash(m, cam[:3], cam[:3], power, size * 3), (maps,))
 
 
 @pytest.mark.parametrize("collocated,linear", [(True, False), (False, False), (False, True)])
@@ -139,9 +140,9 @@ def test_numpy_vjp_equals_torch_autograd(rng):
     maps[0, 5, :3] = -0.6          # below the roughness clamp: zero gradient there
     maps[0, 3:5, :2] = 0.9         # x^2 + y^2 > 1: the normal's z is clamped
     g = rng.normal(size=(9, 3, 24, 24))
-    img, grad = render_flash_vjp(maps, cam, light, power, size, g, clamps=M.PAPER_CLAMPS)
-    img_t, grad_t = TR.render_flash_vjp(torch.from_numpy(maps), cam, light, power, size,
-                                        torch.from_numpy(g), clamps=M.PAPER_CLAMPS)
+    img, grad = render_flash_vjp(maps, cam, light, power, size, g, clamps=PAPER_CLAMPS)
+    img_t, grad_t = torch_render.render_flash_vjp(torch.from_numpy(maps), cam, light, power,
+                                                  size, torch.from_numpy(g), clamps=PAPER_CLAMPS)
     np.testing.assert_allclose(img, img_t.numpy(), atol=1e-10)
     np.testing.assert_allclose(grad, grad_t.numpy(), rtol=1e-7, atol=1e-9)
     assert np.all(grad[0, 5, :3] == 0)
@@ -153,9 +154,9 @@ def test_clamps_are_applied(rng):
     clamped = maps.copy()
     clamped[5] = -0.3
     np.testing.assert_array_equal(render_flash(maps, cam, cam, 1500, 6.848,
-                                               clamps=M.PAPER_CLAMPS),
+                                               clamps=PAPER_CLAMPS),
                                   render_flash(clamped, cam, cam, 1500, 6.848))
-    other = render_flash(maps, cam, cam, 1500, 6.848, clamps=M.NEW_CODE_CLAMPS)
+    other = render_flash(maps, cam, cam, 1500, 6.848, clamps=NEW_CODE_CLAMPS)
     assert not np.allclose(other, render_flash(clamped, cam, cam, 1500, 6.848))
     # the default draws the maps as they are: no preset clamp
     np.testing.assert_array_equal(render_flash(maps, cam, cam, 1500, 6.848),
@@ -180,7 +181,6 @@ def test_bad_inputs(rng):
 
 
 def test_precomputed_geometry_gives_the_same_image(rng):
-    from mgan_runtime.render import flash_geometry
     cam, light, power, size = yellow_box_geometry()
     maps = random_maps(rng, 1, 16)
     geo = flash_geometry(cam, light, size, 16, 16)
@@ -192,9 +192,9 @@ def test_precomputed_geometry_gives_the_same_image(rng):
         render_flash_vjp(maps, cam, light, power, size, g)[1])
     with pytest.raises(MapsError, match="geometry is for 9 views"):
         render_flash(maps[..., :8, :8], cam, light, power, size, geometry=geo)
-    tgeo = TR.flash_geometry(cam, light, size, 16, 16)
-    a = TR.render_flash(torch.from_numpy(maps), None, None, power, size, geometry=tgeo)
-    b = TR.render_flash(torch.from_numpy(maps), cam, light, power, size)
+    tgeo = torch_render.flash_geometry(cam, light, size, 16, 16)
+    a = torch_render.render_flash(torch.from_numpy(maps), None, None, power, size, geometry=tgeo)
+    b = torch_render.render_flash(torch.from_numpy(maps), cam, light, power, size)
     torch.testing.assert_close(a, b)
 
 
@@ -203,13 +203,12 @@ def test_torch_gamma_encoding_and_its_one_pass_gradient():
     autograd's through clamp and pow: zero where the clamp clips (below OUT_MIN, above 1),
     passing at the bounds themselves as clamp's does; a second derivative raises rather than
     being wrong."""
-    from mgan_runtime.render import OUT_MIN
     x = torch.tensor([-1.0, 0.0, OUT_MIN / 2, OUT_MIN, 1e-3, 0.2, 0.7, 1.0, 1.0 + 1e-9, 3.0],
                      dtype=torch.float64)
     a = x.clone().requires_grad_(True)
     b = x.clone().requires_grad_(True)
-    ya = TR.gamma_encode(a)
-    yb = b.clamp(OUT_MIN, 1.0) ** (1 / M.GAMMA)
+    ya = torch_render.gamma_encode(a)
+    yb = b.clamp(OUT_MIN, 1.0) ** (1 / GAMMA)
     torch.testing.assert_close(ya, yb, rtol=0, atol=0)
     g = torch.linspace(0.5, 2.0, len(x), dtype=torch.float64)
     ya.backward(g)
@@ -217,6 +216,6 @@ def test_torch_gamma_encoding_and_its_one_pass_gradient():
     torch.testing.assert_close(a.grad, b.grad, rtol=1e-12, atol=0)
     assert a.grad[0] == 0 and a.grad[-1] == 0 and a.grad[3] > 0 and a.grad[7] > 0
     c = torch.full((3,), 0.3, dtype=torch.float64, requires_grad=True)
-    (gc,) = torch.autograd.grad(TR.gamma_encode(c).sum(), c, create_graph=True)
+    (gc,) = torch.autograd.grad(torch_render.gamma_encode(c).sum(), c, create_graph=True)
     with pytest.raises(RuntimeError):
         gc.sum().backward()

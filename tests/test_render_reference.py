@@ -9,7 +9,8 @@ specular lobes at the lowest roughness of both clamp presets.
 import numpy as np
 import pytest
 
-from mgan_runtime import maps as M
+from mgan_runtime.capture import load_capture
+from mgan_runtime.maps import NEW_CODE_CLAMPS, PAPER_CLAMPS, clamp
 from mgan_runtime.render import render_flash, render_flash_vjp
 
 from helpers import YELLOW_BOX, require_shared
@@ -75,7 +76,7 @@ def test_glossy_constant_material_matches_reference():
     assert got[0, 2, 16, 46] == pytest.approx(ref[0, 2, 16, 46], abs=1e-5)
     assert np.abs(got - ref).max() < 5e-5
     # the paper preset raises roughness to -0.3: a different (duller) material, on request only
-    dull = render_flash(t, cam, cam, 1500, 6.848, clamps=M.PAPER_CLAMPS)
+    dull = render_flash(t, cam, cam, 1500, 6.848, clamps=PAPER_CLAMPS)
     assert np.abs(dull - ref).max() > 0.1
 
 
@@ -135,10 +136,10 @@ def test_strong_specular_golden_pixels(backend, t_rough):
         got_peak = render_flash(t, cam, cam, 1500, 6.848, linear=True)[0, :, 128, 128]
     else:
         torch = pytest.importorskip("torch")
-        from mgan_training.render import render_flash as tr
-        got = tr(torch.from_numpy(t), cam, cam, 1500, 6.848)[0].numpy()
-        got_peak = tr(torch.from_numpy(t), cam, cam, 1500, 6.848,
-                      linear=True)[0, :, 128, 128].numpy()
+        from mgan_training.render import render_flash as torch_render_flash
+        got = torch_render_flash(torch.from_numpy(t), cam, cam, 1500, 6.848)[0].numpy()
+        got_peak = torch_render_flash(torch.from_numpy(t), cam, cam, 1500, 6.848,
+                                      linear=True)[0, :, 128, 128].numpy()
     for (i, j), rgb in golden.items():
         np.testing.assert_allclose(got[:, i, j], rgb, atol=1e-5, err_msg=f"pixel {(i, j)}")
     np.testing.assert_allclose(got_peak, peak, rtol=1e-4)
@@ -146,7 +147,6 @@ def test_strong_specular_golden_pixels(backend, t_rough):
 
 def yellow_box_views():
     require_shared(YELLOW_BOX)
-    from mgan_runtime.capture import load_capture
     cap = load_capture(YELLOW_BOX, 32)
     return cap.camera_pos, cap.image_size
 
@@ -156,10 +156,10 @@ def yellow_box_views():
 @pytest.mark.parametrize("backend", ["numpy", "torch"])
 def test_random_maps_match_reference_at_real_views(preset, collocated, backend):
     cam, size = yellow_box_views()
-    clamps = {"paper": M.PAPER_CLAMPS, "new": M.NEW_CODE_CLAMPS}[preset]
+    clamps = {"paper": PAPER_CLAMPS, "new": NEW_CODE_CLAMPS}[preset]
     rng = np.random.default_rng(7 if collocated else 8)
     raw = rng.uniform(-1, 1, (9, 256, 256)).astype(np.float32)
-    t = M.clamp(raw, clamps)
+    t = clamp(raw, clamps)
     # a phone flash a few cm from the lens, for the separate-light case
     light = cam if collocated else cam + np.array([2.5, -1.5, 0.4])
     ref = reference_render(t, cam, light, [1500] * 3, size)
@@ -167,8 +167,9 @@ def test_random_maps_match_reference_at_real_views(preset, collocated, backend):
         got = render_flash(raw, cam, light, 1500, size, clamps=clamps)
     else:
         torch = pytest.importorskip("torch")
-        from mgan_training.render import render_flash as tr
-        got = tr(torch.from_numpy(raw), cam, light, 1500, size, clamps=clamps).numpy()
+        from mgan_training.render import render_flash as torch_render_flash
+        got = torch_render_flash(torch.from_numpy(raw), cam, light, 1500, size,
+                                 clamps=clamps).numpy()
     err = np.abs(got.astype(np.float64) - ref)
     assert err.max() <= 5e-4, f"max {err.max():.3g}"
     assert err.mean() <= 2e-6, f"mean {err.mean():.3g}"

@@ -12,16 +12,18 @@ import textwrap
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from mgan_training import checkpoint as ckpt_io
-from mgan_training import train as T
+from mgan_training import train
+from mgan_training.ckptfile import validate_latents
 from mgan_training.networks import Generator
 from mgan_training.train_cli import main as train_main
 
-TINY_G, TINY_D, TINY_T = T.CONFIGS["tiny"]
+TINY_G, TINY_D, TINY_T = train.CONFIGS["tiny"]
 # Every regularizer fires often, so that a few steps cover all phases.
 QUICK = dataclasses.replace(TINY_T, r1_interval=2, pl_interval=2)
 VENV_BIN = Path(sys.executable).parent
@@ -43,7 +45,7 @@ def _env():
 
 
 def _real_batch(n=4, seed=0):
-    ds = T.open_dataset("procedural", TINY_G.resolution, seed)
+    ds = train.open_dataset("procedural", TINY_G.resolution, seed)
     return torch.from_numpy(np.stack([ds[i] for i in range(n)]))
 
 
@@ -59,9 +61,9 @@ def test_logistic_losses_by_hand():
     fake = torch.tensor([[0.0], [1.0], [-2.0]])
     real = torch.tensor([[3.0], [-1.0]])
     sp = lambda x: math.log1p(math.exp(x))  # noqa: E731
-    assert T.g_loss_nonsat(fake).item() == pytest.approx((sp(0) + sp(-1) + sp(2)) / 3, rel=1e-6)
+    assert train.g_loss_nonsat(fake).item() == pytest.approx((sp(0) + sp(-1) + sp(2)) / 3, rel=1e-6)
     want = (sp(0) + sp(1) + sp(-2)) / 3 + (sp(-3) + sp(1)) / 2
-    assert T.d_loss_logistic(real, fake).item() == pytest.approx(want, rel=1e-6)
+    assert train.d_loss_logistic(real, fake).item() == pytest.approx(want, rel=1e-6)
 
 
 def test_r1_penalty_of_a_quadratic_discriminator():
@@ -70,7 +72,7 @@ def test_r1_penalty_of_a_quadratic_discriminator():
     w = torch.rand(3, 4, 4, generator=g, dtype=torch.float64).requires_grad_(True)
     x = torch.randn(2, 3, 4, 4, generator=g, dtype=torch.float64)
     D = lambda t: (w * t * t).sum(dim=(1, 2, 3))[:, None]  # noqa: E731
-    pen = T.r1_penalty(D, x)
+    pen = train.r1_penalty(D, x)
     assert pen.shape == (2,)
     torch.testing.assert_close(pen, (4 * w.detach() ** 2 * x ** 2).sum(dim=(1, 2, 3)))
     # The graph is kept: d/dw sum_n sum 4 w^2 x^2 = 8 w sum_n x^2.
@@ -85,26 +87,27 @@ def test_path_length_of_a_linear_generator():
     w_plus = torch.randn(n, num_ws, w_dim, generator=g, dtype=torch.float64).requires_grad_(True)
     images = (w_plus.flatten(1) @ A).reshape(n, c, h, h)
     y = torch.randn(n, c, h, h, generator=g, dtype=torch.float64) / h
-    lengths = T.path_lengths(images, w_plus, y)
+    lengths = train.path_lengths(images, w_plus, y)
     jty = (y.flatten(1) @ A.T).reshape(n, num_ws, w_dim)  # J^T y of the linear map
     torch.testing.assert_close(lengths, jty.square().sum(2).mean(1).sqrt())
     pl_mean = torch.tensor(0.5, dtype=torch.float64)
-    pen, new_mean = T.path_length_penalty(lengths, pl_mean, 0.01)
+    pen, new_mean = train.path_length_penalty(lengths, pl_mean, 0.01)
     want_mean = 0.5 + 0.01 * (lengths.detach().mean() - 0.5)
     torch.testing.assert_close(new_mean, want_mean)
     torch.testing.assert_close(pen, (lengths - want_mean) ** 2)
     # An externally reduced mean (other ranks) replaces the local one.
-    _, m2 = T.path_length_penalty(lengths, pl_mean, 0.5, batch_mean=torch.tensor(2.0, dtype=torch.float64))
+    _, m2 = train.path_length_penalty(lengths, pl_mean, 0.5,
+                                      batch_mean=torch.tensor(2.0, dtype=torch.float64))
     assert m2.item() == pytest.approx(1.25)
 
 
 def test_lazy_adam_and_ema_schedules():
-    lr, betas = T.lazy_adam_params(0.002, (0.0, 0.99), 16)
+    lr, betas = train.lazy_adam_params(0.002, (0.0, 0.99), 16)
     assert lr == pytest.approx(0.002 * 16 / 17)
     assert betas == pytest.approx((0.0, 0.99 ** (16 / 17)))
-    assert T.ema_beta(32, 10.0, 10**9) == pytest.approx(0.5 ** (32 / 10000))
-    assert T.ema_beta(4, 10.0, 100, ema_rampup=0.05) == pytest.approx(0.5 ** (4 / 5))
-    assert T.ema_beta(4, 10.0, 0, ema_rampup=0.05) == 0.0  # the first step copies G
+    assert train.ema_beta(32, 10.0, 10**9) == pytest.approx(0.5 ** (32 / 10000))
+    assert train.ema_beta(4, 10.0, 100, ema_rampup=0.05) == pytest.approx(0.5 ** (4 / 5))
+    assert train.ema_beta(4, 10.0, 0, ema_rampup=0.05) == 0.0  # the first step copies G
 
 
 def test_ema_update():
@@ -112,7 +115,7 @@ def test_ema_update():
     G, G_ema = Generator(TINY_G), Generator(TINY_G)
     G.w_avg.fill_(0.25)
     before = {k: v.clone() for k, v in G_ema.state_dict().items()}
-    T.ema_update(G_ema, G, 0.9)
+    train.ema_update(G_ema, G, 0.9)
     for name, p in G.named_parameters():
         torch.testing.assert_close(dict(G_ema.named_parameters())[name].detach(),
                                    0.9 * before[name] + 0.1 * p.detach())
@@ -123,15 +126,15 @@ def test_style_mix_takes_rows_from_two_latents():
     num_ws = TINY_G.num_ws
     a = torch.zeros(2, num_ws, 3)
     b = torch.ones(2, num_ws, 3)
-    out = T.style_mix(a, b, torch.tensor([2, num_ws]))
+    out = train.style_mix(a, b, torch.tensor([2, num_ws]))
     assert torch.equal(out[0, :2], a[0, :2]) and torch.equal(out[0, 2:], b[0, 2:])
     assert torch.equal(out[1], a[1])  # cutoff num_ws: no mixing
     g = torch.Generator().manual_seed(0)
-    assert torch.all(T.mixing_cutoffs(64, num_ws, 0.0, g) == num_ws)
-    cut = T.mixing_cutoffs(256, num_ws, 1.0, g)
+    assert torch.all(train.mixing_cutoffs(64, num_ws, 0.0, g) == num_ws)
+    cut = train.mixing_cutoffs(256, num_ws, 1.0, g)
     assert cut.min() >= 1 and cut.max() <= num_ws - 1 and len(set(cut.tolist())) == num_ws - 1
     # In the trainer the rows from the cutoff on are the mapping of the second latent.
-    tr = T.Trainer(TINY_G, TINY_D, TINY_T)
+    tr = train.Trainer(TINY_G, TINY_D, TINY_T)
     draw = tr._draw(0, 8)
     draw["cutoff"] = torch.tensor([1, 3, num_ws, 2, 5, num_ws, 4, 1])
     with torch.no_grad():
@@ -147,7 +150,7 @@ def test_style_mix_takes_rows_from_two_latents():
 
 
 def test_training_steps_change_parameters_and_stay_finite():
-    tr = T.Trainer(TINY_G, TINY_D, QUICK)
+    tr = train.Trainer(TINY_G, TINY_D, QUICK)
     g0 = {k: v.clone() for k, v in tr.G.state_dict().items()}
     d0 = {k: v.clone() for k, v in tr.D.state_dict().items()}
     real = _real_batch(QUICK.batch)
@@ -168,19 +171,19 @@ def test_training_steps_change_parameters_and_stay_finite():
 
 
 def test_resume_is_exact(tmp_path):
-    ds = T.open_dataset("procedural", TINY_G.resolution, QUICK.seed)
+    ds = train.open_dataset("procedural", TINY_G.resolution, QUICK.seed)
 
     def run(trainer, steps):
-        it = T.batch_iterator(ds, QUICK.batch, trainer.dist, trainer.batch_idx)
+        it = train.batch_iterator(ds, QUICK.batch, trainer.dist, trainer.batch_idx)
         for _ in range(steps):
             trainer.step(next(it))
 
-    a = T.Trainer(TINY_G, TINY_D, QUICK)
+    a = train.Trainer(TINY_G, TINY_D, QUICK)
     run(a, 5)
-    b = T.Trainer(TINY_G, TINY_D, QUICK)
+    b = train.Trainer(TINY_G, TINY_D, QUICK)
     run(b, 3)
     path = ckpt_io.write_checkpoint(tmp_path / "mid.pt", b.checkpoint({"train_config": QUICK.to_dict()}))
-    c = T.Trainer(TINY_G, TINY_D, QUICK)
+    c = train.Trainer(TINY_G, TINY_D, QUICK)
     c.load_checkpoint(ckpt_io.load_checkpoint(path), str(path))
     assert (c.cur_nimg, c.batch_idx) == (3 * QUICK.batch, 3)
     run(c, 2)
@@ -194,13 +197,13 @@ def test_resume_is_exact(tmp_path):
 def test_initial_latents_embed_a_low_roughness_material():
     torch.manual_seed(3)
     G = Generator(TINY_G).eval()
-    lat = T.compute_initial_latents(G, steps=60)
+    lat = train.compute_initial_latents(G, steps=60)
     assert set(lat) == {"mean", "low_roughness"}
-    ckpt_io.validate_latents(lat, TINY_G, "test")  # the checkpoint's structure
+    validate_latents(lat, TINY_G, "test")  # the checkpoint's structure
     mean = lat["mean"]
     assert torch.equal(mean["w_plus"], G.w_avg.reshape(1, 1, -1).expand(1, TINY_G.num_ws, -1))
     assert all(not n.any() for n in mean["noise"])
-    target = torch.from_numpy(T.low_roughness_target(TINY_G.resolution))[None]
+    target = torch.from_numpy(train.low_roughness_maps(TINY_G.resolution))[None]
     with torch.no_grad():
         err = {k: (G.synthesis(v["w_plus"], v["noise"]) - target).square().mean().item()
                for k, v in lat.items()}
@@ -210,8 +213,8 @@ def test_initial_latents_embed_a_low_roughness_material():
 def test_train_loop_writes_the_run_folder(tmp_path):
     cfg = dataclasses.replace(TINY_T, kimg=0.04, tick_kimg=0.02, snapshot_kimg=0.02, sample_kimg=0.02,
                               latent_steps=10)
-    tr = T.Trainer(TINY_G, TINY_D, cfg)
-    ds = T.open_dataset("procedural", TINY_G.resolution, cfg.seed)
+    tr = train.Trainer(TINY_G, TINY_D, cfg)
+    ds = train.open_dataset("procedural", TINY_G.resolution, cfg.seed)
     ticks = []
     res = tr.train(ds, tmp_path, training_options={"train_config": cfg.to_dict()},
                    progress_fn=lambda cur, tot, st: ticks.append(st) if st else None)
@@ -231,8 +234,8 @@ def test_train_loop_writes_the_run_folder(tmp_path):
 
 def test_abort_writes_a_resumable_snapshot(tmp_path):
     cfg = dataclasses.replace(TINY_T, kimg=1.0, latent_steps=0)
-    tr = T.Trainer(TINY_G, TINY_D, cfg)
-    ds = T.open_dataset("procedural", TINY_G.resolution, cfg.seed)
+    tr = train.Trainer(TINY_G, TINY_D, cfg)
+    ds = train.open_dataset("procedural", TINY_G.resolution, cfg.seed)
     res = tr.train(ds, tmp_path, abort_fn=lambda: tr.batch_idx >= 3)
     assert res.aborted and res.steps == 3
     ck = ckpt_io.load_checkpoint(tmp_path / "latest.pt")
@@ -278,18 +281,18 @@ def test_resume_after_sigkill_reaches_the_same_kimg(tmp_path):
 DIST_WORKER = textwrap.dedent("""
     import dataclasses, sys, torch
     from pathlib import Path
-    from mgan_training import train as T
+    from mgan_training import train
     out = Path(sys.argv[1])
-    info, dev = T.init_distributed("cpu")
-    G, D, cfg = T.CONFIGS["tiny"]
+    info, dev = train.init_distributed("cpu")
+    G, D, cfg = train.CONFIGS["tiny"]
     cfg = dataclasses.replace(cfg, batch=4, r1_interval=2, pl_interval=2)
-    tr = T.Trainer(G, D, cfg, device=dev, dist_info=info)
-    it = T.batch_iterator(T.open_dataset("procedural", G.resolution, cfg.seed), cfg.batch, info)
+    tr = train.Trainer(G, D, cfg, device=dev, dist_info=info)
+    it = train.batch_iterator(train.open_dataset("procedural", G.resolution, cfg.seed), cfg.batch, info)
     first = next(it)
     tr.step(first)
     for _ in range(4):
         tr.step(next(it))
-    T.check_consistency({"G": tr.G, "D": tr.D, "G_ema": tr.G_ema}, info, dev)
+    train.check_consistency({"G": tr.G, "D": tr.D, "G_ema": tr.G_ema}, info, dev)
     torch.save({"G": tr.G.state_dict(), "D": tr.D.state_dict(), "G_ema": tr.G_ema.state_dict(),
                 "pl_mean": tr.pl_mean, "first": first, "world": info.world_size},
                out / f"rank{info.rank}.pt")
@@ -348,7 +351,7 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     # a finished tiny run whose files must survive every bad call below
     run = out / "00000-tiny-procedural"
     run.mkdir(parents=True)
-    tr = T.Trainer(TINY_G, TINY_D, TINY_T)
+    tr = train.Trainer(TINY_G, TINY_D, TINY_T)
     ckpt_io.write_checkpoint(run / "latest.pt", tr.checkpoint({"config": "tiny", "data": "procedural",
                                                                "train_config": TINY_T.to_dict()}))
     (run / "training_options.json").write_text("{}")
@@ -365,7 +368,6 @@ def test_cli_bad_input_exits_2_and_writes_nothing(tmp_path, capsys):
     (junk / "b.npy").write_bytes(b"neither")
     _expect_error(capsys, ["--data", str(junk)] + base, "no readable material")
     # Deschaintre PNGs of two tile sizes
-    import cv2
     mixed = tmp_path / "mixed"
     mixed.mkdir()
     for name, t in (("a.png", 32), ("b.png", 64)):

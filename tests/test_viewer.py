@@ -14,16 +14,20 @@ import re
 import shutil
 import zlib
 
+import cv2
 import numpy as np
 import pytest
 
-from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture
+from mgan_runtime.cli import main
+from mgan_runtime.figures import fit_summary, linear_ticks, log_ticks, loss_plot, tag, tick_label
+from mgan_runtime.mapio import maps_to_images
+from mgan_runtime.maps import FULL_RANGE, PAPER_CLAMPS, clamp
 from mgan_runtime.render import render_flash
 from mgan_runtime.viewer import encode_maps, maps_as_textures, views_from_capture, write_viewer
 
 from browser import Browser, find_chromium, net_log_page_requests, offsite_requests
-from helpers import random_maps
+from helpers import REPO, random_maps
 
 SIZE = 64               # a tiny material: 64 x 64 px, one canvas pixel per map pixel
 IMAGE_SIZE = 8.0        # cm
@@ -47,7 +51,7 @@ def tiny_material(rng):
 def reference(maps, cam, light):
     """render_flash of the maps as given (the page applies no preset clamp)."""
     return render_flash(maps, np.asarray([cam]), np.asarray([light]), POWER, IMAGE_SIZE,
-                        clamps=M.FULL_RANGE)[0]
+                        clamps=FULL_RANGE)[0]
 
 
 def gamma_rmse(a, b):
@@ -58,7 +62,7 @@ def gamma_rmse(a, b):
 def page(tmp_path_factory):
     rng = np.random.default_rng(13)
     maps = tiny_material(rng)
-    renders = render_flash(maps, CAM, LIGHT, POWER, IMAGE_SIZE, clamps=M.FULL_RANGE)
+    renders = render_flash(maps, CAM, LIGHT, POWER, IMAGE_SIZE, clamps=FULL_RANGE)
     photos = np.clip(renders + rng.normal(0, 0.02, renders.shape), 0, 1).astype(np.float32)
     cap = Capture(photos, CAM, LIGHT, POWER, IMAGE_SIZE, source="synthetic")
     views = views_from_capture(cap, renders, fit_idx=[0, 1, 3], hold_idx=[2])
@@ -123,8 +127,8 @@ def test_map_encoding_round_trip(page, rng):
 def test_clamps_are_applied_once_before_embedding(tmp_path, rng):
     m = random_maps(rng, 1, 16)[0]
     m[5] = -0.9
-    write_viewer(tmp_path / "a.html", m, image_size=5.0, clamps=M.PAPER_CLAMPS)
-    write_viewer(tmp_path / "b.html", M.clamp(m, M.PAPER_CLAMPS), image_size=5.0)
+    write_viewer(tmp_path / "a.html", m, image_size=5.0, clamps=PAPER_CLAMPS)
+    write_viewer(tmp_path / "b.html", clamp(m, PAPER_CLAMPS), image_size=5.0)
     maps_a = re.search(r'id="mgan-maps">(.*?)<', (tmp_path / "a.html").read_text()).group(1)
     maps_b = re.search(r'id="mgan-maps">(.*?)<', (tmp_path / "b.html").read_text()).group(1)
     assert maps_a == maps_b
@@ -144,7 +148,6 @@ def chromium():
 
 
 def _canvas(p):
-    import cv2
     png = p.screenshot(clip=p.rect("#live-canvas"))
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
     return np.transpose(img[:, :, ::-1], (2, 0, 1)).astype(np.float64) / 255
@@ -189,7 +192,7 @@ def test_live_view_matches_render_flash_in_chromium(page, chromium, tmp_path):
         assert p.evaluate("mgan.state().ev") == 1
         got["dragged, +1 EV"] = gamma_rmse(_canvas(p), render_flash(
             maps, np.asarray([flash]), np.asarray([flash]), 2 * POWER, IMAGE_SIZE,
-            clamps=M.FULL_RANGE)[0])
+            clamps=FULL_RANGE)[0])
         requests, errors = p.requests, p.console_errors
     for where, err in got.items():
         assert err <= 0.01, f"{where}: gamma RMSE {err:.5f} between the canvas and render_flash"
@@ -237,7 +240,6 @@ def test_without_webgl2_a_message_and_the_static_part(page, chromium):
 
 
 def test_ticks():
-    from mgan_runtime.figures import linear_ticks, log_ticks, tick_label
     assert linear_ticks(0, 2000, 4) == [0, 500, 1000, 1500, 2000]
     assert log_ticks(1e-4, 0.2) == [1e-4, 1e-3, 1e-2, 0.1]
     assert len(log_ticks(0.011, 0.013)) >= 2 and all(0.011 <= t <= 0.013
@@ -247,8 +249,6 @@ def test_ticks():
 
 
 def test_summary_is_labelled(rng):
-    from mgan_runtime.figures import fit_summary, loss_plot, tag
-    from mgan_runtime.mapio import maps_to_images
     maps = random_maps(rng, 1, 32)[0]
     r = render_flash(maps, CAM, LIGHT, POWER, IMAGE_SIZE)
     img = fit_summary(maps_to_images(maps), r, r, [False, False, True, False],
@@ -271,9 +271,6 @@ def test_summary_is_labelled(rng):
 
 
 def test_mgan_render_html(tmp_path, capsys):
-    from mgan_runtime.cli import main
-
-    from helpers import REPO
     example = REPO / "examples" / "metalplates006"
     assert main([str(example / "maps"), "--capture", str(example), "--resolution", "64",
                  "--html", str(tmp_path / "page"), "-q"]) == 0
@@ -303,9 +300,6 @@ def test_mgan_render_html(tmp_path, capsys):
 def test_html_follows_the_output_rule(tmp_path, capsys):
     """--html never replaces a file or folder it did not write, nor writes into an input, and
     a bad --html path is refused before anything (--out included) is written."""
-    from mgan_runtime.cli import main
-
-    from helpers import REPO
     example = REPO / "examples" / "metalplates006"
     base = [str(example / "maps"), "--resolution", "32", "-q"]
     site = tmp_path / "site"

@@ -6,8 +6,8 @@ __all__ = ["__version__", "export_bundle", "ExportOptions"]
 
 
 def __getattr__(name):
-    # lazy: `import mgan_export` (and `mgan-export --help`) stays light; torch comes on use
     if name in ("export_bundle", "ExportOptions"):
+        # lazy: `import mgan_export` (and `mgan-export --help`) stays light; torch comes on use
         from . import onnx_export
         return getattr(onnx_export, name)
     raise AttributeError(f"module 'mgan_export' has no attribute {name!r}")

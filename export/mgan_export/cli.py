@@ -9,19 +9,18 @@ without ``--force``, parity worse than the tolerance) gives one line
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
-from mgan_runtime import maps as M
-from mgan_runtime.cliutil import run_cli, setup_logging
+from mgan_runtime.cliutil import ArgParser, parse_cli, run_cli, setup_logging
 from mgan_runtime.errors import ModelError
+from mgan_runtime.maps import CLAMP_PRESETS
 
 PROG = "mgan-export"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+def build_parser() -> ArgParser:
+    ap = ArgParser(
         prog=PROG,
         description="Export a MaterialGAN checkpoint (ours or the authors' materialgan.pth) "
                     "into a model bundle: mapping.onnx, synthesis.onnx, w_stats.npz, "
@@ -34,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     ap.add_argument("--tolerance", type=float, default=1e-4,
                     help="max abs error onnxruntime vs torch accepted (default 1e-4)")
-    ap.add_argument("--clamps", choices=tuple(M.CLAMP_PRESETS), default="paper",
+    ap.add_argument("--clamps", choices=tuple(CLAMP_PRESETS), default="paper",
                     help="map value ranges recorded for the runtime (paper: roughness "
                          "[-0.3, 1]; new: [-0.5, 0.5]; full: none)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the parity inputs")
@@ -47,16 +46,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``mgan-export``; returns the exit status."""
-    args = build_parser().parse_args(argv)
+    args = parse_cli(build_parser(), argv)
+    if isinstance(args, int):
+        return args
     setup_logging(args.verbose, args.quiet)
 
     def body() -> int:
         if os.path.lexists(args.out) and not args.force:
             raise ModelError(f"{args.out}: already exists (pass --force to replace it)")
-        from .onnx_export import export_bundle  # torch is imported here, after --help
+        # torch takes seconds to import: only after the arguments and --out are checked
+        from .onnx_export import export_bundle
         man = export_bundle(args.checkpoint, args.out, name=args.name, opset=args.opset,
                             tolerance=args.tolerance, seed=args.seed,
-                            clamps=M.CLAMP_PRESETS[args.clamps], force=args.force)
+                            clamps=CLAMP_PRESETS[args.clamps], force=args.force)
         if not args.quiet:
             print(f"{args.out}: bundle {man['name']} ({man['resolution']} px, "
                   f"parity {man['parity']['max_abs_error']:.2e})")

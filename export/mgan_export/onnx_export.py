@@ -33,7 +33,6 @@ not make onnxruntime faster on a CPU, where the convolutions dominate (``bench/r
 from __future__ import annotations
 
 import copy
-import datetime as _dt
 import io
 import json
 import logging
@@ -45,26 +44,33 @@ import time
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import onnx
+import onnxruntime as ort
 import torch
 from torch import nn
 
-from mgan_runtime import maps as M
+import mgan_runtime
+import mgan_training
 from mgan_runtime.errors import CheckpointError, ModelError
 from mgan_runtime.latent import noise_name
+from mgan_runtime.maps import CHANNEL_LAYOUT, GAMMA, PAPER_CLAMPS, Clamps
 from mgan_runtime.model import (
     BUNDLE_FORMAT,
     BUNDLE_VERSION,
     MANIFEST,
+    Model,
     graph_digest,
     manifest_digest,
     sha256_file,
 )
 from mgan_runtime.outputs import check_target, owner, staged_output
-from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint, validate_latents
+from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint
+from mgan_training.ckptfile import validate_latents
 from mgan_training.digest import weights_digest
 from mgan_training.networks import Generator, GeneratorConfig
 
@@ -90,7 +96,7 @@ class ExportOptions:
     tolerance: float = 1e-4                 # max abs error ORT vs torch that is accepted
     seed: int = 0                           # seed of the parity inputs and of w_std's samples
     parity_batches: tuple[int, ...] = PARITY_BATCHES  # batch sizes compared
-    clamps: M.Clamps = M.PAPER_CLAMPS       # value ranges recorded for the runtime
+    clamps: Clamps = PAPER_CLAMPS           # value ranges recorded for the runtime
     force: bool = False                     # replace an existing bundle at out_dir
 
     def __post_init__(self):
@@ -180,11 +186,6 @@ def _git_commit() -> str | None:
 
 
 def _producer(opset: int) -> dict:
-    import onnx
-    import onnxruntime as ort
-
-    import mgan_runtime
-    import mgan_training
     return {"mgan_export": __version__, "mgan_training": getattr(mgan_training, "__version__", ""),
             "mgan_runtime": getattr(mgan_runtime, "__version__", ""), "git": _git_commit(),
             "torch": torch.__version__, "onnx": onnx.__version__,
@@ -194,7 +195,6 @@ def _producer(opset: int) -> dict:
 
 def _trace_to_onnx(module: nn.Module, args: tuple, input_names: list[str],
                    output_name: str, opset: int, dynamic: bool):
-    import onnx
     dynamic_axes = ({n: {0: BATCH_AXIS} for n in [*input_names, output_name]}
                     if dynamic else None)
     buf = io.BytesIO()
@@ -216,7 +216,6 @@ def _trace_to_onnx(module: nn.Module, args: tuple, input_names: list[str],
 
 
 def _check(model) -> None:
-    import onnx
     try:
         onnx.checker.check_model(model, full_check=True)
     except onnx.checker.ValidationError as e:
@@ -233,8 +232,6 @@ def _fold_constants(model):
     result is kept only if all its nodes are standard ONNX ops. Parity is measured afterwards
     on the folded graph, so this cannot change what the bundle computes unnoticed.
     """
-    import onnx
-    import onnxruntime as ort
     with tempfile.TemporaryDirectory(prefix="mgan-export-") as d:
         so = ort.SessionOptions()
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
@@ -284,7 +281,6 @@ def _set_static_output_shape(model, name: str, shape: Sequence[int]) -> None:
 
 
 def _ort_session(model, threads: int = 0):
-    import onnxruntime as ort
     so = ort.SessionOptions()
     so.log_severity_level = 3
     if threads:
@@ -377,7 +373,6 @@ def _set_metadata(model, meta: Mapping[str, str]) -> None:
 
 
 def _save_onnx(model, path: Path) -> None:
-    import onnx
     onnx.save_model(model, str(path))
 
 
@@ -412,6 +407,89 @@ def _prepare_out(out_dir: Path, force: bool, inputs=()) -> str:
                         legacy=bundle_files)
 
 
+def _declared_graphs(cfg: GeneratorConfig) -> tuple[list[dict], dict]:
+    """The noise inputs ``[{"name", "shape"}]`` and the manifest's ``graphs`` record (file,
+    inputs and outputs of each graph, batch -1)."""
+    noise_decl = [{"name": noise_name(i), "shape": [-1, 1, r, r]}
+                  for i, r in enumerate(cfg.layer_resolutions)]
+    graphs = {
+        "mapping": {"file": MAPPING_FILE, "inputs": {"z": [-1, cfg.z_dim]},
+                    "outputs": {"w": [-1, cfg.w_dim]}},
+        "synthesis": {"file": SYNTHESIS_FILE,
+                      "inputs": {"w_plus": [-1, cfg.num_ws, cfg.w_dim],
+                                 **{d["name"]: d["shape"] for d in noise_decl}},
+                      "outputs": {"maps": [-1, cfg.img_channels, cfg.resolution,
+                                           cfg.resolution]}},
+    }
+    return noise_decl, graphs
+
+
+def _trace_graphs(G: Generator, graphs: Mapping, opset: int):
+    """Trace the mapping and the (unfused) synthesis to ONNX and check their inputs and
+    outputs against ``graphs`` (:func:`_declared_graphs`); returns the two models."""
+    cfg = G.config
+    noise_names = [noise_name(i) for i in range(cfg.num_layers)]
+    log.info("tracing mapping (z %d -> w %d)", cfg.z_dim, cfg.w_dim)
+    trace_b = 2  # not 1, so that no size-1 broadcast is baked into the trace
+    mapping = _trace_to_onnx(_Mapping(G), (torch.zeros(trace_b, cfg.z_dim),), ["z"], "w",
+                             opset, dynamic=True)
+    log.info("tracing synthesis (%d px, %d noise inputs, unfused modulated conv)",
+             cfg.resolution, cfg.num_layers)
+    syn_args = (torch.zeros(trace_b, cfg.num_ws, cfg.w_dim),
+                *[torch.zeros((trace_b,) + s[1:]) for s in cfg.noise_shapes])
+    synthesis = _trace_to_onnx(_Synthesis(G), syn_args, ["w_plus", *noise_names], "maps",
+                               opset, dynamic=True)
+    _set_static_output_shape(mapping, "w", graphs["mapping"]["outputs"]["w"])
+    _set_static_output_shape(synthesis, "maps", graphs["synthesis"]["outputs"]["maps"])
+    for key, model in (("mapping", mapping), ("synthesis", synthesis)):
+        ins, outs = _graph_io(model)
+        g = graphs[key]
+        if ins != g["inputs"] or outs != g["outputs"]:
+            raise ModelError(f"exported {key} graph has inputs {ins} and outputs {outs}; "
+                             f"expected {g['inputs']} and {g['outputs']}")
+    return mapping, synthesis
+
+
+def _checked_parity(G: Generator, mapping, synthesis, opts: ExportOptions) -> dict:
+    """The manifest's ``parity`` record of onnxruntime against torch eager; raises
+    :class:`ModelError` when the error is above ``opts.tolerance`` (or not finite)."""
+    par = _measure_parity(G, _ort_session(mapping), _ort_session(synthesis),
+                          opts.parity_batches, opts.seed)
+    max_err = max([*par["mapping"].values(), *par["synthesis"].values()])
+    if not np.isfinite(max_err) or max_err > opts.tolerance:
+        raise ModelError(f"parity check failed: onnxruntime differs from torch by {max_err:.3g} "
+                         f"(tolerance {opts.tolerance:g}; mapping {par['mapping']}, synthesis "
+                         f"{par['synthesis']}); nothing written")
+    return {"max_abs_error": max_err, "tolerance": opts.tolerance,
+            "batches": list(opts.parity_batches), "seed": opts.seed,
+            "mapping": par["mapping"], "synthesis": par["synthesis"],
+            "max_abs_value": par["max_abs_value"],
+            "reference": "torch eager fp32 (fused modulated conv), CPUExecutionProvider"}
+
+
+def _write_bundle(folder: Path, manifest: dict, models: Mapping, w_arrays: Mapping) -> None:
+    """Write the graphs (with their metadata and digests), ``w_stats.npz`` and, last, the
+    manifest (completed with the files' sha256 and its own digest) into ``folder``."""
+    graphs = manifest["graphs"]
+    for key, model in models.items():
+        path = folder / graphs[key]["file"]
+        meta = _metadata(manifest, key)
+        _set_metadata(model, meta)
+        _save_onnx(model, path)
+        # the digest leaves the metadata out: it can be written into the metadata itself
+        graphs[key]["sha256"] = meta["graph_sha256"] = graph_digest(path)
+        _set_metadata(model, meta)
+        _save_onnx(model, path)
+    buf = io.BytesIO()
+    np.savez(buf, **w_arrays)
+    (folder / W_STATS_FILE).write_bytes(buf.getvalue())
+    manifest["files"] = {f: sha256_file(folder / f)
+                         for f in (MAPPING_FILE, SYNTHESIS_FILE, W_STATS_FILE)}
+    manifest["manifest_sha256"] = manifest_digest(manifest)
+    (folder / MANIFEST).write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n",
+                                   encoding="utf-8")
+
+
 # ---------------------------------------------------------------------------------------------
 # Public API
 
@@ -425,7 +503,7 @@ def export_bundle(
     tolerance: float = 1e-4,
     seed: int = 0,
     latents: Mapping[str, Mapping[str, Any]] | None = None,
-    clamps: M.Clamps = M.PAPER_CLAMPS,
+    clamps: Clamps = PAPER_CLAMPS,
     force: bool = False,
 ) -> dict:
     """Export a generator into a model bundle folder.
@@ -468,51 +546,10 @@ def export_bundle(
         raise ModelError("bundle name is empty")
     named = _np_latents({**ckpt_latents, **dict(latents or {})}, cfg)
 
-    noise_names = [noise_name(i) for i in range(cfg.num_layers)]
-    noise_decl = [{"name": n, "shape": [-1, 1, r, r]}
-                  for n, r in zip(noise_names, cfg.layer_resolutions)]
-    graphs = {
-        "mapping": {"file": MAPPING_FILE, "inputs": {"z": [-1, cfg.z_dim]},
-                    "outputs": {"w": [-1, cfg.w_dim]}},
-        "synthesis": {"file": SYNTHESIS_FILE,
-                      "inputs": {"w_plus": [-1, cfg.num_ws, cfg.w_dim],
-                                 **{d["name"]: d["shape"] for d in noise_decl}},
-                      "outputs": {"maps": [-1, cfg.img_channels, cfg.resolution,
-                                           cfg.resolution]}},
-    }
-
-    log.info("tracing mapping (z %d -> w %d)", cfg.z_dim, cfg.w_dim)
-    trace_b = 2  # not 1, so that no size-1 broadcast is baked into the trace
-    mapping = _trace_to_onnx(_Mapping(G), (torch.zeros(trace_b, cfg.z_dim),), ["z"], "w",
-                             opts.opset, dynamic=True)
-    log.info("tracing synthesis (%d px, %d noise inputs, unfused modulated conv)",
-             cfg.resolution, cfg.num_layers)
-    syn_args = (torch.zeros(trace_b, cfg.num_ws, cfg.w_dim),
-                *[torch.zeros((trace_b,) + s[1:]) for s in cfg.noise_shapes])
-    synthesis = _trace_to_onnx(_Synthesis(G), syn_args, ["w_plus", *noise_names], "maps",
-                               opts.opset, dynamic=True)
-    _set_static_output_shape(mapping, "w", graphs["mapping"]["outputs"]["w"])
-    _set_static_output_shape(synthesis, "maps", graphs["synthesis"]["outputs"]["maps"])
-    for key, model in (("mapping", mapping), ("synthesis", synthesis)):
-        ins, outs = _graph_io(model)
-        g = graphs[key]
-        if ins != g["inputs"] or outs != g["outputs"]:
-            raise ModelError(f"exported {key} graph has inputs {ins} and outputs {outs}; "
-                             f"expected {g['inputs']} and {g['outputs']}")
+    noise_decl, graphs = _declared_graphs(cfg)
+    mapping, synthesis = _trace_graphs(G, graphs, opts.opset)
     log.info("graphs traced in %.1f s; comparing onnxruntime with torch", time.perf_counter() - t0)
-
-    par = _measure_parity(G, _ort_session(mapping), _ort_session(synthesis),
-                          opts.parity_batches, opts.seed)
-    max_err = max([*par["mapping"].values(), *par["synthesis"].values()])
-    parity = {"max_abs_error": max_err, "tolerance": opts.tolerance,
-              "batches": list(opts.parity_batches), "seed": opts.seed,
-              "mapping": par["mapping"], "synthesis": par["synthesis"],
-              "max_abs_value": par["max_abs_value"],
-              "reference": "torch eager fp32 (fused modulated conv), CPUExecutionProvider"}
-    if not np.isfinite(max_err) or max_err > opts.tolerance:
-        raise ModelError(f"parity check failed: onnxruntime differs from torch by {max_err:.3g} "
-                         f"(tolerance {opts.tolerance:g}; mapping {par['mapping']}, synthesis "
-                         f"{par['synthesis']}); nothing written")
+    parity = _checked_parity(G, mapping, synthesis, opts)
 
     w_arrays, latent_names = _w_stats(G, named, opts.seed)
     manifest = {
@@ -526,8 +563,8 @@ def export_bundle(
         "w_dim": cfg.w_dim,
         "num_ws": cfg.num_ws,
         "noise": noise_decl,
-        "channel_layout": {k: list(v) for k, v in M.CHANNEL_LAYOUT.items()},
-        "maps": {"range": [-1.0, 1.0], "gamma": M.GAMMA, "clamped": False},
+        "channel_layout": {k: list(v) for k, v in CHANNEL_LAYOUT.items()},
+        "maps": {"range": [-1.0, 1.0], "gamma": GAMMA, "clamped": False},
         "clamps": opts.clamps.to_dict(),
         "generator_config": cfg.to_dict(),
         "graphs": graphs,
@@ -537,29 +574,12 @@ def export_bundle(
         "producer": _producer(opts.opset),
         "source_checkpoint": source_record,
         "parity": parity,
-        "created": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
+        "created": datetime.now(timezone.utc).replace(microsecond=0).isoformat(),
     }
 
     with staged_output(out_dir, PROG, mode, owner_file=False) as tmp:
-        for key, model in (("mapping", mapping), ("synthesis", synthesis)):
-            path = tmp / graphs[key]["file"]
-            meta = _metadata(manifest, key)
-            _set_metadata(model, meta)
-            _save_onnx(model, path)
-            # the digest leaves the metadata out: it can be written into the metadata itself
-            graphs[key]["sha256"] = meta["graph_sha256"] = graph_digest(path)
-            _set_metadata(model, meta)
-            _save_onnx(model, path)
-        buf = io.BytesIO()
-        np.savez(buf, **w_arrays)
-        (tmp / W_STATS_FILE).write_bytes(buf.getvalue())
-        manifest["files"] = {f: sha256_file(tmp / f)
-                             for f in (MAPPING_FILE, SYNTHESIS_FILE, W_STATS_FILE)}
-        manifest["manifest_sha256"] = manifest_digest(manifest)
-        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n",
-                                    encoding="utf-8")
-        from mgan_runtime.model import Model
+        _write_bundle(tmp, manifest, {"mapping": mapping, "synthesis": synthesis}, w_arrays)
         Model.load(tmp, providers=["CPUExecutionProvider"])  # the runtime accepts what we wrote
-    log.info("wrote bundle %s (%s, parity %.2e) in %.1f s", out_dir, name, max_err,
-             time.perf_counter() - t0)
+    log.info("wrote bundle %s (%s, parity %.2e) in %.1f s", out_dir, name,
+             parity["max_abs_error"], time.perf_counter() - t0)
     return manifest

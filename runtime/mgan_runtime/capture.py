@@ -26,6 +26,7 @@ import numpy as np
 
 from .errors import CaptureError
 from .fileio import IMAGE_EXTENSIONS, read_image, read_json, resize, write_image, write_text
+from .outputs import refuse_incomplete
 
 log = logging.getLogger(__name__)
 
@@ -310,7 +311,6 @@ def load_capture(path: str | os.PathLike, resolution: int | None = 256) -> Captu
     path = Path(path)
     if resolution is not None and (int(resolution) != resolution or resolution < 8):
         raise CaptureError(f"resolution must be an integer >= 8, found {resolution}")
-    from .outputs import refuse_incomplete
     refuse_incomplete(path, CaptureError)
     if path.is_file():
         if path.suffix.lower() != ".json":

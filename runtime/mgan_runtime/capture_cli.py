@@ -17,17 +17,17 @@ why) are printed. Nothing is written when the command fails (one line on stderr,
 
 from __future__ import annotations
 
-import argparse
 import logging
 import math
 import sys
 import time
 from pathlib import Path
 
-from . import markers as MK
-from . import rectify as RC
-from .cliutil import ArgParser, parse_cli, progress_bar, run_cli, setup_logging, split_command
+from . import markers, rectify
+from .capture import DEFAULT_LIGHT_POWER
+from .cliutil import ArgParser, parse_cli, pop_command, progress_bar, run_cli, setup_logging
 from .errors import MarkerError
+from .outputs import check_target, staged_output
 
 log = logging.getLogger(__name__)
 
@@ -45,32 +45,46 @@ def _floats(text: str, what: str, counts=(2, 3)) -> tuple:
     return vals + (0.0,) * (3 - len(vals))
 
 
-def _frame_parser() -> argparse.ArgumentParser:
-    p = ArgParser(prog=f"{PROG} frame",
-                  description="Write a print-ready page with the 16-tag AprilTag 36h11 frame "
-                              "(the authors' layout) and a 10 cm ruler to check the print scale.")
+def build_parser() -> ArgParser:
+    """The parser of ``mgan-capture``: the default command ``capture`` (``mgan-capture RAW_DIR
+    ...``) and ``frame``."""
+    parser = ArgParser(
+        prog=PROG, description="Calibrate raw flash photos of a sample inside the printed "
+        f"marker frame and write a rectified capture folder ({PROG} RAW_DIR ...), or make the "
+        f"frame to print ({PROG} frame ...; {PROG} COMMAND --help).",
+        epilog=f"A photo folder called 'frame': name the default command, '{PROG} capture "
+        f"frame ...', or write './frame'.")
+    commands = parser.add_subparsers(default="capture", title="commands")
+    _add_capture_parser(commands)
+    _add_frame_parser(commands)
+    return parser
+
+
+def _add_frame_parser(commands) -> None:
+    p = commands.add_parser(
+        "frame", help="write the marker frame to print",
+        description="Write a print-ready page with the 16-tag AprilTag 36h11 frame (the "
+        "authors' layout) and a 10 cm ruler to check the print scale.")
     p.add_argument("--size", type=float, required=True,
                    help="side of the marker square (outer tag edges), cm")
     p.add_argument("--out", required=True, help="output file, .png (300 dpi tagged) or .pdf")
-    p.add_argument("--paper", default="a4", choices=sorted(MK.PAPER_MM), help="paper (a4)")
+    p.add_argument("--paper", default="a4", choices=sorted(markers.PAPER_MM), help="paper (a4)")
     p.add_argument("--dpi", type=int, default=300, help="print resolution (300)")
-    p.add_argument("--crop", type=float, default=MK.DEFAULT_CROP,
+    p.add_argument("--crop", type=float, default=markers.DEFAULT_CROP,
                    help="working crop as a fraction of --size, marked on the page (0.64)")
     p.add_argument("-q", "--quiet", action="store_true", help="only errors")
-    return p
 
 
-def _capture_parser() -> argparse.ArgumentParser:
-    p = ArgParser(prog=PROG,
-                  description="Calibrate raw flash photos of a sample inside the printed marker "
-                              "frame and write a rectified capture folder. "
-                              f"'{PROG} frame --help' makes the frame.",
-                  epilog="A wrong --size cannot be detected from the photos (scale ambiguity): "
-                         "camera positions and image_size scale with it, which leaves every "
-                         "direction unchanged and acts like a light power off by the squared "
-                         f"ratio. Measure the printed square. A photo folder called 'frame': "
-                         f"name the default command, '{PROG} capture frame ...', or write "
-                         f"'./frame'.")
+def _add_capture_parser(commands) -> None:
+    p = commands.add_parser(
+        "capture", prog=PROG, help="(the default) raw photos -> a capture folder",
+        description="Calibrate raw flash photos of a sample inside the printed marker frame "
+        f"and write a rectified capture folder. '{PROG} frame --help' makes the frame.",
+        epilog="A wrong --size cannot be detected from the photos (scale ambiguity): camera "
+        "positions and image_size scale with it, which leaves every direction unchanged and "
+        "acts like a light power off by the squared ratio. Measure the printed square. A photo "
+        f"folder called 'frame': name the default command, '{PROG} capture frame ...', or "
+        "write './frame'.")
     p.add_argument("raw_dir", metavar="RAW_DIR", help="folder of JPEG/PNG/TIFF photos, taken "
                    "with the flash; used in name order")
     p.add_argument("--size", type=float, required=True,
@@ -86,12 +100,12 @@ def _capture_parser() -> argparse.ArgumentParser:
                         "right, +Y up, +Z towards the scene (0,0)")
     p.add_argument("--resolution", type=int, default=1024, help="rectified image side, px "
                    "(1024)")
-    p.add_argument("--crop", type=float, default=MK.DEFAULT_CROP,
+    p.add_argument("--crop", type=float, default=markers.DEFAULT_CROP,
                    help="crop side as a fraction of --size (0.64 = the authors' 1024/1600); "
                         "image_size = crop * size")
-    p.add_argument("--light-power", type=float, default=RC.DEFAULT_LIGHT_POWER,
+    p.add_argument("--light-power", type=float, default=DEFAULT_LIGHT_POWER,
                    help="flash intensity written to light_power.txt (1500)")
-    p.add_argument("--lens", default="simple", choices=RC.LENS_MODELS,
+    p.add_argument("--lens", default="simple", choices=rectify.LENS_MODELS,
                    help="lens model to calibrate: simple (f, k1, k2, centred principal point) "
                         "or full (OpenCV's 5 coefficients, free principal point)")
     p.add_argument("--min-markers", type=int, default=4, help="fewest tags per photo (4)")
@@ -107,12 +121,11 @@ def _capture_parser() -> argparse.ArgumentParser:
                    help="replace --out when it holds an earlier output of mgan-capture (only "
                    "then: raw photos and other folders are never written into)")
     p.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
-    return p
 
 
 def frame_command(args) -> int:
-    path = MK.write_frame(args.out, MK.FrameConfig(size=args.size, paper=args.paper,
-                                                   dpi=args.dpi, crop=args.crop))
+    path = markers.write_frame(args.out, markers.FrameConfig(
+        size=args.size, paper=args.paper, dpi=args.dpi, crop=args.crop))
     print(f"wrote {path}: {args.size:g} cm AprilTag 36h11 frame on {args.paper.upper()} at "
           f"{args.dpi} dpi; print at 100 % and check the 10 cm ruler")
     return 0
@@ -141,13 +154,12 @@ def _progress():
 def _check_out_dir(out: Path, overwrite: bool, inputs=()) -> str:
     """``check_target`` of mgan_runtime.outputs: a new folder, or an earlier capture of ours
     with --force; never the raw photo folder."""
-    from .outputs import check_target
     return check_target(out, PROG, force=overwrite, inputs=inputs, error=MarkerError)
 
 
 def capture_command(args) -> int:
     t0 = time.perf_counter()
-    config = RC.RectifyConfig(
+    config = rectify.RectifyConfig(
         size=args.size, depth=args.depth, resolution=args.resolution, crop=args.crop,
         flash_offset=_floats(args.flash_offset, "--flash-offset"),
         light_power=args.light_power, lens_model=args.lens, min_markers=args.min_markers,
@@ -155,19 +167,18 @@ def capture_command(args) -> int:
         max_saturated=args.max_saturated).validate()
     out = Path(args.out)
     mode = _check_out_dir(out, args.overwrite, [args.raw_dir])
-    intrinsics = RC.load_intrinsics(args.intrinsics) if args.intrinsics else None
-    files = RC.list_photos(args.raw_dir)
+    intrinsics = rectify.load_intrinsics(args.intrinsics) if args.intrinsics else None
+    files = rectify.list_photos(args.raw_dir)
     update, close = _progress()
     if update is not None:
-        logging.getLogger(RC.__name__).setLevel(logging.WARNING)
+        logging.getLogger(rectify.__name__).setLevel(logging.WARNING)
     try:
-        result = RC.process_raw_photos(files, config, intrinsics, progress=update)
+        result = rectify.process_raw_photos(files, config, intrinsics, progress=update)
     finally:
         if close:
             close()
-    from .outputs import staged_output
     with staged_output(out, PROG, mode) as tmp:   # an earlier capture is replaced as a whole
-        RC.write_raw_capture(tmp, result)
+        rectify.write_raw_capture(tmp, result)
 
     rep = result.report
     K = rep.intrinsics.K
@@ -190,19 +201,18 @@ def capture_command(args) -> int:
     return 0
 
 
+COMMANDS = {"capture": capture_command, "frame": frame_command}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``mgan-capture``."""
-    command, argv = split_command(sys.argv[1:] if argv is None else argv, ("frame",), "capture")
-    if command == "frame":
-        args = parse_cli(PROG, _frame_parser(), argv)
-        body = frame_command
-    else:
-        args = parse_cli(PROG, _capture_parser(), argv)
-        body = capture_command
+    parser = build_parser()
+    args = parse_cli(parser, argv)
     if isinstance(args, int):
         return args
+    command, prog = pop_command(parser, args)
     setup_logging(quiet=args.quiet)
-    return run_cli(PROG, lambda: body(args))
+    return run_cli(prog, lambda: COMMANDS[command](args))
 
 
 if __name__ == "__main__":

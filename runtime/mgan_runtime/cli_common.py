@@ -9,8 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
+from . import video
 from .errors import MganError, ModelError
 from .latent import Latent, latent_clamps
+from .model import Model
 from .outputs import check_new_file
 
 log = logging.getLogger(__name__)
@@ -32,11 +34,10 @@ def video_target(out: Path, value: str, what: str = "--video") -> tuple[Path | N
     """Where a video goes, checked before anything is written: ``(path inside OUT relative to
     it, None)`` for a relative name, which must stay inside OUT, or ``(None, absolute path)``
     for an explicit absolute one outside OUT (its folder must exist; it must not)."""
-    from .video import VIDEO_EXTENSIONS
     p = Path(value)
-    if p.suffix.lower() not in VIDEO_EXTENSIONS:
+    if p.suffix.lower() not in video.VIDEO_EXTENSIONS:
         raise MganError(f"{what} {value}: expected a file name ending in "
-                        f"{', '.join(VIDEO_EXTENSIONS)}")
+                        f"{', '.join(video.VIDEO_EXTENSIONS)}")
     if p.is_absolute():
         here = out.resolve()
         target = Path(os.path.abspath(p))
@@ -64,7 +65,6 @@ def load_model(path: str | None, required: bool = True):
             raise ModelError("this needs a model bundle: give --model BUNDLE (made by "
                              "mgan-export) or set MGAN_MODEL")
         return None
-    from .model import Model
     return Model.load(path)
 
 
@@ -91,8 +91,9 @@ def single_material(lat: Latent, where: str) -> None:
 
 
 def write_video_file(path: Path, frames) -> Path:
-    from .video import write_video
-    got = write_video(path, frames)
+    """Write a video (see :func:`mgan_runtime.video.write_video`), saying so when it had to
+    write PNG frames instead."""
+    got = video.write_video(path, frames)
     if got != path:
         log.warning("wrote PNG frames to %s instead of %s", got, path.name)
     return got

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import time
 from pathlib import Path
 
 import numpy as np
 
-from . import maps as M
 from .capture import PREVIEW_IMAGE_SIZE, load_capture
 from .cli_common import (
     add_force,
@@ -29,9 +29,9 @@ from .errors import MganError
 from .fileio import write_image, write_json
 from .latent import Latent, clamps_extra, latent_clamps, load_latent, save_latent
 from .mapio import save_maps
+from .maps import MAP_NAMES, clamp
 from .outputs import check_target, staged_output
 from .preview import image_grid, material_row, view_metrics
-from .refine import RefineConfig, refine_maps
 from .render import render_flash
 
 log = logging.getLogger(__name__)
@@ -56,53 +56,56 @@ def _common(p: argparse.ArgumentParser, model_required: bool = True) -> None:
                    help="log details (providers, choices); -vv for debug")
 
 
-def parser(name: str) -> argparse.ArgumentParser:
-    prog = f"mgan-render {name}"
-    if name == "sample":
-        p = argparse.ArgumentParser(prog=prog, description="Random materials from the model: "
-                                    "latents, maps and a contact sheet of maps and renders.")
-        p.add_argument("--seeds", default="0-7", help="seeds, e.g. 0-7 or 1,5,9 (default 0-7)")
-        p.add_argument("--truncation", type=float, default=1.0,
-                       help="psi: 1 = none, smaller = closer to the average material")
-        p.add_argument("--noise", choices=("random", "zero"), default="random",
-                       help="noise maps: random from the seed (default) or zero")
-    elif name == "morph":
-        p = argparse.ArgumentParser(prog=prog, description="Interpolate two latents in W+ and "
-                                    "noise (slerp in z when both are samples), beside naive "
-                                    "per-pixel interpolation of their maps.")
-        p.add_argument("a", help="first latent.npz")
-        p.add_argument("b", help="second latent.npz")
-        p.add_argument("--steps", type=int, default=9, help="frames including both ends")
-        p.add_argument("--video", default="morph.mp4",
-                       help="video file in OUT (default morph.mp4; '' for none)")
-    elif name == "vary":
-        p = argparse.ArgumentParser(prog=prog, description="Variations of a material: mix the "
-                                    "W+ rows of random latents into its fine (or coarse) rows, "
-                                    "or resample its noise.")
-        p.add_argument("latent", help="latent.npz")
-        p.add_argument("--seeds", default="0-7", help="seeds of the random latents")
-        p.add_argument("--keep", choices=("coarse", "fine"), default="coarse",
-                       help="which W+ rows of the material to keep (default coarse: the "
-                       "structure stays, fine detail and colour vary)")
-        p.add_argument("--mode", choices=("mix", "noise"), default="mix",
-                       help="mix W+ rows (default) or resample the noise maps only")
-        p.add_argument("--split", type=int, default=None,
-                       help="first fine W+ row (default: num_ws // 2)")
-    elif name == "refine":
-        p = argparse.ArgumentParser(prog=prog, description="Numpy post-refinement of a "
-                                    "latent's maps against a capture (L-BFGS-B, no torch).")
-        p.add_argument("latent", help="latent.npz")
-        p.add_argument("--capture", required=True, help="capture folder or its JSON file")
-        p.add_argument("--views", default=None, help="views to fit, e.g. 0-6 (default all "
-                       "but --holdout)")
-        p.add_argument("--holdout", default=None, help="views to evaluate only, e.g. 7,8")
-        p.add_argument("--iters", type=int, default=100, help="L-BFGS-B iterations")
-        p.add_argument("--prior-weight", type=float, default=0.1,
-                       help="weight of the term that keeps the maps near the generator's")
-    else:
-        raise MganError(f"unknown sub-command {name!r}")
-    _common(p, model_required=name != "refine")
-    return p
+def add_parsers(commands) -> None:
+    """Add sample, morph, vary and refine to mgan-render's sub-parsers action ``commands``
+    (each is ``mgan-render NAME``, with its own options only)."""
+    p = commands.add_parser("sample", help="random materials from the model",
+                            description="Random materials from the model: latents, maps and "
+                            "a contact sheet of maps and renders.")
+    p.add_argument("--seeds", default="0-7", help="seeds, e.g. 0-7 or 1,5,9 (default 0-7)")
+    p.add_argument("--truncation", type=float, default=1.0,
+                   help="psi: 1 = none, smaller = closer to the average material")
+    p.add_argument("--noise", choices=("random", "zero"), default="random",
+                   help="noise maps: random from the seed (default) or zero")
+    _common(p)
+
+    p = commands.add_parser("morph", help="interpolate two latents",
+                            description="Interpolate two latents in W+ and noise (slerp in z "
+                            "when both are samples), beside naive per-pixel interpolation of "
+                            "their maps.")
+    p.add_argument("a", help="first latent.npz")
+    p.add_argument("b", help="second latent.npz")
+    p.add_argument("--steps", type=int, default=9, help="frames including both ends")
+    p.add_argument("--video", default="morph.mp4",
+                   help="video file in OUT (default morph.mp4; '' for none)")
+    _common(p)
+
+    p = commands.add_parser("vary", help="variations of a material",
+                            description="Variations of a material: mix the W+ rows of random "
+                            "latents into its fine (or coarse) rows, or resample its noise.")
+    p.add_argument("latent", help="latent.npz")
+    p.add_argument("--seeds", default="0-7", help="seeds of the random latents")
+    p.add_argument("--keep", choices=("coarse", "fine"), default="coarse",
+                   help="which W+ rows of the material to keep (default coarse: the "
+                   "structure stays, fine detail and colour vary)")
+    p.add_argument("--mode", choices=("mix", "noise"), default="mix",
+                   help="mix W+ rows (default) or resample the noise maps only")
+    p.add_argument("--split", type=int, default=None,
+                   help="first fine W+ row (default: num_ws // 2)")
+    _common(p)
+
+    p = commands.add_parser("refine", help="refine a latent's maps against a capture (numpy)",
+                            description="Numpy post-refinement of a latent's maps against a "
+                            "capture (L-BFGS-B, no torch).")
+    p.add_argument("latent", help="latent.npz")
+    p.add_argument("--capture", required=True, help="capture folder or its JSON file")
+    p.add_argument("--views", default=None, help="views to fit, e.g. 0-6 (default all "
+                   "but --holdout)")
+    p.add_argument("--holdout", default=None, help="views to evaluate only, e.g. 7,8")
+    p.add_argument("--iters", type=int, default=100, help="L-BFGS-B iterations")
+    p.add_argument("--prior-weight", type=float, default=0.1,
+                   help="weight of the term that keeps the maps near the generator's")
+    _common(p, model_required=False)
 
 
 # --------------------------------------------------------------------------------------------
@@ -127,7 +130,6 @@ def _save_material(folder: Path, lat: Latent, maps: np.ndarray, clamps) -> None:
 
 def _target(args, name: str, *inputs) -> str:
     """Check ``--out`` for sub-command ``name`` before any work (see mgan_runtime.outputs)."""
-    import os
     return check_target(args.out, f"mgan-render {name}", force=args.force,
                         inputs=[*inputs, args.model or os.environ.get("MGAN_MODEL")])
 
@@ -151,7 +153,7 @@ def sample_command(args) -> int:
             w_plus = model.w_plus_from_z(z, args.truncation)
             rng = np.random.default_rng([seed, 1])
             noise = model.random_noise(rng) if args.noise == "random" else model.zero_noise()
-            maps = M.clamp(model.synthesis(w_plus, noise), model.clamps)
+            maps = clamp(model.synthesis(w_plus, noise), model.clamps)
             lat = _latent_for(model, w_plus, noise, maps=maps, seed=seed,
                               extra={"z": z, "truncation": np.array(args.truncation)})
             _save_material(tmp / f"seed{seed:04d}", lat, maps, model.clamps)
@@ -161,7 +163,7 @@ def sample_command(args) -> int:
         write_json(tmp / "sample.json", {"model": model.name, "seeds": seeds,
                                          "truncation": args.truncation, "noise": args.noise,
                                          "sheet_seeds": seeds[:SHEET_MAX_ROWS],
-                                         "sheet_columns": [*M.MAP_NAMES, "flash render"]})
+                                         "sheet_columns": [*MAP_NAMES, "flash render"]})
     if not args.quiet:
         print(f"mgan-render sample: {len(seeds)} materials -> {out} (sheet.png) "
               f"({time.perf_counter() - t0:.2f} s)")
@@ -203,7 +205,7 @@ def morph_command(args) -> int:
         else:
             w_plus = (1 - t) * a.w_plus + t * b.w_plus
         noise = [(1 - t) * x + t * y for x, y in zip(a.noise, b.noise)]
-        maps = M.clamp(model.synthesis(w_plus, noise), model.clamps)
+        maps = clamp(model.synthesis(w_plus, noise), model.clamps)
         naive = (1 - t) * ma + t * mb
         row = material_row(maps, args.image_size, model.clamps)
         rows_latent.append(row)
@@ -258,7 +260,7 @@ def vary_command(args) -> int:
                 other = model.w_plus_from_z(_sample_z(model, seed))
                 rows_new = slice(split, None) if args.keep == "coarse" else slice(0, split)
                 w_plus[:, rows_new] = other[:, rows_new]
-            maps = M.clamp(model.synthesis(w_plus, noise), model.clamps)
+            maps = clamp(model.synthesis(w_plus, noise), model.clamps)
             _save_material(tmp / f"seed{seed:04d}",
                            _latent_for(model, w_plus, noise, maps=maps, seed=seed), maps,
                            model.clamps)
@@ -276,6 +278,8 @@ def vary_command(args) -> int:
 
 
 def refine_command(args) -> int:
+    # scipy (L-BFGS-B) takes ~0.7 s to import: only where refine runs, not at mgan-render's start
+    from .refine import RefineConfig, refine_maps
     t0 = time.perf_counter()
     cap_dir = Path(args.capture)
     cap_dir = cap_dir.parent if cap_dir.is_file() else cap_dir

@@ -9,41 +9,99 @@ from collections.abc import Callable, Sequence
 
 from .errors import MganError, UsageError
 
+HELP_OPTIONS = ("-h", "--help")
+
+
+class ParserError(UsageError):
+    """A usage error, found by the parser of ``prog`` (a tool, or a tool's sub-command)."""
+
+    def __init__(self, prog: str, message: str):
+        super().__init__(message)
+        self.prog = prog
+
 
 class ArgParser(argparse.ArgumentParser):
-    """The parser of every tool: a usage error raises :class:`UsageError` (an ``MganError``)
-    instead of printing the usage, so that it is reported as one line ``prog: error: ...`` with
-    exit status 2 (by :func:`run_cli` or :func:`parse_cli`). Sub-parsers are of this class too."""
+    """The parser of every tool and of every sub-command.
+
+    A usage error (unknown option, missing argument, bad value) raises :class:`ParserError`,
+    which :func:`parse_cli` prints as one line ``PROG: error: MESSAGE`` (exit status 2), PROG
+    being the ``prog`` of the parser that found it: the tool (``mgan-fit``), or the tool and
+    the sub-command (``mgan-render sample``). The default command of a tool is named by the
+    tool alone (its sub-parser's ``prog`` is the tool's).
+
+    A tool with sub-commands adds them with :meth:`add_subparsers`, which may name a default
+    command: argv whose first item is neither a sub-command name nor ``-h``/``--help`` is
+    parsed as that command's arguments (``mgan-render SOURCE ...`` is ``mgan-render render
+    SOURCE ...``). The sub-command chosen is ``args.command``.
+    """
+
+    commands = None             # the sub-parsers action, once add_subparsers is called
+    default_command = None      # the command run when argv does not start with a command name
 
     def error(self, message):
-        raise UsageError(message)
+        raise ParserError(self.prog, message)
+
+    def add_subparsers(self, *, default: str | None = None, **kwargs):
+        """Sub-commands of this tool, parsed by :class:`ArgParser` too, chosen into
+        ``args.command``; ``default``: the command run when none is named (see the class)."""
+        kwargs.setdefault("parser_class", ArgParser)
+        kwargs.setdefault("dest", "command")
+        kwargs.setdefault("required", True)
+        kwargs.setdefault("prog", self.prog)     # sub-commands are "PROG NAME"
+        self.commands = super().add_subparsers(**kwargs)
+        self.default_command = default
+        return self.commands
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = list(sys.argv[1:] if args is None else args)
+        if self.default_command is not None and not (
+                args and (args[0] in self.commands.choices or args[0] in HELP_OPTIONS)):
+            args = [self.default_command, *args]
+        return super().parse_known_args(args, namespace)
+
+    def parse_args(self, args=None, namespace=None):
+        # argparse reports the arguments a sub-command does not know from the tool's parser:
+        # report them from the sub-command's, as every other error of that command
+        args, extra = self.parse_known_args(args, namespace)
+        if extra:
+            self.command_parser(args).error(f"unrecognized arguments: {' '.join(extra)}")
+        return args
+
+    def command_parser(self, args: argparse.Namespace) -> ArgParser:
+        """The parser of the (sub-)command that ``args`` were parsed for."""
+        if self.commands is None:
+            return self
+        return self.commands.choices[getattr(args, self.commands.dest)].command_parser(args)
+
+    def format_help(self) -> str:
+        text = super().format_help()
+        if self.default_command is None:
+            return text
+        default = self.commands.choices[self.default_command]
+        return (f"{text}\nthe default command, {self.default_command}, runs when the first "
+                f"argument is not a command name\n('{self.prog} {self.default_command} --help' "
+                f"lists its options):\n{default.format_usage()}")
 
 
-def split_command(argv: Sequence[str], commands: Sequence[str],
-                  default: str) -> tuple[str, list[str]]:
-    """``(command, its arguments)`` of a tool with a default command and named sub-commands.
-
-    The first argument picks a sub-command when it is one of ``commands`` or ``default``;
-    anything else is the default command's first argument. Naming the default command is the
-    explicit form that reaches a path spelled like a sub-command (``prog DEFAULT sample``).
-    """
-    argv = list(argv)
-    if argv and (argv[0] == default or argv[0] in commands):
-        return argv[0], argv[1:]
-    return default, argv
-
-
-def parse_cli(prog: str, parser: argparse.ArgumentParser,
-              argv: Sequence[str] | None) -> argparse.Namespace | int:
+def parse_cli(parser: ArgParser, argv: Sequence[str] | None) -> argparse.Namespace | int:
     """``parser.parse_args(argv)``, or the exit status where there is nothing to run: 2 after a
-    usage error printed as one line ``prog: error: ...``, 0 after ``--help``."""
+    usage error, printed as one line ``PROG: error: MESSAGE`` on stderr (see
+    :class:`ArgParser`), 0 after ``--help``."""
     try:
         return parser.parse_args(argv)
-    except UsageError as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
+    except ParserError as e:
+        print(f"{e.prog}: error: {e}", file=sys.stderr)
         return 2
-    except SystemExit as e:  # --help, --version
+    except SystemExit as e:  # --help
         return int(e.code or 0)
+
+
+def pop_command(parser: ArgParser, args: argparse.Namespace) -> tuple[str, str]:
+    """``(name, prog)`` of the sub-command ``args`` were parsed for, taken out of ``args`` (so
+    that ``vars(args)`` holds the command's own options); ``prog`` is the name its errors are
+    reported under."""
+    prog = parser.command_parser(args).prog
+    return vars(args).pop(parser.commands.dest), prog
 
 
 def run_cli(prog: str, body: Callable[[], int | None]) -> int:
@@ -69,6 +127,7 @@ def run_cli(prog: str, body: Callable[[], int | None]) -> int:
 def progress_bar(total: int, desc: str, *, quiet: bool = False, initial: int = 0,
                  unit: str = "it"):
     """A tqdm bar on stderr, shown only on a terminal (and not with ``quiet``)."""
+    # tqdm takes ~0.06 s to import: only where a bar is made, not at every tool's start
     from tqdm import tqdm
     return tqdm(total=total, initial=initial, desc=desc, unit=unit, leave=False,
                 dynamic_ncols=True, file=sys.stderr, disable=quiet or not sys.stderr.isatty())

@@ -10,10 +10,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import cv2
 import numpy as np
 
-from . import maps as M
-from .fileio import _cv2
+from .fileio import resize
+from .maps import MAP_NAMES
 
 FONT_SCALE_PER_PX = 1 / 30.0   # Hershey simplex is about 30 px tall at scale 1
 INK = (0.0, 0.0, 0.0)
@@ -76,14 +77,12 @@ def tick_label(v: float) -> str:
 
 
 def _put(img, text, org, px, color=INK, thickness=1):
-    cv2 = _cv2()
     cv2.putText(img, text, (int(org[0]), int(org[1])), cv2.FONT_HERSHEY_SIMPLEX,
                 px * FONT_SCALE_PER_PX, tuple(int(255 * c) for c in color[::-1]), thickness,
                 cv2.LINE_AA)
 
 
 def _text_width(text, px, thickness=1) -> int:
-    cv2 = _cv2()
     (w, _), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, px * FONT_SCALE_PER_PX,
                                 thickness)
     return w
@@ -106,7 +105,6 @@ def loss_plot(values: Sequence, size: tuple[int, int], title: str = "pixel loss"
         values: loss per iteration (``None``, NaN and values <= 0 are left out).
         size: ``(H, W)`` of the picture in pixels.
     """
-    cv2 = _cv2()
     h, w = size
     img = np.full((h, w, 3), 255, np.uint8)
     px = max(9.0, min(h, w) / 17.0)                       # text height in pixels
@@ -179,7 +177,6 @@ def caption_strip(texts: Sequence[str], widths: Sequence[int], height: int, pad:
 def tag(img: np.ndarray, text: str, color=HELD_OUT_COLOR) -> np.ndarray:
     """``img`` with ``text`` in a filled box in its top-left corner and a frame (the label is
     in the picture, the colour only repeats it)."""
-    cv2 = _cv2()
     bgr = _to_bgr(img)
     h, w = bgr.shape[:2]
     px = max(9.0, h / 14.0)
@@ -197,7 +194,6 @@ def labelled_grid(rows: Sequence[Sequence[np.ndarray]], row_labels: Sequence[str
                   caption_colors: Sequence[Sequence | None] | None = None) -> np.ndarray:
     """Rows of equal-size tiles with a row name on the left and an optional caption line
     above each row: float32 ``[3, H, W]`` on white."""
-    from .fileio import resize
     h, w = rows[0][0].shape[1:]
     ncol = max(len(r) for r in rows)
     cap_h = max(12, h // 9)
@@ -253,7 +249,7 @@ def fit_summary(map_images: dict, photos: np.ndarray, renders: np.ndarray,
     """
     r = photos.shape[-1]
     names = list(names) if names is not None else [f"{i:02d}" for i in range(len(photos))]
-    keys = M.MAP_NAMES
+    keys = MAP_NAMES
     rows = [[map_images[k] for k in keys] + [loss_plot(loss, (r, r))]]
     labels = ["maps"]
     captions: list = [[MAP_CAPTIONS[k] for k in keys] + ["loss (log scale)"]]

@@ -11,18 +11,16 @@ import hashlib
 import json
 import math
 import os
+import struct
 import tempfile
+import zlib
 from pathlib import Path
 
+import cv2
 import numpy as np
+import OpenEXR
 
 from .errors import MganError
-
-
-def _cv2():
-    import cv2
-    return cv2
-
 
 FILE_MODE = 0o644  # mkstemp creates 0600 files; outputs are meant to be shared
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".exr")
@@ -115,7 +113,6 @@ def encode_image(img: np.ndarray, ext: str = ".png", bits: int = 8) -> bytes:
     PNG/JPEG take values in [0, 1] quantized to ``bits`` (8 or 16, PNG only). EXR files
     (float32, stored as they are) are written by :func:`write_image`.
     """
-    cv2 = _cv2()
     img = np.asarray(img, np.float32)
     if img.ndim == 2:
         img = img[None]
@@ -147,7 +144,6 @@ def write_image(path: str | os.PathLike, img: np.ndarray, bits: int = 8) -> None
 
 def _write_exr(path: Path, img: np.ndarray) -> None:
     # OpenCV's wheels (5.x) are built without OpenEXR: use the ASWF OpenEXR bindings.
-    import OpenEXR
     img = np.asarray(img, np.float32)
     img = img[None] if img.ndim == 2 else img
     data = {"Y": np.ascontiguousarray(img[0])} if img.shape[0] == 1 else \
@@ -158,7 +154,6 @@ def _write_exr(path: Path, img: np.ndarray) -> None:
 
 
 def _read_exr(path: Path, error) -> np.ndarray:
-    import OpenEXR
     try:
         with OpenEXR.File(str(path)) as f:
             ch = {k: np.asarray(v.pixels, np.float32) for k, v in f.channels().items()}
@@ -183,8 +178,6 @@ def png_problem(data: bytes) -> str | None:
     """What is wrong with a PNG file's chunk structure (lengths, CRCs, IHDR first, IEND last),
     or ``None`` when it is sound. Checked before decoding so that a damaged file gives one
     line, without libpng's own messages on stderr."""
-    import struct
-    import zlib
     if data[:8] != PNG_SIGNATURE:
         return "no PNG signature"
     pos, first = 8, True
@@ -217,7 +210,6 @@ def read_image(path: str | os.PathLike, error=MganError, channels: int | None = 
         ``error`` (a :class:`MganError` subclass) naming the file when it is missing or
         unreadable.
     """
-    cv2 = _cv2()
     path = Path(path)
     if not path.is_file():
         raise error(f"{path}: file not found")
@@ -265,7 +257,6 @@ def read_image(path: str | os.PathLike, error=MganError, channels: int | None = 
 
 def resize(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Resize ``[C, H, W]`` to ``size = (H, W)``: area when shrinking, Lanczos otherwise."""
-    cv2 = _cv2()
     c, h, w = img.shape
     if (h, w) == tuple(size):
         return img.astype(np.float32, copy=False)

@@ -23,23 +23,23 @@ from pathlib import Path
 
 import numpy as np
 
-from . import maps as M
 from .fileio import write_image, write_json
+from .maps import FULL_RANGE, Clamps, check_maps, decode, linear_to_srgb, normal_to_rgb
 
 
-def material_textures(maps: np.ndarray, clamps: M.Clamps | None = M.FULL_RANGE) -> dict:
+def material_textures(maps: np.ndarray, clamps: Clamps | None = FULL_RANGE) -> dict:
     """The four glTF textures, float32 ``[3, H, W]`` in [0, 1], already encoded."""
-    t = M.check_maps(maps).reshape(9, *np.shape(maps)[-2:])
-    d = M.decode(t, clamps)
+    t = check_maps(maps).reshape(9, *np.shape(maps)[-2:])
+    d = decode(t, clamps)
     mr = np.zeros_like(d.albedo)
     mr[0] = 1.0                      # R: occlusion (unused here), 1
     mr[1] = d.roughness[0]           # G: roughness, linear
     mr[2] = 0.0                      # B: metalness
     return {
-        "basecolor.png": M.linear_to_srgb(d.albedo),
+        "basecolor.png": linear_to_srgb(d.albedo),
         "metallic_roughness.png": mr,
-        "normal.png": M.normal_to_rgb(d.normal),
-        "specular_color.png": M.linear_to_srgb(d.specular),
+        "normal.png": normal_to_rgb(d.normal),
+        "specular_color.png": linear_to_srgb(d.specular),
     }
 
 
@@ -68,7 +68,7 @@ def _quad_buffer(size_m: float) -> tuple[bytes, dict]:
 
 
 def write_gltf(out_dir: str | os.PathLike, maps: np.ndarray, image_size: float,
-               name: str = "material", clamps: M.Clamps | None = M.FULL_RANGE) -> Path:
+               name: str = "material", clamps: Clamps | None = FULL_RANGE) -> Path:
     """Write ``<name>.gltf`` (embedded geometry buffer) and its four PNG textures.
 
     Args:

@@ -33,9 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import maps as M
-from .errors import LatentError
+from .errors import LatentError, MapsError
 from .fileio import atomic_write_bytes
+from .maps import FULL_RANGE, Clamps
+from .outputs import refuse_incomplete
 
 FORMAT = "mgan-latent"
 FORMAT_VERSION = 1
@@ -172,13 +173,12 @@ def stored_clamps(extra: dict, where: str = "latent"):
     Raises:
         LatentError: not JSON, or ranges that are not ``-1 <= lo < hi <= 1``.
     """
-    from .errors import MapsError
     try:
         d = json.loads(str(extra["clamps"]))
     except ValueError as e:
         raise LatentError(f"{where}: clamps is not valid JSON ({e})") from None
     try:
-        return M.Clamps.from_dict(d)
+        return Clamps.from_dict(d)
     except MapsError as e:
         raise LatentError(f"{where}: clamps: {e}") from None
 
@@ -196,7 +196,6 @@ def load_latent(path: str | os.PathLike) -> Latent:
     path = Path(path)
     if not path.is_file():
         raise LatentError(f"{path}: file not found")
-    from .outputs import refuse_incomplete
     refuse_incomplete(path, LatentError)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -250,16 +249,16 @@ def load_latent(path: str | os.PathLike) -> Latent:
         raise LatentError(f"{path}: {e}".replace(": latent:", ":")) from None
 
 
-def latent_clamps(lat: Latent, model) -> M.Clamps:
+def latent_clamps(lat: Latent, model) -> Clamps:
     """The clamps of a latent's maps: those recorded in the latent (the fit's), else the
     model's, else none beyond the valid range (stored maps were clamped when they were made)."""
     if "clamps" in lat.extra:
         return stored_clamps(lat.extra)
     if model is not None:
         return model.clamps
-    return M.FULL_RANGE
+    return FULL_RANGE
 
 
-def clamps_extra(clamps: M.Clamps) -> dict:
+def clamps_extra(clamps: Clamps) -> dict:
     """The ``extra`` entry that records clamps in a latent.npz."""
     return {"clamps": np.array(json.dumps(clamps.to_dict()))}

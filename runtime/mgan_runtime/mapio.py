@@ -40,13 +40,34 @@ from pathlib import Path
 
 import numpy as np
 
-from . import maps as M
 from .errors import MapsError
 from .fileio import IMAGE_EXTENSIONS, read_image, resize, write_image, write_json
+from .maps import (
+    ALBEDO,
+    DIELECTRIC_F0,
+    FULL_RANGE,
+    GAMMA,
+    MAP_NAMES,
+    NORMAL,
+    ROUGHNESS,
+    SPECULAR,
+    Clamps,
+    check_maps,
+    clamp,
+    decode,
+    encode,
+    from_linear,
+    from_metallic_roughness,
+    normal_from_rgb,
+    normal_from_xy,
+    normal_to_rgb,
+    srgb_to_linear,
+)
+from .outputs import refuse_incomplete
 
 log = logging.getLogger(__name__)
 
-MAP_FILES = M.MAP_NAMES      # albedo.png, normal.png, roughness.png, specular.png
+MAP_FILES = MAP_NAMES      # albedo.png, normal.png, roughness.png, specular.png
 FORMAT_NAME = "mgan-maps"
 
 
@@ -54,37 +75,37 @@ FORMAT_NAME = "mgan-maps"
 # Writing
 
 
-def maps_to_images(maps: np.ndarray, clamps: M.Clamps | None = M.FULL_RANGE) -> dict:
+def maps_to_images(maps: np.ndarray, clamps: Clamps | None = FULL_RANGE) -> dict:
     """The four display images of a material, each float32 ``[3, H, W]`` in [0, 1].
 
     albedo, roughness and specular are (t + 1) / 2 (gamma 2.2 encoded); normal is
     (n + 1) / 2 of the decoded unit normal.
     """
-    t = M.check_maps(maps)
+    t = check_maps(maps)
     if t.ndim == 4:
         if t.shape[0] != 1:
             raise MapsError(f"expected one material, found {t.shape[0]}")
         t = t[0]
     if clamps is not None:
-        t = M.clamp(t, clamps)
+        t = clamp(t, clamps)
     enc = np.clip((t + 1.0) * 0.5, 0.0, 1.0)
-    normal = M.normal_from_xy(t[M.NORMAL])
+    normal = normal_from_xy(t[NORMAL])
     return {
-        "albedo": enc[M.ALBEDO],
-        "normal": M.normal_to_rgb(normal),
-        "roughness": np.repeat(enc[M.ROUGHNESS], 3, axis=0),
-        "specular": enc[M.SPECULAR],
+        "albedo": enc[ALBEDO],
+        "normal": normal_to_rgb(normal),
+        "roughness": np.repeat(enc[ROUGHNESS], 3, axis=0),
+        "specular": enc[SPECULAR],
     }
 
 
-def tex_strip(maps: np.ndarray, clamps: M.Clamps | None = M.FULL_RANGE) -> np.ndarray:
+def tex_strip(maps: np.ndarray, clamps: Clamps | None = FULL_RANGE) -> np.ndarray:
     """The official strip [albedo | normal | roughness | specular]: float32 ``[3, H, 4W]``."""
     imgs = maps_to_images(maps, clamps)
     return np.concatenate([imgs[k] for k in MAP_FILES], axis=2)
 
 
 def save_maps(out_dir: str | os.PathLike, maps: np.ndarray, *, bits: int = 8,
-              exr: bool = False, clamps: M.Clamps | None = M.FULL_RANGE) -> Path:
+              exr: bool = False, clamps: Clamps | None = FULL_RANGE) -> Path:
     """Write a material as our map folder (see the module docstring for each file's encoding).
 
     Args:
@@ -115,8 +136,8 @@ def save_maps(out_dir: str | os.PathLike, maps: np.ndarray, *, bits: int = 8,
         "tex.png": "official strip [albedo | normal | roughness | specular], 8-bit",
     }
     if exr:
-        t = M.check_maps(maps).reshape(9, *np.shape(maps)[-2:])
-        d = M.decode(t, clamps)
+        t = check_maps(maps).reshape(9, *np.shape(maps)[-2:])
+        d = decode(t, clamps)
         write_image(out / "albedo.exr", d.albedo)
         write_image(out / "normal.exr", d.normal)
         write_image(out / "roughness.exr", d.roughness)
@@ -129,7 +150,7 @@ def save_maps(out_dir: str | os.PathLike, maps: np.ndarray, *, bits: int = 8,
         })
     write_json(out / "maps.json", {
         "format": FORMAT_NAME, "format_version": 1, "bits": bits,
-        "resolution": list(np.shape(maps)[-2:]), "gamma": M.GAMMA,
+        "resolution": list(np.shape(maps)[-2:]), "gamma": GAMMA,
         "clamps": clamps.to_dict() if clamps is not None else None, "files": files,
     })
     return out
@@ -145,7 +166,7 @@ def _gray(img: np.ndarray) -> np.ndarray:
 
 def _from_encoded_tiles(albedo, normal_rgb, rough, spec, convention="opengl") -> np.ndarray:
     """Tiles stored as (t+1)/2 (official encoding) -> map tensor."""
-    n = M.normal_from_rgb(normal_rgb, convention)
+    n = normal_from_rgb(normal_rgb, convention)
     t = np.concatenate([
         albedo * 2.0 - 1.0,
         n[0:2],
@@ -172,14 +193,14 @@ def _load_image_maps(path: Path) -> np.ndarray:
         return _from_encoded_tiles(a, n, r, s)
     if w == 3 * h:                           # official strip without specular
         a, n, r = _split_tiles(img, 3, where)
-        spec = np.full_like(a, M.DIELECTRIC_F0 ** (1 / M.GAMMA))
+        spec = np.full_like(a, DIELECTRIC_F0 ** (1 / GAMMA))
         return _from_encoded_tiles(a, n, r, spec)
     if w == 5 * h:                           # Deschaintre 2018: render | n | d | r | s
         _, n, d, r, s = _split_tiles(img, 5, where)
         # roughness tile: linear rho (their renderer squares it); diffuse/specular gamma 2.2
         rho = _gray(r)
-        return np.concatenate([d * 2 - 1, M.normal_from_rgb(n)[0:2],
-                               M.from_linear(rho), s * 2 - 1]).clip(-1, 1).astype(np.float32)
+        return np.concatenate([d * 2 - 1, normal_from_rgb(n)[0:2],
+                               from_linear(rho), s * 2 - 1]).clip(-1, 1).astype(np.float32)
     if w == h and h % 2 == 0 and _looks_like_normal_map(img[:, :h // 2, :h // 2]):
         s = h // 2                           # newer official 2x2 grid
         nom, dif = img[:, :s, :s], img[:, :s, s:]
@@ -215,7 +236,7 @@ def _load_array_maps(path: Path) -> np.ndarray:
                         f"{e or 'truncated or empty'})") from None
     if arr.ndim == 4 and arr.shape[0] == 1:
         arr = arr[0]
-    arr = M.check_maps(arr, str(path))
+    arr = check_maps(arr, str(path))
     if arr.ndim != 3:
         raise MapsError(f"{path}: expected one material [9, H, W], found {list(arr.shape)}")
     if arr.min() < -1.001 or arr.max() > 1.001:
@@ -300,7 +321,7 @@ def _load_pbr_folder(folder: Path, normal_convention: str) -> np.ndarray:
         return img
 
     n_img = same_size(read_image(normal, MapsError), normal)
-    normal_vec = M.normal_from_rgb(n_img, _normal_convention(folder, normal, normal_convention))
+    normal_vec = normal_from_rgb(n_img, _normal_convention(folder, normal, normal_convention))
     arm_img = same_size(read_image(arm, MapsError), arm) if arm is not None else None
     if rough is not None:
         r = _gray(same_size(read_image(rough, MapsError, channels=None), rough))
@@ -315,8 +336,8 @@ def _load_pbr_folder(folder: Path, normal_convention: str) -> np.ndarray:
     if spec is not None and metal is None:
         # specular workflow: base colour is the diffuse albedo, specular is F0 (sRGB-encoded)
         s = same_size(read_image(spec, MapsError), spec)
-        return M.encode(M.srgb_to_linear(base), normal_vec, r, M.srgb_to_linear(s))
-    return M.from_metallic_roughness(base, m, r, normal_vec)
+        return encode(srgb_to_linear(base), normal_vec, r, srgb_to_linear(s))
+    return from_metallic_roughness(base, m, r, normal_vec)
 
 
 def load_maps(path: str | os.PathLike, resolution: int | None = None, *,
@@ -336,7 +357,6 @@ def load_maps(path: str | os.PathLike, resolution: int | None = None, *,
         MapsError: missing or unreadable file, unknown layout, wrong tile count.
     """
     path = Path(path)
-    from .outputs import refuse_incomplete
     refuse_incomplete(path, MapsError)
     if path.is_dir():
         if all((path / f"{n}.png").is_file() for n in MAP_FILES):
@@ -362,7 +382,7 @@ def load_maps(path: str | os.PathLike, resolution: int | None = None, *,
                             f".npy or .npz, or a folder)")
     else:
         raise MapsError(f"{path}: no such file or folder")
-    M.check_maps(t, str(path))     # NaN from an EXR file: named here, not later as "maps"
+    check_maps(t, str(path))     # NaN from an EXR file: named here, not later as "maps"
     if t.shape[1] != t.shape[2]:
         s = min(t.shape[1:])
         y0, x0 = (t.shape[1] - s) // 2, (t.shape[2] - s) // 2

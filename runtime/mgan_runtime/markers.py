@@ -32,6 +32,7 @@ import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from .errors import MarkerError
@@ -53,7 +54,6 @@ RULER_CM = 10              # length of the print-scale ruler
 
 def aruco_dictionary():
     """The OpenCV ArUco dictionary of the frame (``DICT_APRILTAG_36h11``)."""
-    import cv2
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, ARUCO_DICTIONARY))
 
 
@@ -129,7 +129,6 @@ def draw_frame(size: float, px_per_cm: float, margin_cm: float = 1.0,
     Returns:
         uint8 ``[H, W]`` with H = W = round((size + 2 margin) * px_per_cm), white paper = 255.
     """
-    import cv2
     n = int(round((size + 2 * margin_cm) * px_per_cm))
     img = np.full((n, n), 255, np.uint8)
     dictionary = aruco_dictionary()
@@ -210,7 +209,6 @@ def frame_page(config: FrameConfig) -> np.ndarray:
     Raises:
         MarkerError: unknown paper, a bad dpi, or a frame that does not fit on the paper.
     """
-    import cv2
     ppc, W, H, i0, j0 = _page_layout(config)
     page = np.full((H, W), 255, np.uint8)
     frame = draw_frame(config.size, ppc, _FRAME_MARGIN_CM, config.crop)
@@ -321,7 +319,6 @@ def write_frame(path: str | os.PathLike, config: FrameConfig) -> Path:
     Raises:
         MarkerError: another extension, or a frame that does not fit (:func:`frame_page`).
     """
-    import cv2
     path = Path(path)
     ext = path.suffix.lower()
     if ext not in (".png", ".pdf"):

@@ -9,9 +9,8 @@ Gaussian filter so that the runtime does not need scikit-image.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
-
-from .fileio import _cv2
 
 
 def rmse(a: np.ndarray, b: np.ndarray) -> float:
@@ -25,7 +24,6 @@ def rmse(a: np.ndarray, b: np.ndarray) -> float:
 
 def ssim(a: np.ndarray, b: np.ndarray, data_range: float = 1.0) -> float:
     """Mean structural similarity of two images ``[C, H, W]`` (or ``[H, W]``)."""
-    cv2 = _cv2()
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
     if a.shape != b.shape:

@@ -35,10 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import maps as M
-from .errors import ModelError
+from .errors import MapsError, ModelError
 from .fileio import read_json, sha256_file
 from .latent import Latent, check_compatible, noise_name
+from .maps import CHANNEL_LAYOUT, NUM_CHANNELS, Clamps, clamp
 
 log = logging.getLogger(__name__)
 
@@ -154,12 +154,12 @@ def _check_manifest_values(path: Path, man: dict) -> None:
     for key in ("resolution", "img_channels", "z_dim", "w_dim", "num_ws"):
         if not isinstance(man[key], int) or man[key] < 1:
             fail(f"{key} must be a positive integer, found {man[key]!r}")
-    if man["img_channels"] != M.NUM_CHANNELS:
+    if man["img_channels"] != NUM_CHANNELS:
         fail(f"img_channels is {man['img_channels']}, this toolkit's maps have "
-             f"{M.NUM_CHANNELS}")
+             f"{NUM_CHANNELS}")
     layout = man.get("channel_layout")
-    if layout is not None and layout != M.CHANNEL_LAYOUT:
-        fail(f"channel_layout {layout} differs from this toolkit's {M.CHANNEL_LAYOUT}")
+    if layout is not None and layout != CHANNEL_LAYOUT:
+        fail(f"channel_layout {layout} differs from this toolkit's {CHANNEL_LAYOUT}")
     noise = man["noise"]
     if not isinstance(noise, list) or not all(
             isinstance(n, dict) and isinstance(n.get("name"), str)
@@ -169,8 +169,8 @@ def _check_manifest_values(path: Path, man: dict) -> None:
         fail(f"noise inputs must be named noise_00 ... in order, found "
              f"{[n['name'] for n in noise]}")
     try:
-        M.Clamps.from_dict(man["clamps"])
-    except M.MapsError as e:
+        Clamps.from_dict(man["clamps"])
+    except MapsError as e:
         fail(f"{e} (clamps must map albedo/normal/roughness/specular to [lo, hi] with "
              f"-1 <= lo < hi <= 1)")
     graphs = man["graphs"]
@@ -245,6 +245,8 @@ def _check_graph_metadata(path: Path, sess, man: dict, key: str) -> None:
 def choose_providers(providers=None) -> list[str]:
     """Execution providers: the argument, else ``MGAN_PROVIDERS`` (comma-separated), else
     what this onnxruntime build offers (CUDA before CPU)."""
+    # onnxruntime takes 0.03-0.1 s to import (python -X importtime, 2-core EPYC): loaded where
+    # a session is made, not by what only reads a manifest (mgan-export, mgan-render SOURCE)
     import onnxruntime as ort
     available = ort.get_available_providers()
     if providers is None:
@@ -276,7 +278,7 @@ class SessionOptions:
         """For a small graph (up to :data:`SMALL_GRAPH_BYTES`, such as the default bundle) one
         thread and basic optimization; for larger ones onnxruntime's thread count and full
         optimization; never spin-waiting. The choice comes from ``bench/runtime.py --cli``
-        (numbers in the README's "Measured choices")."""
+        (numbers in docs/benchmarks.md, "Other measured choices")."""
         if synthesis_bytes <= SMALL_GRAPH_BYTES:
             return cls(threads=1, graph_optimization="basic", spinning=False)
         return cls(threads=0, graph_optimization="all", spinning=False)
@@ -310,7 +312,7 @@ class Model:
             ModelError: missing or altered file, newer format, graph inputs that disagree with
                 the manifest, unavailable provider.
         """
-        import onnxruntime as ort
+        import onnxruntime as ort  # start-up time: see choose_providers
         bundle = Path(bundle)
         man = read_manifest(bundle)
         verify_files(bundle, man)
@@ -391,8 +393,8 @@ class Model:
         return [tuple(int(s) for s in n["shape"][1:]) for n in self.manifest["noise"]]
 
     @property
-    def clamps(self) -> M.Clamps:
-        return M.Clamps.from_dict(self.manifest["clamps"])
+    def clamps(self) -> Clamps:
+        return Clamps.from_dict(self.manifest["clamps"])
 
     @property
     def w_avg(self) -> np.ndarray:
@@ -433,12 +435,12 @@ class Model:
             feeds[name] = np.ascontiguousarray(np.broadcast_to(arr, (n,) + shape))
         return self._sessions["synthesis"].run(None, feeds)[0]
 
-    def decode_latent(self, lat: Latent, clamps: M.Clamps | None = None) -> np.ndarray:
+    def decode_latent(self, lat: Latent, clamps: Clamps | None = None) -> np.ndarray:
         """Maps ``[N, 9, R, R]`` of a latent, clamped once: with ``clamps`` (those the latent
         was fitted with, say), else the model's."""
         self.check_latent(lat)
-        return M.clamp(self.synthesis(lat.w_plus, lat.noise),
-                       self.clamps if clamps is None else clamps)
+        return clamp(self.synthesis(lat.w_plus, lat.noise),
+                     self.clamps if clamps is None else clamps)
 
     def check_latent(self, lat: Latent, where: str = "latent") -> None:
         check_compatible(lat, num_ws=self.num_ws, w_dim=self.w_dim,

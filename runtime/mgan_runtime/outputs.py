@@ -35,6 +35,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from .errors import MganError
+from .fileio import write_json
 
 OWNER_FILE = ".mgan-output.json"
 INCOMPLETE_FILE = ".incomplete"
@@ -65,7 +66,6 @@ def _read_marker(path: Path) -> dict | None:
 
 
 def _write_marker(path: Path, record: dict) -> None:
-    from .fileio import write_json
     write_json(path, record)
 
 

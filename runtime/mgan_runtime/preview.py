@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import maps as M
 from .capture import DEFAULT_LIGHT_POWER
 from .fileio import resize
 from .mapio import maps_to_images
+from .maps import MAP_NAMES, Clamps
 from .metrics import rmse, ssim
 from .render import render_flash
 
@@ -27,13 +27,13 @@ def image_grid(rows: list[list[np.ndarray]], pad: int = 4, fill: float = 1.0) ->
     return out
 
 
-def material_row(maps: np.ndarray, image_size: float, clamps: M.Clamps,
+def material_row(maps: np.ndarray, image_size: float, clamps: Clamps,
                  views=PREVIEW_VIEW, light_power: float = DEFAULT_LIGHT_POWER) -> list:
     """[albedo, normal, roughness, specular, flash render(s)] tiles of one material."""
     imgs = maps_to_images(maps, clamps)
     pos = np.asarray(views, np.float64)
     renders = render_flash(maps, pos, pos, light_power, image_size, clamps=clamps)
-    return [imgs[k] for k in M.MAP_NAMES] + list(renders)
+    return [imgs[k] for k in MAP_NAMES] + list(renders)
 
 
 def view_metrics(photos: np.ndarray, renders: np.ndarray, names: list[str]) -> dict:

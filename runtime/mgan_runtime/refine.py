@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.optimize
 
-from . import maps as M
 from .capture import Capture
 from .errors import MganError
+from .maps import PAPER_CLAMPS, Clamps, check_maps
 from .render import flash_geometry, render_flash, render_flash_vjp
 
 log = logging.getLogger(__name__)
@@ -33,7 +33,7 @@ class RefineConfig:
 
     iterations: int = 100             # L-BFGS-B iterations
     prior_weight: float = 0.1         # weight of mean (t - t_prior)^2 against the image term
-    clamps: M.Clamps = M.PAPER_CLAMPS  # box bounds of the variables
+    clamps: Clamps = PAPER_CLAMPS  # box bounds of the variables
     history: int = 10                 # L-BFGS memory (maxcor)
 
 
@@ -74,13 +74,13 @@ def refine_maps(maps: np.ndarray, capture: Capture, *, prior: np.ndarray | None 
     """
     if not (np.isfinite(config.prior_weight) and config.prior_weight >= 0):
         raise MganError(f"refine: prior weight must be >= 0, found {config.prior_weight}")
-    maps = M.check_maps(maps).astype(np.float32)
+    maps = check_maps(maps).astype(np.float32)
     if maps.ndim == 4:
         maps = maps[0]
     if maps.shape[1:] != capture.images.shape[2:]:
         raise MganError(f"refine: maps are {maps.shape[2]}x{maps.shape[1]} but the capture "
                         f"images are {capture.images.shape[3]}x{capture.images.shape[2]}")
-    prior = maps.copy() if prior is None else M.check_maps(prior).reshape(maps.shape)
+    prior = maps.copy() if prior is None else check_maps(prior).reshape(maps.shape)
     clamps = config.clamps
     lo, hi = clamps.bounds()
     shape = maps.shape

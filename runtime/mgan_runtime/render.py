@@ -14,7 +14,7 @@ The model is that of the official MaterialGAN code (reference section 2), term f
 * output: clamp(L, 1e-6, 1) ** (1 / 2.2).
 
 The renderer draws the maps it is given: by default it clamps only to the valid encoding range
-[-1, 1] (``M.FULL_RANGE``). A generator's output clamps (the paper's roughness >= -0.3, the
+[-1, 1] (``maps.FULL_RANGE``). A generator's output clamps (the paper's roughness >= -0.3, the
 newer code's [-0.5, 0.5]) are applied by whoever decodes the generator, or on request with
 ``clamps=``. The normal's z is computed as in :func:`mgan_runtime.maps.normal_z2`.
 
@@ -25,10 +25,23 @@ with respect to the maps, which the numpy optimizer (``mgan-render refine``) use
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from . import maps as M
 from .errors import CaptureError, MapsError
+from .maps import (
+    ALBEDO,
+    FULL_RANGE,
+    GAMMA,
+    NORMAL_Z2_MIN,
+    ROUGHNESS,
+    SPECULAR,
+    Clamps,
+    check_maps,
+    clamp,
+    normal_parts,
+)
 
 EPS = 1e-6                   # the official epsilon in D, G (k) and the specular denominator
 FRESNEL_A = -5.55473         # Schlick spherical-Gaussian exponent: 2^((A v.h + B) v.h)
@@ -45,7 +58,7 @@ def pixel_positions(height: int, width: int, image_size: float, dtype=np.float32
 
 
 def _check_inputs(maps, camera_pos, light_pos, light_power, image_size):
-    maps = M.check_maps(maps)
+    maps = check_maps(maps)
     squeeze = maps.ndim == 3
     if squeeze:
         maps = maps[None]
@@ -113,29 +126,70 @@ def flash_geometry(camera_pos, light_pos, image_size: float, height: int, width:
     return FlashGeometry(cam, light, height, width, float(image_size), np.dtype(dtype).type)
 
 
-def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_out,
-                      geometry=None):
-    """Shared forward pass; with ``grad_out`` also the VJP with respect to ``maps``."""
-    dtype = maps.dtype
-    B, _, H, W = maps.shape
-    g = geometry if geometry is not None else \
-        FlashGeometry(cam, light, H, W, image_size, dtype.type)
-    f = dtype.type
-    t = M.clamp(maps, clamps) if clamps is not None else maps
+# --------------------------------------------------------------------------------------------
+# The image model in stages (material, angles, BRDF, radiance and gamma), each with its
+# vector-Jacobian product; the forward stages keep what the backward ones reuse.
 
-    # decode (as mgan_runtime.maps.decode, keeping intermediates for the backward pass)
-    base_d = np.maximum((t[:, M.ALBEDO] + f(1)) * f(0.5), f(0))      # [B, 3, H, W]
-    base_s = np.maximum((t[:, M.SPECULAR] + f(1)) * f(0.5), f(0))
-    base_r = np.maximum((t[:, M.ROUGHNESS] + f(1)) * f(0.5), f(0))   # [B, 1, H, W]
-    albedo = np.power(base_d, f(M.GAMMA))
-    f0 = np.power(base_s, f(M.GAMMA))
-    rho = np.power(base_r, f(M.GAMMA))
+
+@dataclass
+class _Material:
+    """The maps decoded as :func:`mgan_runtime.maps.decode` does, with the intermediates of the
+    backward pass: the ``(t + 1) / 2`` bases and the unnormalized normal ``(ux, uy, uz)``."""
+
+    base_d: np.ndarray          # [B, 3, H, W]
+    base_s: np.ndarray          # [B, 3, H, W]
+    base_r: np.ndarray          # [B, 1, H, W]
+    albedo: np.ndarray
+    f0: np.ndarray
+    rho: np.ndarray
+    alpha: np.ndarray           # rho^2, GGX alpha
+    a2: np.ndarray              # alpha^2
+    ux: np.ndarray              # [B, 1, H, W] encoded normal x, y
+    uy: np.ndarray
+    r2: np.ndarray              # ux^2 + uy^2
+    nx: np.ndarray              # unit normal
+    ny: np.ndarray
+    nz: np.ndarray
+    uz: np.ndarray              # z before normalization
+    inv_u: np.ndarray           # 1 / |(ux, uy, uz)|
+
+
+def _decode_material(t: np.ndarray, f) -> _Material:
+    base_d = np.maximum((t[:, ALBEDO] + f(1)) * f(0.5), f(0))        # [B, 3, H, W]
+    base_s = np.maximum((t[:, SPECULAR] + f(1)) * f(0.5), f(0))
+    base_r = np.maximum((t[:, ROUGHNESS] + f(1)) * f(0.5), f(0))     # [B, 1, H, W]
+    albedo = np.power(base_d, f(GAMMA))
+    f0 = np.power(base_s, f(GAMMA))
+    rho = np.power(base_r, f(GAMMA))
     alpha = rho * rho
     a2 = alpha * alpha
     ux, uy = t[:, 3:4], t[:, 4:5]
     r2 = ux * ux + uy * uy
-    nx, ny, nz, uz, inv_u = M.normal_parts(ux, uy)             # inv_u = 1 / |(x, y, z)|
+    nx, ny, nz, uz, inv_u = normal_parts(ux, uy)
+    return _Material(base_d, base_s, base_r, albedo, f0, rho, alpha, a2, ux, uy, r2,
+                     nx, ny, nz, uz, inv_u)
 
+
+@dataclass
+class _Angles:
+    """The normal against the view, light and half vectors ``[N, 1, H, W]``: the dot products
+    (``nv``, ``nl`` clamped at 0) and ``s2 = |n x h|^2``, the sine squared of the half angle
+    (1 where n.h is clamped to 0)."""
+
+    ndv: np.ndarray
+    nv: np.ndarray
+    ndl: np.ndarray
+    nl: np.ndarray
+    cx: np.ndarray              # n x h
+    cy: np.ndarray
+    cz: np.ndarray
+    front: np.ndarray           # n.h > 0
+    all_front: bool
+    s2: np.ndarray
+
+
+def _angles(m: _Material, g: FlashGeometry, f) -> _Angles:
+    nx, ny, nz = m.nx, m.ny, m.nz
     ndv = nx * g.vx + ny * g.vy + nz * g.vz                    # [N, 1, H, W]
     nv = np.maximum(ndv, f(0))
     if g.collocated:
@@ -157,10 +211,37 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
     all_front = bool(front.all())
     if not all_front:
         s2[~front] = f(1)                                      # n.h clamped to 0: (.) = 1
-    bb = s2 * (f(1) - a2) + a2                                 # (n.h)^2 (a^2 - 1) + 1
+    return _Angles(ndv, nv, ndl, nl, cx, cy, cz, front, all_front, s2)
+
+
+@dataclass
+class _Brdf:
+    """The BRDF's terms ``[N, 1 or 3, H, W]``: GGX ``D``, Smith ``G`` (with its two ``G1`` and
+    their denominators ``d = c (1 - k) + k``), the specular denominator ``Q``, ``S = D G / Q``,
+    Fresnel ``F`` (Schlick weight ``w``) and the diffuse term ``kd``."""
+
+    bb: np.ndarray              # (n.h)^2 (a^2 - 1) + 1
+    den: np.ndarray             # pi bb^2 + eps
+    D: np.ndarray
+    k: np.ndarray
+    dv: np.ndarray
+    g1v: np.ndarray
+    dl: np.ndarray
+    g1l: np.ndarray
+    G: np.ndarray
+    Q: np.ndarray
+    S: np.ndarray
+    w: np.ndarray
+    F: np.ndarray
+    kd: np.ndarray
+
+
+def _brdf(m: _Material, a: _Angles, g: FlashGeometry, f) -> _Brdf:
+    a2, nv, nl = m.a2, a.nv, a.nl
+    bb = a.s2 * (f(1) - a2) + a2                               # (n.h)^2 (a^2 - 1) + 1
     den = f(np.pi) * bb * bb + f(EPS)
     D = a2 / den
-    k = alpha * f(0.5) + f(EPS)
+    k = m.alpha * f(0.5) + f(EPS)
     one_k = f(1) - k
     dv = nv * one_k + k
     g1v = nv / dv
@@ -175,97 +256,141 @@ def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_
         Q = f(4) * nv * nl + f(EPS)
     S = D * G / Q                                              # [N, 1, H, W]
     w = g.fresnel_w
-    F = f0 + (f(1) - f0) * w                                   # [N or B, 3, H, W]
-    kd = albedo * (f(1) - f0) * f(INV_PI)
-    fr = S * F
-    fr += kd                                                   # [N, 3, H, W]
+    F = m.f0 + (f(1) - m.f0) * w                               # [N or B, 3, H, W]
+    kd = m.albedo * (f(1) - m.f0) * f(INV_PI)
+    return _Brdf(bb, den, D, k, dv, g1v, dl, g1l, G, Q, S, w, F, kd)
+
+
+def _brdf_vjp(gfr: np.ndarray, g_nl: np.ndarray, m: _Material, a: _Angles, b: _Brdf, f):
+    """From d/d(BRDF) ``gfr`` ``[N, 3, H, W]`` and the n.l gradient of the falloff term to the
+    gradients of albedo, F0 and rho, of ``s2`` and of the clamped dot products ``nv``, ``nl``.
+    """
+    nv, nl, a2 = a.nv, a.nl, m.a2
+    g_albedo = gfr * (f(1) - m.f0) * f(INV_PI)
+    g_f0 = gfr * (b.S * (f(1) - b.w) - m.albedo * f(INV_PI))
+    gS = np.sum(gfr * b.F, axis=1, keepdims=True)
+    gD = gS * b.G / b.Q
+    gG = gS * b.D / b.Q
+    gQ = -gS * b.S / b.Q
+    g_nv = gQ * f(4) * nl
+    g_nl = g_nl + gQ * f(4) * nv
+    g_nv = g_nv + gG * b.g1l * b.k / (b.dv * b.dv)
+    g_nl = g_nl + gG * b.g1v * b.k / (b.dl * b.dl)
+    gk = gG * (b.g1l * (-nv * (f(1) - nv) / (b.dv * b.dv))
+               + b.g1v * (-nl * (f(1) - nl) / (b.dl * b.dl)))
+    dD_dbb = -a2 * f(2 * np.pi) * b.bb / (b.den * b.den)
+    dD_da2 = f(1) / b.den + dD_dbb * (f(1) - a.s2)
+    g_s2 = gD * dD_dbb * (f(1) - a2)
+    if not a.all_front:
+        g_s2[~a.front] = f(0)
+    g_alpha = gD * dD_da2 * f(2) * m.alpha + gk * f(0.5)
+    g_rho = g_alpha * f(2) * m.rho
+    return g_albedo, g_f0, g_rho, g_s2, g_nv, g_nl
+
+
+def _per_material(x: np.ndarray, num_materials: int) -> np.ndarray:
+    """A per-view gradient summed over the views when one material is broadcast to all."""
+    return x if num_materials == x.shape[0] else np.sum(x, axis=0, keepdims=True)
+
+
+def _normal_vjp(g_s2, g_nv, g_nl, m: _Material, a: _Angles, g: FlashGeometry,
+                num_materials: int, f) -> tuple[np.ndarray, np.ndarray]:
+    """From the gradients of ``s2`` and the clamped dot products to those of the encoded
+    normal channels ``x``, ``y`` (through the unit normal and its z)."""
+    # dot-product clamps, then the normal: g_n = sum of g_dot * direction, plus
+    # d|n x h|^2 / dn = 2 h x (n x h)
+    nx, ny, nz = m.nx, m.ny, m.nz
+    g_ndv = np.where(a.ndv >= 0, g_nv, f(0))
+    two_gs2 = f(2) * g_s2
+    gnx = two_gs2 * (g.hy * a.cz - g.hz * a.cy)
+    gny = two_gs2 * (g.hz * a.cx - g.hx * a.cz)
+    gnz = two_gs2 * (g.hx * a.cy - g.hy * a.cx)
+    if g.collocated:
+        g_ndv = g_ndv + np.where(a.ndv >= 0, g_nl, f(0))
+        gnx += g_ndv * g.vx
+        gny += g_ndv * g.vy
+        gnz += g_ndv * g.vz
+    else:
+        g_ndl = np.where(a.ndl >= 0, g_nl, f(0))
+        gnx += g_ndv * g.vx + g_ndl * g.lx
+        gny += g_ndv * g.vy + g_ndl * g.ly
+        gnz += g_ndv * g.vz + g_ndl * g.lz
+
+    gnx = _per_material(gnx, num_materials)
+    gny = _per_material(gny, num_materials)
+    gnz = _per_material(gnz, num_materials)
+    ndotg = nx * gnx + ny * gny + nz * gnz
+    gux = (gnx - nx * ndotg) * m.inv_u
+    guy = (gny - ny * ndotg) * m.inv_u
+    guz = (gnz - nz * ndotg) * m.inv_u
+    # z depends on x, y only inside the clamp (x^2 + y^2 < 1 - 1e-6)
+    inside = (f(1) - m.r2) > f(NORMAL_Z2_MIN)
+    dz = np.where(inside, -guz / np.maximum(m.uz, f(1e-12)), f(0))
+    gx = gux + dz * m.ux
+    gy = guy + dz * m.uy
+    return gx, gy
+
+
+def _maps_vjp(maps, t, m: _Material, g_albedo, g_f0, g_rho, gx, gy, clamps, f) -> np.ndarray:
+    """The gradients of the decoded quantities back through the gamma decode and the clamps
+    to the maps: ``[B, 9, H, W]``."""
+    num_materials = maps.shape[0]
+
+    def d_gamma(base):                                         # d/dt ((t + 1) / 2)^2.2
+        return f(0.5 * GAMMA) * np.power(base, f(GAMMA - 1))
+
+    grad = np.empty_like(t)
+    grad[:, ALBEDO] = _per_material(g_albedo, num_materials) * d_gamma(m.base_d)
+    grad[:, 3:4] = gx
+    grad[:, 4:5] = gy
+    grad[:, ROUGHNESS] = _per_material(g_rho, num_materials) * d_gamma(m.base_r)
+    grad[:, SPECULAR] = _per_material(g_f0, num_materials) * d_gamma(m.base_s)
+    if clamps is not None:
+        lo, hi = clamps.bounds()
+        lo = lo.reshape(1, 9, 1, 1)
+        hi = hi.reshape(1, 9, 1, 1)
+        grad = np.where((maps >= lo) & (maps <= hi), grad, f(0))
+    return grad
+
+
+def _forward_backward(maps, cam, light, power, image_size, clamps, linear, grad_out,
+                      geometry=None):
+    """Shared forward pass; with ``grad_out`` also the VJP with respect to ``maps``."""
+    dtype = maps.dtype
+    B, _, H, W = maps.shape
+    g = geometry if geometry is not None else \
+        FlashGeometry(cam, light, H, W, image_size, dtype.type)
+    f = dtype.type
+    t = clamp(maps, clamps) if clamps is not None else maps
+    m = _decode_material(t, f)
+    a = _angles(m, g, f)
+    b = _brdf(m, a, g, f)
+    fr = b.S * b.F
+    fr += b.kd                                                 # [N, 3, H, W]
     Ipow = power.astype(dtype).reshape(1, 3, 1, 1)
-    geo = nl * g.inv_d2                                        # [N, 1, H, W]
+    geo = a.nl * g.inv_d2                                      # [N, 1, H, W]
     L = fr * geo
     L *= Ipow
     if linear:
         out = L
     else:
         Lc = np.clip(L, f(OUT_MIN), f(1), out=L if grad_out is None else None)
-        out = np.power(Lc, f(1 / M.GAMMA), out=Lc if grad_out is None else None)
+        out = np.power(Lc, f(1 / GAMMA), out=Lc if grad_out is None else None)
     if grad_out is None:
         return out, None
 
-    # ---- backward -------------------------------------------------------------------------
+    # ---- backward: the gamma stage, the radiance, then the BRDF, the normal and the maps -----
     go = np.asarray(grad_out(out) if callable(grad_out) else grad_out, dtype)
     if linear:
         gL = go
     else:
         mask = (L >= f(OUT_MIN)) & (L <= f(1))
-        gL = np.where(mask, go * f(1 / M.GAMMA) * out / Lc, f(0))
+        gL = np.where(mask, go * f(1 / GAMMA) * out / Lc, f(0))
     gfr = gL * (Ipow * geo)                                    # [N, 3, H, W]
     g_nl = np.sum(gL * fr * Ipow, axis=1, keepdims=True) * g.inv_d2
-    g_albedo = gfr * (f(1) - f0) * f(INV_PI)
-    g_f0 = gfr * (S * (f(1) - w) - albedo * f(INV_PI))
-    gS = np.sum(gfr * F, axis=1, keepdims=True)
-    gD = gS * G / Q
-    gG = gS * D / Q
-    gQ = -gS * S / Q
-    g_nv = gQ * f(4) * nl
-    g_nl = g_nl + gQ * f(4) * nv
-    g_nv = g_nv + gG * g1l * k / (dv * dv)
-    g_nl = g_nl + gG * g1v * k / (dl * dl)
-    gk = gG * (g1l * (-nv * (f(1) - nv) / (dv * dv)) + g1v * (-nl * (f(1) - nl) / (dl * dl)))
-    dD_dbb = -a2 * f(2 * np.pi) * bb / (den * den)
-    dD_da2 = f(1) / den + dD_dbb * (f(1) - s2)
-    g_s2 = gD * dD_dbb * (f(1) - a2)
-    if not all_front:
-        g_s2[~front] = f(0)
-    g_alpha = gD * dD_da2 * f(2) * alpha + gk * f(0.5)
-    g_rho = g_alpha * f(2) * rho
-
-    # dot-product clamps, then the normal: g_n = sum of g_dot * direction, plus
-    # d|n x h|^2 / dn = 2 h x (n x h)
-    g_ndv = np.where(ndv >= 0, g_nv, f(0))
-    two_gs2 = f(2) * g_s2
-    gnx = two_gs2 * (g.hy * cz - g.hz * cy)
-    gny = two_gs2 * (g.hz * cx - g.hx * cz)
-    gnz = two_gs2 * (g.hx * cy - g.hy * cx)
-    if g.collocated:
-        g_ndv = g_ndv + np.where(ndv >= 0, g_nl, f(0))
-        gnx += g_ndv * g.vx
-        gny += g_ndv * g.vy
-        gnz += g_ndv * g.vz
-    else:
-        g_ndl = np.where(ndl >= 0, g_nl, f(0))
-        gnx += g_ndv * g.vx + g_ndl * g.lx
-        gny += g_ndv * g.vy + g_ndl * g.ly
-        gnz += g_ndv * g.vz + g_ndl * g.lz
-
-    def per_material(x):
-        return x if B == x.shape[0] else np.sum(x, axis=0, keepdims=True)
-
-    gnx, gny, gnz = per_material(gnx), per_material(gny), per_material(gnz)
-    ndotg = nx * gnx + ny * gny + nz * gnz
-    gux = (gnx - nx * ndotg) * inv_u
-    guy = (gny - ny * ndotg) * inv_u
-    guz = (gnz - nz * ndotg) * inv_u
-    # z depends on x, y only inside the clamp (x^2 + y^2 < 1 - 1e-6)
-    inside = (f(1) - r2) > f(M.NORMAL_Z2_MIN)
-    dz = np.where(inside, -guz / np.maximum(uz, f(1e-12)), f(0))
-    gx = gux + dz * ux
-    gy = guy + dz * uy
-
-    def d_gamma(base):                                         # d/dt ((t + 1) / 2)^2.2
-        return f(0.5 * M.GAMMA) * np.power(base, f(M.GAMMA - 1))
-
-    grad = np.empty_like(t)
-    grad[:, M.ALBEDO] = per_material(g_albedo) * d_gamma(base_d)
-    grad[:, 3:4] = gx
-    grad[:, 4:5] = gy
-    grad[:, M.ROUGHNESS] = per_material(g_rho) * d_gamma(base_r)
-    grad[:, M.SPECULAR] = per_material(g_f0) * d_gamma(base_s)
-    if clamps is not None:
-        lo, hi = clamps.bounds()
-        lo = lo.reshape(1, 9, 1, 1)
-        hi = hi.reshape(1, 9, 1, 1)
-        grad = np.where((maps >= lo) & (maps <= hi), grad, f(0))
-    return out, grad
+    g_albedo, g_f0, g_rho, g_s2, g_nv, g_nl = _brdf_vjp(gfr, g_nl, m, a, b, f)
+    gx, gy = _normal_vjp(g_s2, g_nv, g_nl, m, a, g, B, f)
+    return out, _maps_vjp(maps, t, m, g_albedo, g_f0, g_rho, gx, gy, clamps, f)
 
 
 def _check_geometry(geometry, maps, n):
@@ -276,7 +401,7 @@ def _check_geometry(geometry, maps, n):
 
 
 def render_flash(maps: np.ndarray, camera_pos, light_pos, light_power, image_size: float, *,
-                 clamps: M.Clamps | None = M.FULL_RANGE, linear: bool = False,
+                 clamps: Clamps | None = FULL_RANGE, linear: bool = False,
                  geometry: FlashGeometry | None = None) -> np.ndarray:
     """Render a material under point-light (flash) views.
 
@@ -288,7 +413,7 @@ def render_flash(maps: np.ndarray, camera_pos, light_pos, light_power, image_siz
         light_power: scalar or ``[3]`` intensity per RGB channel (1500 for a phone flash).
         image_size: width of the material, cm.
         clamps: ranges applied to the maps first (default: [-1, 1] for every channel; a
-            preset such as ``M.PAPER_CLAMPS`` changes the material; ``None``: no clamping).
+            preset such as ``maps.PAPER_CLAMPS`` changes the material; ``None``: no clamping).
         linear: return the linear radiance (not clamped) instead of the gamma image.
         geometry: :func:`flash_geometry` of these views, to skip recomputing it (it must
             match ``camera_pos``, ``light_pos``, ``image_size`` and the maps' size).
@@ -305,7 +430,7 @@ def render_flash(maps: np.ndarray, camera_pos, light_pos, light_power, image_siz
 
 
 def render_flash_vjp(maps: np.ndarray, camera_pos, light_pos, light_power, image_size: float,
-                     grad_output: np.ndarray, *, clamps: M.Clamps | None = M.FULL_RANGE,
+                     grad_output: np.ndarray, *, clamps: Clamps | None = FULL_RANGE,
                      linear: bool = False, geometry: FlashGeometry | None = None
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Render and back-propagate: the vector-Jacobian product with respect to the maps.

@@ -7,9 +7,10 @@ import os
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from .fileio import _cv2, atomic_output, to_uint, write_image
+from .fileio import atomic_output, to_uint, write_image
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +61,6 @@ def write_video(path: str | os.PathLike, frames, fps: float = 24.0) -> Path:
     Returns:
         the file or folder written.
     """
-    cv2 = _cv2()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     source = _frame_source(frames)

@@ -14,7 +14,7 @@ are inlined (PNG/JPEG data URIs, the maps also as 16-bit values for the shader).
   colour), per-view RMSE and SSIM (gamma space) and their means;
 * the loss curve with axes (inline SVG), and the settings and model of ``report.json``.
 
-Hook (documented in the README): ``index.html#view=3`` puts camera and flash at capture view 3;
+Hook (documented in docs/viewer.md): ``index.html#view=3`` puts camera and flash at capture view 3;
 ``#cam=x,y,z`` (cm) puts the collocated flash there (``light=x,y,z`` moves the light alone);
 ``exposure=EV``, ``mode=full|diffuse|specular|normals``, ``normalmap=0``, ``compare=0..1``,
 ``zoom=N``; parameters combine with ``&`` and also work after ``?``. From script:
@@ -40,11 +40,14 @@ from pathlib import Path
 
 import numpy as np
 
-from . import maps as M
 from .capture import DEFAULT_LIGHT_POWER, Capture
 from .errors import MganError
 from .figures import finite_positive, linear_ticks, log_ticks, tick_label
-from .fileio import encode_image, write_text
+from .fileio import encode_image, resize, write_text
+from .mapio import maps_to_images
+from .maps import Clamps, check_maps, clamp
+from .metrics import rmse, ssim
+from .render import render_flash
 
 ASSETS = Path(__file__).resolve().parent
 VIEWER_FILE = "index.html"
@@ -106,7 +109,7 @@ def encode_maps(maps: np.ndarray) -> tuple[str, dict]:
     Values ``t`` in [-1, 1] become ``round((t + 1) / 2 * 65535)`` (steps of 3.1e-5), laid out
     as three ``[H, W, 3]`` planes (channels 0-2, 3-5, 6-8), one RGB16UI texture each.
     """
-    t = np.clip(M.check_maps(maps), -1.0, 1.0)
+    t = np.clip(check_maps(maps), -1.0, 1.0)
     if t.ndim == 4:
         t = t[0]
     planes = np.transpose(t.reshape(3, 3, *t.shape[1:]), (0, 2, 3, 1))   # [3, H, W, 3]
@@ -121,7 +124,7 @@ def encode_maps(maps: np.ndarray) -> tuple[str, dict]:
 
 def maps_as_textures(maps: np.ndarray) -> np.ndarray:
     """What the shader reads: the maps after the 16-bit round trip ``[9, H, W]`` (tests)."""
-    t = np.clip(M.check_maps(maps), -1.0, 1.0)
+    t = np.clip(check_maps(maps), -1.0, 1.0)
     t = t[0] if t.ndim == 4 else t
     u16 = np.round((t.astype(np.float64) + 1.0) * 0.5 * 65535)
     return (u16 * (2.0 / 65535.0) - 1.0).astype(np.float32)
@@ -289,7 +292,7 @@ def _means_html(views: list[ViewerView]) -> str:
 
 def write_viewer(path: str | os.PathLike, maps: np.ndarray, *, image_size: float,
                  light_power=DEFAULT_LIGHT_POWER, views: Sequence[ViewerView] = (),
-                 clamps: M.Clamps | None = None, title: str = "material", source: str = "",
+                 clamps: Clamps | None = None, title: str = "material", source: str = "",
                  report: dict | None = None, loss: dict | None = None,
                  info: dict | None = None) -> Path:
     """Write the viewer page.
@@ -311,19 +314,39 @@ def write_viewer(path: str | os.PathLike, maps: np.ndarray, *, image_size: float
     Returns:
         The path written (atomically).
     """
-    from .metrics import rmse, ssim
-    from .render import render_flash
-
-    t = M.check_maps(maps)
+    t = check_maps(maps)
     t = t[0] if t.ndim == 4 else t
     if clamps is not None:
-        t = M.clamp(t, clamps)
+        t = clamp(t, clamps)
     t = np.clip(t, -1.0, 1.0)
     _, H, W = t.shape
     if not (image_size and image_size > 0 and math.isfinite(image_size)):
         raise MganError(f"viewer: image size must be > 0 cm, found {image_size}")
     power = np.broadcast_to(np.asarray(light_power, np.float64), (3,))
     views = list(views)
+    _complete_views(views, t, power, image_size)
+
+    if loss is None and report and isinstance(report.get("loss"), dict):
+        loss = {k: v for k, v in report["loss"].items() if k in ("total", "pixel", "feature")}
+    sub = [f"{W}\u00d7{H} px, {image_size:g} cm wide, flash intensity "
+           f"{', '.join(f'{x:g}' for x in power)}"]
+    if source:
+        sub.insert(0, f"from {source}")
+    if clamps is not None:
+        sub.append("clamps: " + ", ".join(f"{k} [{a:g}, {b:g}]" for k, (a, b) in
+                                          clamps.to_dict().items()))
+    page = _page(t, views, image_size, power, title, " \u00b7 ".join(sub), report, loss, info)
+    path = Path(path)
+    if path.suffix.lower() not in (".html", ".htm"):
+        path = path / VIEWER_FILE
+    write_text(path, page)
+    return path
+
+
+def _complete_views(views: list[ViewerView], t: np.ndarray, power: np.ndarray,
+                    image_size: float) -> None:
+    """Give each view with a photo its render (of the maps ``t`` as they are) and its RMSE and
+    SSIM where they are missing; a photo of another size is resized to the render's."""
     for v in views:
         if v.photo is not None and v.render is None:
             pos = np.asarray([v.camera_pos], np.float64)
@@ -332,10 +355,15 @@ def write_viewer(path: str | os.PathLike, maps: np.ndarray, *, image_size: float
         if v.photo is not None and v.rmse is None:
             photo = v.photo
             if photo.shape != v.render.shape:
-                from .fileio import resize
                 photo = v.photo = resize(photo, v.render.shape[1:])
             v.rmse, v.ssim = rmse(photo, v.render), ssim(photo, v.render)
 
+
+def _page(t: np.ndarray, views: list[ViewerView], image_size: float, power: np.ndarray,
+          title: str, subtitle: str, report: dict | None, loss: dict | None,
+          info: dict | None) -> str:
+    """The whole HTML page: the data of the views and maps for the script, and the sections."""
+    _, H, W = t.shape
     ids = []
     data_views = []
     for k, v in enumerate(views):
@@ -349,45 +377,49 @@ def write_viewer(path: str | os.PathLike, maps: np.ndarray, *, image_size: float
                            "photo": d["photo"] if v.photo is not None else None})
     dist = float(np.mean([v.light_pos[2] for v in views])) if views else 16.0
     map_b64, map_info = encode_maps(t)
-    from .mapio import maps_to_images
-    imgs = maps_to_images(t, None)
+    maps_section = _maps_section(t)
     data = {"format": "mgan-viewer", "format_version": 1, "width": W, "height": H,
             "image_size": float(image_size), "light_power": [float(x) for x in power],
             "default_distance": round(dist, 3), "views": data_views, "maps": map_info}
-
-    if loss is None and report and isinstance(report.get("loss"), dict):
-        loss = {k: v for k, v in report["loss"].items() if k in ("total", "pixel", "feature")}
-    sub = [f"{W}\u00d7{H} px, {image_size:g} cm wide, flash intensity "
-           f"{', '.join(f'{x:g}' for x in power)}"]
-    if source:
-        sub.insert(0, f"from {source}")
-    if clamps is not None:
-        sub.append("clamps: " + ", ".join(f"{k} [{a:g}, {b:g}]" for k, (a, b) in
-                                          clamps.to_dict().items()))
-    maps_html = "".join(
-        f'<figure class="card"><img alt="{_esc(name)}" src="{_data_uri(imgs[key], MAP_FORMAT)}">'
-        f'<figcaption><strong>{_esc(name)}</strong> <code>{key}.png</code>'
-        f'<span class="space">{_esc(space)}</span></figcaption></figure>'
-        for key, name, space in MAP_SPACES)
-    buttons = "".join(
-        f'<button type="button" data-view="{k}" class="{"held" if v.role == "held out" else ""}"'
-        f'>{_esc(v.name)}{" (held out)" if v.role == "held out" else ""}</button>'
-        for k, v in enumerate(views))
     shader = (ASSETS / "viewer_shader.glsl").read_text()
     script = (ASSETS / "viewer_page.js").read_text()
     css = (ASSETS / "viewer_page.css").read_text()
-    dmax = max(60.0, 2 * dist)
-    subtitle = _esc(" \u00b7 ".join(sub))
-    live_buttons = "capture views: " + buttons if buttons else ""
-    page = f"""<!doctype html>
+    return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8">
 <meta name="viewport" content="width=device-width, initial-scale=1">
 <meta name="generator" content="mgan_runtime.viewer">
 <title>{_esc(title)} \u2014 MaterialGAN viewer</title>
 <link rel="icon" href="data:,">
 <style>{css}</style></head><body>
-<header><h1>{_esc(title)}</h1><p>{subtitle}</p></header>
-<section id="live"><h2>Live relighting</h2>
+<header><h1>{_esc(title)}</h1><p>{_esc(subtitle)}</p></header>
+{_live_section(W, H, dist, views)}
+{maps_section}
+<section id="views"><h2>Photos and re-renders</h2>{_means_html(views)}{_views_html(views, ids)}
+</section>
+<section id="loss" class="loss"><h2>Loss</h2>{loss_svg(loss or {})}</section>
+<section id="settings"><h2>Settings and model</h2>{_report_tables(report, info or {})}</section>
+<section><p class="note">URL parameters: <code>#view=N</code> (a capture view),
+<code>#cam=x,y,z</code> (flash and camera, cm), <code>&amp;exposure=EV</code>,
+<code>&amp;mode=diffuse|specular|normals</code>, <code>&amp;normalmap=0</code>,
+<code>&amp;compare=0..1</code>, <code>&amp;zoom=N</code>. Written by
+<code>mgan_runtime.viewer</code>.</p></section>
+<script type="application/json" id="mgan-data">{_json_script(data)}</script>
+<script type="x-shader/x-fragment" id="mgan-shader">{shader}</script>
+<script type="application/octet-stream" id="mgan-maps">{map_b64}</script>
+<script>{script}</script>
+</body></html>
+"""
+
+
+def _live_section(W: int, H: int, dist: float, views: list[ViewerView]) -> str:
+    """The live relighting section: the canvas, its controls and a button per view."""
+    buttons = "".join(
+        f'<button type="button" data-view="{k}" class="{"held" if v.role == "held out" else ""}"'
+        f'>{_esc(v.name)}{" (held out)" if v.role == "held out" else ""}</button>'
+        for k, v in enumerate(views))
+    dmax = max(60.0, 2 * dist)
+    live_buttons = "capture views: " + buttons if buttons else ""
+    return f"""<section id="live"><h2>Live relighting</h2>
 <noscript><p id="noscript" class="card">Live relighting needs JavaScript; the rest of the page
 does not.</p></noscript>
 <div class="live"><div id="live-message" hidden></div>
@@ -415,31 +447,21 @@ point light with 1/d\u00b2 falloff, gamma 1/2.2.</p>
 <input type="range" id="ctl-compare" min="0" max="100" step="1" value="50">
 <span class="note" id="compare-note"></span></div>
 <div id="live-readout"></div>
-</div></div></section>
-<section id="maps"><h2>Maps</h2><div class="maps">{maps_html}</div>
+</div></div></section>"""
+
+
+def _maps_section(t: np.ndarray) -> str:
+    """The four display maps of ``t`` ``[9, H, W]``, with their names and colour spaces."""
+    imgs = maps_to_images(t, None)
+    figures = "".join(
+        f'<figure class="card"><img alt="{_esc(name)}" src="{_data_uri(imgs[key], MAP_FORMAT)}">'
+        f'<figcaption><strong>{_esc(name)}</strong> <code>{key}.png</code>'
+        f'<span class="space">{_esc(space)}</span></figcaption></figure>'
+        for key, name, space in MAP_SPACES)
+    return f"""<section id="maps"><h2>Maps</h2><div class="maps">{figures}</div>
 <p class="note">Encoded values t in [-1, 1] decode as ((t + 1) / 2)^2.2 (albedo, roughness,
 specular); the pictures show (t + 1) / 2. Gamma 2.2 is the plain power curve, not piecewise
-sRGB.</p></section>
-<section id="views"><h2>Photos and re-renders</h2>{_means_html(views)}{_views_html(views, ids)}
-</section>
-<section id="loss" class="loss"><h2>Loss</h2>{loss_svg(loss or {})}</section>
-<section id="settings"><h2>Settings and model</h2>{_report_tables(report, info or {})}</section>
-<section><p class="note">URL parameters: <code>#view=N</code> (a capture view),
-<code>#cam=x,y,z</code> (flash and camera, cm), <code>&amp;exposure=EV</code>,
-<code>&amp;mode=diffuse|specular|normals</code>, <code>&amp;normalmap=0</code>,
-<code>&amp;compare=0..1</code>, <code>&amp;zoom=N</code>. Written by
-<code>mgan_runtime.viewer</code>.</p></section>
-<script type="application/json" id="mgan-data">{_json_script(data)}</script>
-<script type="x-shader/x-fragment" id="mgan-shader">{shader}</script>
-<script type="application/octet-stream" id="mgan-maps">{map_b64}</script>
-<script>{script}</script>
-</body></html>
-"""
-    path = Path(path)
-    if path.suffix.lower() not in (".html", ".htm"):
-        path = path / VIEWER_FILE
-    write_text(path, page)
-    return path
+sRGB.</p></section>"""
 
 
 def _json_script(obj) -> str:
@@ -449,7 +471,7 @@ def _json_script(obj) -> str:
 
 def write_fit_viewer(out_dir: str | os.PathLike, maps: np.ndarray, capture: Capture,
                      renders: np.ndarray, fit_idx: Sequence[int], hold_idx: Sequence[int],
-                     report: dict | None, clamps: M.Clamps | None, metrics: dict | None = None,
+                     report: dict | None, clamps: Clamps | None, metrics: dict | None = None,
                      title: str | None = None) -> Path:
     """``OUT/<capture>/index.html`` of ``mgan-fit``: the fitted and held-out views with their
     photos, renders and metrics (``metrics`` as in report.json), and the report."""

@@ -1,6 +1,6 @@
 // MaterialGAN viewer: live relighting of the embedded maps (WebGL2), the image model of
 // mgan_runtime.render term for term. Written into index.html by mgan_runtime.viewer; no
-// network, no libraries. Hook: window.mgan (see the README, "HTML viewer").
+// network, no libraries. Hook: window.mgan (see docs/viewer.md, "Script hook").
 (function () {
   "use strict";
   var DATA = JSON.parse(document.getElementById("mgan-data").textContent);

@@ -33,17 +33,18 @@ import torch
 
 from mgan_runtime.errors import CheckpointError, ModelError
 
-from .ckptfile import (  # noqa: F401 (re-exported: they lived here before)
+from .ckptfile import (
     FORMAT,
     FORMAT_VERSION,
     check_plain,
     check_state_dict,
-    describe_mismatch,
     first_line,
     load_torch_file,
     package_version,
     validate_latents,
 )
+from .discriminator import Discriminator
+from .legacy import is_official_state_dict, official_checkpoint
 from .networks import DiscriminatorConfig, Generator, GeneratorConfig
 
 log = logging.getLogger(__name__)
@@ -69,7 +70,7 @@ def build_checkpoint(
         G_opt, D_opt: optimizers or their state dicts, or None.
         kimg: thousands of real images shown so far.
         training_options: plain-types dict (the resolved training config).
-        latents: named initial latents, see :func:`validate_latents`.
+        latents: named initial latents, see :func:`~mgan_training.ckptfile.validate_latents`.
 
     Returns:
         The checkpoint dict.
@@ -171,7 +172,6 @@ def _validate_ours(ckpt: dict, source: str) -> dict:
     if ckpt.get("G_ema") is None and ckpt.get("G") is None:
         raise CheckpointError(f"{source}: holds no generator weights (G and G_ema are empty)")
     if d_config is not None and ckpt.get("D") is not None:
-        from .networks import Discriminator
         d_expected = Discriminator(d_config).state_dict()
         check_state_dict(ckpt["D"], d_expected, source, "D")
     out = dict(ckpt)
@@ -205,7 +205,6 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     obj = load_torch_file(path)
     if isinstance(obj, Mapping) and obj.get("format") == FORMAT:
         return _validate_ours(dict(obj), source)
-    from .legacy import is_official_state_dict, official_checkpoint
     if is_official_state_dict(obj):
         return _validate_ours(official_checkpoint(obj, source=source), source)
     if isinstance(obj, Mapping) and "format" in obj:

@@ -15,6 +15,7 @@ import torch
 
 from mgan_runtime.errors import CheckpointError
 
+from ._version import __version__
 from .networks import GeneratorConfig
 
 FORMAT = "mgan-checkpoint"
@@ -143,5 +144,5 @@ def describe_mismatch(missing: list, extra: list, bad: list, show: int = 3) -> s
 
 
 def package_version() -> str:
-    from ._version import __version__
+    """The mgan_training version that writes checkpoints now."""
     return __version__

@@ -23,8 +23,7 @@ with the image, so the re-rendered material is the rotated rendering.
 For torch, :class:`BatchDataset` turns a dataset into a map-style dataset of whole batches
 ``[B, 9, R, R]``, where batch ``k`` of rank ``r`` holds items ``(k * world + r) * B + b``:
 ranks see disjoint data, and the result does not depend on the number of loader workers.
-:func:`make_loader` wraps it in a ``torch.utils.data.DataLoader``. torch is imported only
-inside those.
+:func:`make_loader` wraps it in a ``torch.utils.data.DataLoader``.
 """
 
 from __future__ import annotations
@@ -39,10 +38,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
+from torch.utils.data import DataLoader
 
-from mgan_runtime import maps as M
 from mgan_runtime.errors import DataError, MganError
 from mgan_runtime.fileio import IMAGE_EXTENSIONS
+from mgan_runtime.mapio import load_maps
+from mgan_runtime.maps import NORMAL, check_maps, normal_from_xy
 
 from . import procedural
 
@@ -112,7 +114,7 @@ def transform_maps(maps: np.ndarray, out_size: int, *, angle: float = 0.0, flip:
     Returns:
         float32 ``[9, R, R]`` in [-1, 1]. Samples outside the source are reflected.
     """
-    maps = M.check_maps(maps)
+    maps = check_maps(maps)
     if maps.ndim != 3:
         raise ValueError(f"transform_maps: expected one material [9, H, W], found "
                          f"{list(maps.shape)}")
@@ -201,7 +203,7 @@ def random_transform(maps: np.ndarray, out_size: int, rng: np.random.Generator,
     Returns:
         float32 ``[9, R, R]`` in [-1, 1]; the rotated crop lies inside the source.
     """
-    maps = M.check_maps(maps)
+    maps = check_maps(maps)
     p = _random_transform_params(rng, maps.shape[1], maps.shape[2], out_size, cfg)
     return transform_maps(maps, out_size, **p)
 
@@ -221,17 +223,17 @@ def blend_maps(a: np.ndarray, b: np.ndarray, mask) -> np.ndarray:
     Returns:
         float32 like ``a``, in [-1, 1] (a convex combination; normals renormalized, z > 0).
     """
-    a, b = M.check_maps(a), M.check_maps(b)
+    a, b = check_maps(a), check_maps(b)
     if a.shape != b.shape:
         raise DataError(f"blend: the materials have different shapes {list(a.shape)} and "
                         f"{list(b.shape)}")
     m = np.clip(np.asarray(mask, np.float32), 0.0, 1.0)
     out = a + (b - a) * m
-    na = M.normal_from_xy(a[..., M.NORMAL, :, :])
-    nb = M.normal_from_xy(b[..., M.NORMAL, :, :])
+    na = normal_from_xy(a[..., NORMAL, :, :])
+    nb = normal_from_xy(b[..., NORMAL, :, :])
     n = na + (nb - na) * m
     n /= np.maximum(np.linalg.norm(n, axis=-3, keepdims=True), 1e-6)
-    out[..., M.NORMAL, :, :] = n[..., 0:2, :, :]
+    out[..., NORMAL, :, :] = n[..., 0:2, :, :]
     return np.clip(out, -1.0, 1.0).astype(np.float32)
 
 
@@ -385,11 +387,6 @@ def find_materials(root: str | os.PathLike) -> list[Path]:
     return found
 
 
-def _default_loader():
-    from mgan_runtime.mapio import load_maps
-    return load_maps
-
-
 def _describe_failures(failures: list[tuple[Path, str]], limit: int = 3) -> str:
     shown = "; ".join(f"{p.name}: {msg}" for p, msg in failures[:limit])
     more = f" (and {len(failures) - limit} more)" if len(failures) > limit else ""
@@ -431,7 +428,7 @@ class MapFolderDataset(_Source):
         self.seed = int(seed)
         self.augment = augment
         self.work_size = 2 * self.resolution if work_size is None else int(work_size)
-        load = loader or _default_loader()
+        load = loader or load_maps
         candidates = find_materials(self.root)
         if names is not None:
             wanted = set(names)
@@ -449,7 +446,7 @@ class MapFolderDataset(_Source):
         for path in candidates:
             try:
                 t = load(path, self.work_size or None)
-                t = M.check_maps(t, str(path))
+                t = check_maps(t, str(path))
                 if t.ndim == 4 and t.shape[0] == 1:
                     t = t[0]
                 if t.ndim != 3:
@@ -548,7 +545,7 @@ class DeschaintreDataset(_Source):
         self.resolution = _check_resolution(resolution)
         self.seed = int(seed)
         self.augment = augment
-        self._load = loader or _default_loader()
+        self._load = loader or load_maps
         if not self.folder.is_dir():
             raise DataError(f"{self.folder}: no such folder")
         files, sizes, skipped = [], {}, []
@@ -579,7 +576,7 @@ class DeschaintreDataset(_Source):
 
     def _read(self, path: Path) -> np.ndarray:
         try:
-            t = M.check_maps(self._load(path, None), str(path))
+            t = check_maps(self._load(path, None), str(path))
         except MganError as e:
             raise DataError(f"{path}: cannot read as a Deschaintre material: {e}") from None
         if t.shape[1:] != (self.tile_size, self.tile_size):
@@ -681,7 +678,6 @@ class BatchDataset:
         return np.stack([self.dataset[i] for i in self.indices(k)]).astype(np.float32)
 
     def __getitem__(self, k: int):
-        import torch
         return torch.from_numpy(self.numpy_batch(k))
 
     def __len__(self) -> int:
@@ -705,11 +701,9 @@ def make_loader(dataset, batch_size: int, *, rank: int = 0, world_size: int = 1,
     Returns:
         A DataLoader over batches ``start_batch, start_batch + 1, ...`` in order.
     """
-    import torch.utils.data as tud
-
     batches = BatchDataset(dataset, batch_size, rank, world_size)
     stop = batches.num_batches if num_batches is None else start_batch + int(num_batches)
     batches.num_batches = max(batches.num_batches, stop)
-    return tud.DataLoader(batches, batch_size=None, sampler=range(int(start_batch), stop),
+    return DataLoader(batches, batch_size=None, sampler=range(int(start_batch), stop),
                           num_workers=num_workers, pin_memory=pin_memory,
                           persistent_workers=num_workers > 0)

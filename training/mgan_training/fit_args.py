@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 
-from mgan_runtime import maps as M
 from mgan_runtime.cliutil import ArgParser
 from mgan_runtime.errors import MganError
+from mgan_runtime.maps import CLAMP_PRESETS, Clamps
 
 from .fit.config import (
     REFINE_COVERAGE_GROUPS,
@@ -19,9 +18,9 @@ from .fit.config import (
 from .fit.inputs import DEFAULT_MODEL
 
 PROG = "mgan-fit"
-CLAMP_PRESETS = M.CLAMP_PRESETS
 
-def build_parser() -> argparse.ArgumentParser:
+
+def build_parser() -> ArgParser:
     p = ArgParser(prog=PROG, description="Fit SVBRDF maps to flash photos through the MaterialGAN "
                 "generator (or per pixel), write latent, maps, renders and a report.")
     p.add_argument("captures", nargs="*", metavar="CAPTURE",
@@ -90,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="opt-in cheaper schedule of the latent fit: the feature loss on K views "
                    "per iteration, in turn (the pixel loss stays on every view); default 0: "
                    "every view, the exact loss. 2 or 3 kept the held-out error within 1 %% of "
-                   "the exact loss's on 4 held-out materials (README)")
+                   "the exact loss's on 4 held-out materials (docs/benchmarks.md)")
     g.add_argument("--vgg-pool", choices=("max", "avg"), default="max", help="VGG pooling")
     g.add_argument("--pixel-weight", type=float, default=1.0, help="lambda1 (default 1)")
     g.add_argument("--feature-weight", type=float,
@@ -122,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def clamps_of(args) -> M.Clamps:
+def clamps_of(args) -> Clamps:
     c = CLAMP_PRESETS[args.clamps]
     if args.roughness_clamp:
         try:
@@ -132,7 +131,7 @@ def clamps_of(args) -> M.Clamps:
                             f"{args.roughness_clamp!r}") from None
         if not (-1 <= lo < hi <= 1):
             raise MganError(f"--roughness-clamp: need -1 <= LO < HI <= 1, found {lo}, {hi}")
-        c = M.Clamps(c.albedo, c.normal, (lo, hi), c.specular)
+        c = Clamps(c.albedo, c.normal, (lo, hi), c.specular)
     return c
 
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from mgan_runtime import maps as M
+from mgan_runtime.maps import encode
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +72,7 @@ def low_roughness_maps(resolution: int, albedo: float = 0.3, specular: float = 0
         float32 ``[9, R, R]`` in [-1, 1].
     """
     s = (resolution, resolution)
-    return M.encode(np.full((3,) + s, albedo, np.float32), np.zeros((2,) + s, np.float32),
+    return encode(np.full((3,) + s, albedo, np.float32), np.zeros((2,) + s, np.float32),
                     np.full((1,) + s, roughness, np.float32), np.full((3,) + s, specular, np.float32))
 
 

@@ -56,7 +56,8 @@ from .ckptfile import (
     package_version,
     validate_latents,
 )
-from .networks import GeneratorConfig, fir_kernel_2d
+from .layers import fir_kernel_2d
+from .networks import GeneratorConfig
 
 log = logging.getLogger(__name__)
 
@@ -202,7 +203,7 @@ def official_checkpoint(
     Args:
         state_dict: the authors' generator state dict.
         source: file name for errors and provenance.
-        latents: named latents (see ``checkpoint.validate_latents``); when it has no "mean",
+        latents: named latents (see ``ckptfile.validate_latents``); when it has no "mean",
             "mean" is w_avg repeated over the W+ rows with zero noise.
         provenance: extra plain-types info stored under ``training_options``.
 

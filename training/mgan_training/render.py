@@ -15,8 +15,19 @@ import numpy as np
 import torch
 from torch.autograd.function import once_differentiable
 
-from mgan_runtime import maps as M
 from mgan_runtime.errors import CaptureError, MapsError
+from mgan_runtime.maps import (
+    ALBEDO,
+    FULL_RANGE,
+    GAMMA,
+    NORMAL,
+    NORMAL_Z2_MIN,
+    NUM_CHANNELS,
+    PAPER_CLAMPS,
+    ROUGHNESS,
+    SPECULAR,
+    Clamps,
+)
 from mgan_runtime.render import EPS, FRESNEL_A, FRESNEL_B, OUT_MIN
 
 
@@ -36,12 +47,12 @@ def pixel_positions(height: int, width: int, image_size: float, dtype=torch.floa
     return x.to(dtype), y.to(dtype)
 
 
-def clamp_maps(maps: torch.Tensor, clamps: M.Clamps | None = M.PAPER_CLAMPS) -> torch.Tensor:
+def clamp_maps(maps: torch.Tensor, clamps: Clamps | None = PAPER_CLAMPS) -> torch.Tensor:
     """Clamp each channel group of ``[..., 9, H, W]`` to its range (gradient 0 outside)."""
     if clamps is None:
         return maps
     lo, hi = clamps.bounds()
-    shape = (M.NUM_CHANNELS, 1, 1)
+    shape = (NUM_CHANNELS, 1, 1)
     lo = torch.as_tensor(lo, dtype=maps.dtype, device=maps.device).reshape(shape)
     hi = torch.as_tensor(hi, dtype=maps.dtype, device=maps.device).reshape(shape)
     return torch.maximum(torch.minimum(maps, hi), lo)
@@ -49,21 +60,21 @@ def clamp_maps(maps: torch.Tensor, clamps: M.Clamps | None = M.PAPER_CLAMPS) -> 
 
 def normal_from_xy(xy: torch.Tensor) -> torch.Tensor:
     """Torch twin of ``mgan_runtime.maps.normal_from_xy``: ``[..., 2, H, W]`` -> unit normal
-    ``[..., 3, H, W]``, z from ``M.normal_z2``."""
+    ``[..., 3, H, W]``, z from ``mgan_runtime.maps.normal_z2``."""
     x = xy[..., 0:1, :, :]
     y = xy[..., 1:2, :, :]
-    z = torch.sqrt((1 - (x * x + y * y)).clamp(min=M.NORMAL_Z2_MIN))
+    z = torch.sqrt((1 - (x * x + y * y)).clamp(min=NORMAL_Z2_MIN))
     n = torch.cat([x, y, z], dim=-3)
     return n * torch.rsqrt((n * n).sum(dim=-3, keepdim=True))
 
 
-def decode(maps: torch.Tensor, clamps: M.Clamps | None = M.FULL_RANGE):
+def decode(maps: torch.Tensor, clamps: Clamps | None = FULL_RANGE):
     """Torch twin of ``mgan_runtime.maps.decode``: ``(albedo, normal, rho, alpha, f0)``."""
     t = clamp_maps(maps, clamps)
-    albedo = ((t[..., M.ALBEDO, :, :] + 1) * 0.5).clamp(min=0) ** M.GAMMA
-    f0 = ((t[..., M.SPECULAR, :, :] + 1) * 0.5).clamp(min=0) ** M.GAMMA
-    rho = ((t[..., M.ROUGHNESS, :, :] + 1) * 0.5).clamp(min=0) ** M.GAMMA
-    n = normal_from_xy(t[..., M.NORMAL, :, :])
+    albedo = ((t[..., ALBEDO, :, :] + 1) * 0.5).clamp(min=0) ** GAMMA
+    f0 = ((t[..., SPECULAR, :, :] + 1) * 0.5).clamp(min=0) ** GAMMA
+    rho = ((t[..., ROUGHNESS, :, :] + 1) * 0.5).clamp(min=0) ** GAMMA
+    n = normal_from_xy(t[..., NORMAL, :, :])
     return albedo, n, rho, rho * rho, f0
 
 
@@ -129,7 +140,7 @@ def flash_geometry(camera_pos, light_pos, image_size: float, height: int, width:
 
 
 def render_flash(maps: torch.Tensor, camera_pos, light_pos, light_power, image_size: float, *,
-                 clamps: M.Clamps | None = M.FULL_RANGE, linear: bool = False,
+                 clamps: Clamps | None = FULL_RANGE, linear: bool = False,
                  geometry: FlashGeometry | None = None) -> torch.Tensor:
     """Render a material under point-light views, differentiably.
 
@@ -151,7 +162,7 @@ def render_flash(maps: torch.Tensor, camera_pos, light_pos, light_power, image_s
         maps = torch.as_tensor(np.asarray(maps))
     if maps.ndim == 3:
         maps = maps[None]
-    if maps.ndim != 4 or maps.shape[1] != M.NUM_CHANNELS:
+    if maps.ndim != 4 or maps.shape[1] != NUM_CHANNELS:
         raise MapsError(f"render: expected maps [N, 9, H, W], found {list(maps.shape)}")
     _, _, H, W = maps.shape
     g = geometry if geometry is not None else flash_geometry(
@@ -200,10 +211,10 @@ class _GammaEncode(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x):
         lc = x.clamp(OUT_MIN, 1.0)
-        r = lc.pow(1 / M.GAMMA)
+        r = lc.pow(1 / GAMMA)
         if ctx.needs_input_grad[0]:
             # (a product with the mask: 1.7x faster than where with a scalar on a CPU)
-            slope = (r / lc).mul_(lc == x).mul_(1 / M.GAMMA)
+            slope = (r / lc).mul_(lc == x).mul_(1 / GAMMA)
             ctx.save_for_backward(slope)
         return r
 
@@ -222,7 +233,7 @@ def gamma_encode(linear: torch.Tensor) -> torch.Tensor:
 
 
 def render_flash_vjp(maps, camera_pos, light_pos, light_power, image_size: float, grad_output,
-                     *, clamps: M.Clamps | None = M.FULL_RANGE, linear: bool = False):
+                     *, clamps: Clamps | None = FULL_RANGE, linear: bool = False):
     """Autograd counterpart of ``mgan_runtime.render.render_flash_vjp``: ``(image, grad)``."""
     m = torch.as_tensor(maps).detach().clone().requires_grad_(True)
     img = render_flash(m, camera_pos, light_pos, light_power, image_size, clamps=clamps,

@@ -32,10 +32,23 @@ import re
 import signal
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
-from mgan_runtime.cliutil import ArgParser, run_cli
+import torch
+import torch.distributed
+from tqdm import tqdm
+
+from mgan_runtime.cliutil import ArgParser, parse_cli, run_cli, setup_logging
 from mgan_runtime.errors import CheckpointError, MganError
+from mgan_runtime.fileio import write_json
+from mgan_runtime.outputs import begin_incomplete, check_target, files_under, finish_incomplete
+from mgan_runtime.sysinfo import retain_freed_memory
+
+from .checkpoint import load_checkpoint
+from .device import PRECISIONS
+from .networks import DiscriminatorConfig, GeneratorConfig
+from .train import CONFIGS, TrainConfig, Trainer, dataset_name, init_distributed, open_dataset
 
 PROG = "mgan-train"
 log = logging.getLogger(__name__)
@@ -71,8 +84,7 @@ def _nonneg_float(text: str) -> float:
     return v
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .train import CONFIGS, PRECISIONS
+def build_parser() -> ArgParser:
     p = ArgParser(prog=PROG,
                   description="Train the MaterialGAN generator (StyleGAN2, 9-channel SVBRDF maps).",
                   epilog="Multi-GPU / multi-node: launch with torchrun; --batch is the total over "
@@ -136,42 +148,31 @@ def _is_run_dir(d: Path) -> bool:
     return (d / "training_options.json").is_file()
 
 
-class _TqdmHandler(logging.Handler):
-    def __init__(self, bar):
-        super().__init__()
-        self.bar = bar
+@dataclass
+class RunSetup:
+    """What a run trains, settled from the options and the checkpoint to resume (validated
+    before anything is written)."""
 
-    def emit(self, record):
-        try:
-            self.bar.write(self.format(record), file=sys.stderr)
-        except Exception:  # pragma: no cover - never let logging kill training
-            self.handleError(record)
+    ckpt_path: Path | None                 # the checkpoint resumed, or None for a fresh run
+    ckpt: dict | None
+    config_name: str
+    G_cfg: GeneratorConfig
+    D_cfg: DiscriminatorConfig
+    T: TrainConfig                         # with the options given on the command line
+    data_spec: str
 
 
-def _train(argv: Sequence[str] | None) -> int:
-    from mgan_runtime.cliutil import setup_logging
-    from mgan_runtime.fileio import write_json
-
-    from . import checkpoint as ckpt_io
-    from .train import CONFIGS, TrainConfig, Trainer, dataset_name, init_distributed, open_dataset
-
-    args = build_parser().parse_args(argv)
-    if args.workers is not None and args.workers < 0:
-        raise MganError(f"--workers: expected an integer >= 0, found {args.workers}")
-    setup_logging(args.verbose, args.quiet)
-    from mgan_runtime.sysinfo import retain_freed_memory
-    log.info("allocator: %s", retain_freed_memory())   # reuse freed activations, no page faults
-    outdir = Path(args.outdir)
-
-    # -- checkpoint to resume (validated before anything is written) --------------------
+def resolve_setup(args: argparse.Namespace) -> RunSetup:
+    """The checkpoint to resume (``--resume PATH|auto``), the networks, the training
+    configuration with the command line's overrides, and the dataset."""
     ckpt_path: Path | None = None
     if args.resume == "auto":
-        ckpt_path = find_auto_resume(outdir)
+        ckpt_path = find_auto_resume(Path(args.outdir))
         if ckpt_path is None:
-            log.info("--resume auto: no latest.pt under %s; starting a new run", outdir)
+            log.info("--resume auto: no latest.pt under %s; starting a new run", args.outdir)
     elif args.resume:
         ckpt_path = Path(args.resume)
-    ck = ckpt_io.load_checkpoint(ckpt_path) if ckpt_path is not None else None
+    ck = load_checkpoint(ckpt_path) if ckpt_path is not None else None
 
     if ck is not None:
         G_cfg, D_cfg = ck["G_config"], ck["D_config"]
@@ -210,32 +211,111 @@ def _train(argv: Sequence[str] | None) -> int:
         log.warning("--batch %d differs from the checkpoint's %d: the resumed run is not the "
                     "continuation of the uninterrupted one", overrides["batch"], T.batch)
     T = dataclasses.replace(T, **overrides)
+    return RunSetup(ckpt_path, ck, config_name, G_cfg, D_cfg, T, data_spec)
+
+
+def run_folder(args: argparse.Namespace, setup: RunSetup) -> tuple[Path, str]:
+    """``(run folder, how it is taken)``: the run folder of the checkpoint resumed, else the
+    next ``OUTDIR/NNNNN-CONFIG-DATA``; checked (see mgan_runtime.outputs)."""
+    ckpt_path = setup.ckpt_path
+    if setup.ckpt is not None and _is_run_dir(ckpt_path.resolve().parent):
+        run_dir = ckpt_path.resolve().parent
+        return run_dir, check_target(run_dir, PROG, resume=True, what="run folder",
+                                     legacy=lambda d: files_under(d) if _is_run_dir(d) else None)
+    run_dir = next_run_dir(Path(args.outdir),
+                           f"{setup.config_name}-{dataset_name(setup.data_spec)}")
+    return run_dir, check_target(run_dir, PROG, what="run folder")
+
+
+class _TqdmHandler(logging.Handler):
+    def __init__(self, bar):
+        super().__init__()
+        self.bar = bar
+
+    def emit(self, record):
+        try:
+            self.bar.write(self.format(record), file=sys.stderr)
+        except Exception:  # pragma: no cover - never let logging kill training
+            self.handleError(record)
+
+
+class TrainProgress:
+    """While training: SIGINT / SIGTERM ask to stop after the current step (a second one
+    aborts at once), and with ``show`` a kimg bar on stderr with the log lines above it."""
+
+    def __init__(self, show: bool, total_kimg: float, start_kimg: float):
+        self.show, self.total_kimg, self.start_kimg = show, total_kimg, start_kimg
+        self.signal = 0                    # the signal that asked to stop, 0 if none
+        self.bar = None
+        self._old_signals: dict = {}
+        self._saved_handlers: list = []
+
+    def __enter__(self) -> TrainProgress:
+        self._old_signals = {s: signal.signal(s, self._on_signal)
+                             for s in (signal.SIGINT, signal.SIGTERM)}
+        if self.show:
+            self.bar = tqdm(total=round(self.total_kimg, 3), initial=round(self.start_kimg, 3),
+                            unit="kimg", dynamic_ncols=True,
+                            bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} kimg "
+                            "[{elapsed}<{remaining}]{postfix}")
+            handler = _TqdmHandler(self.bar)
+            handler.setFormatter(logging.Formatter("%(message)s"))
+            root = logging.getLogger()
+            root.handlers, self._saved_handlers = [handler], root.handlers
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        for s, h in self._old_signals.items():
+            signal.signal(s, h)
+        if self.bar is not None:
+            self.bar.close()
+            logging.getLogger().handlers = self._saved_handlers
+        return False
+
+    def _on_signal(self, signum, _frame):
+        if self.signal:
+            raise KeyboardInterrupt
+        self.signal = signum
+        log.warning("signal %d: stopping after this step (again to abort now)", signum)
+
+    def stopping(self) -> bool:
+        return bool(self.signal)
+
+    def update(self, cur_nimg, total_nimg, stats) -> None:
+        if self.bar is not None:
+            if stats is not None:
+                self.bar.set_postfix_str(f"G {_f(stats.get('loss/G'))} D "
+                                         f"{_f(stats.get('loss/D'))} "
+                                         f"{stats['imgs_per_s']:.2f} img/s", refresh=False)
+            self.bar.update(round(cur_nimg / 1000 - self.bar.n, 6))  # redraws every 0.1 s at most
+
+
+def train_command(args: argparse.Namespace) -> int:
+    """Run ``mgan-train``: settle the run, check its folder, train, stop cleanly."""
+    if args.workers is not None and args.workers < 0:
+        raise MganError(f"--workers: expected an integer >= 0, found {args.workers}")
+    setup_logging(args.verbose, args.quiet)
+    log.info("allocator: %s", retain_freed_memory())   # reuse freed activations, no page faults
+    setup = resolve_setup(args)
+    T = setup.T
 
     # -- devices, data ---------------------------------------------------------------------
     info, device = init_distributed(args.device)
     workers = args.workers if args.workers is not None else _default_workers(device)
-    dataset = open_dataset(data_spec, G_cfg.resolution, T.seed)
-    trainer = Trainer(G_cfg, D_cfg, T, device=device, dist_info=info)
-    if ck is not None:
-        trainer.load_checkpoint(ck, str(ckpt_path))
-
-    from mgan_runtime.outputs import begin_incomplete, check_target, files_under, finish_incomplete
-    if ck is not None and _is_run_dir(ckpt_path.resolve().parent):
-        run_dir = ckpt_path.resolve().parent
-        run_mode = check_target(run_dir, PROG, resume=True, what="run folder",
-                                legacy=lambda d: files_under(d) if _is_run_dir(d) else None)
-    else:
-        run_dir = next_run_dir(outdir, f"{config_name}-{dataset_name(data_spec)}")
-        run_mode = check_target(run_dir, PROG, what="run folder")
+    dataset = open_dataset(setup.data_spec, setup.G_cfg.resolution, T.seed)
+    trainer = Trainer(setup.G_cfg, setup.D_cfg, T, device=device, dist_info=info)
+    if setup.ckpt is not None:
+        trainer.load_checkpoint(setup.ckpt, str(setup.ckpt_path))
+    run_dir, run_mode = run_folder(args, setup)
     options = {
-        "config": config_name,
-        "G_config": G_cfg.to_dict(),
-        "D_config": D_cfg.to_dict(),
+        "config": setup.config_name,
+        "G_config": setup.G_cfg.to_dict(),
+        "D_config": setup.D_cfg.to_dict(),
         "train_config": T.to_dict(),
-        "data": data_spec,
-        "data_name": dataset_name(data_spec),
+        "data": setup.data_spec,
+        "data_name": dataset_name(setup.data_spec),
         "run_dir": str(run_dir),
-        "resume": None if ckpt_path is None else str(ckpt_path),
+        "resume": None if setup.ckpt_path is None else str(setup.ckpt_path),
         "resume_kimg": trainer.cur_nimg / 1000,
         "world_size": info.world_size,
         "batch_per_process": trainer.batch_per_rank,
@@ -252,55 +332,21 @@ def _train(argv: Sequence[str] | None) -> int:
         write_json(run_dir / "training_options.json", options)
         log.info("run folder %s", run_dir)
 
-    # -- signals, progress -------------------------------------------------------------------
-    stop = {"signal": 0}
-
-    def on_signal(signum, _frame):
-        if stop["signal"]:
-            raise KeyboardInterrupt
-        stop["signal"] = signum
-        log.warning("signal %d: stopping after this step (again to abort now)", signum)
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    bar = None
-    handler = None
-    if info.is_main and sys.stderr.isatty() and not args.quiet:
-        from tqdm import tqdm
-        bar = tqdm(total=round(T.kimg, 3), initial=round(trainer.cur_nimg / 1000, 3), unit="kimg",
-                   dynamic_ncols=True, bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} kimg "
-                   "[{elapsed}<{remaining}]{postfix}")
-        handler = _TqdmHandler(bar)
-        handler.setFormatter(logging.Formatter("%(message)s"))
-        root = logging.getLogger()
-        root.handlers, saved_handlers = [handler], root.handlers
-
-    def progress(cur_nimg, total_nimg, stats):
-        if bar is not None:
-            if stats is not None:
-                bar.set_postfix_str(f"G {_f(stats.get('loss/G'))} D {_f(stats.get('loss/D'))} "
-                                    f"{stats['imgs_per_s']:.2f} img/s", refresh=False)
-            bar.update(round(cur_nimg / 1000 - bar.n, 6))  # redraws at most every 0.1 s
-
+    show = info.is_main and sys.stderr.isatty() and not args.quiet
     try:
-        result = trainer.train(dataset, run_dir, training_options=options, workers=workers,
-                               progress_fn=progress, abort_fn=lambda: bool(stop["signal"]))
+        with TrainProgress(show, T.kimg, trainer.cur_nimg / 1000) as progress:
+            result = trainer.train(dataset, run_dir, training_options=options, workers=workers,
+                                   progress_fn=progress.update, abort_fn=progress.stopping)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        if bar is not None:
-            bar.close()
-            logging.getLogger().handlers = saved_handlers
-        if info.distributed:
-            import torch.distributed as dist
-            if dist.is_initialized():
-                dist.destroy_process_group()
+        if info.distributed and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
     if info.is_main:
         finish_incomplete(run_dir, PROG)   # latest.pt holds where it stopped
     if info.is_main and not args.quiet:
         what = "stopped" if result.aborted else "done"
         print(f"{PROG}: {what} at kimg {result.kimg:.3f} in {run_dir}"
               + (f"; checkpoint {result.checkpoint}" if result.checkpoint else ""), file=sys.stderr)
-    return 128 + stop["signal"] if result.aborted else 0
+    return 128 + progress.signal if result.aborted else 0
 
 
 def _default_workers(device) -> int:
@@ -320,14 +366,16 @@ def _arch(cfg) -> str:
 
 
 def _torch_version() -> str:
-    import torch
     return str(torch.__version__)  # TorchVersion (a str subclass) would not load weights_only
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``mgan-train``; returns the exit status (0; 2 on bad input; 128+signal
     when stopped by SIGINT/SIGTERM after writing ``latest.pt``)."""
-    return run_cli(PROG, lambda: _train(argv))
+    args = parse_cli(build_parser(), argv)
+    if isinstance(args, int):
+        return args
+    return run_cli(PROG, lambda: train_command(args))
 
 
 if __name__ == "__main__":

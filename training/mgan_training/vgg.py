@@ -39,8 +39,8 @@ term with the same four slots, so that the paper's per-phase layer weights keep 
 
 The fallback is a mild regularizer, nowhere near a substitute for VGG's perceptual features;
 its default weight (:data:`DEFAULT_FEATURE_WEIGHTS` ``["pyramid"]``) is 0.5, the best held-out
-value of ``bench/fit_quality.py --study fallback`` (its numbers are in the README's "Measured
-choices").
+value of ``bench/fit_quality.py --study fallback`` (its numbers are in docs/benchmarks.md, "Fit
+quality on synthetic materials").
 
 Each extractor is called on ``[N, 3, H, W]`` images and returns a list of four tensors
 ``[N, C_l, H_l, W_l]``; ``kind`` names it ("vgg19-torchvision", "vgg19-caffe", "pyramid") and
@@ -56,8 +56,8 @@ from pathlib import Path
 from types import MappingProxyType
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+from torch.nn import functional
 
 from mgan_runtime.errors import ModelError
 
@@ -319,7 +319,7 @@ def conv_relu(conv: nn.Conv2d, x: torch.Tensor, fuse: bool = True) -> torch.Tens
     on CPUs where PyTorch has oneDNN's fused convolution (measured faster, ``bench/fit_speed.py``),
     the two calls elsewhere."""
     if not conv_relu_fusable(conv, x, fuse):
-        return F.relu(conv(x), inplace=True)
+        return functional.relu(conv(x), inplace=True)
     return _ConvReLU.apply(x, conv.weight, conv.bias)
 
 
@@ -374,7 +374,7 @@ class VGGFeatures(nn.Module):
         return (x - self.mean.to(x.dtype)) * self.scale.to(x.dtype)
 
     def _pool(self, x: torch.Tensor) -> torch.Tensor:
-        return F.max_pool2d(x, 2) if self.pool == "max" else F.avg_pool2d(x, 2)
+        return functional.max_pool2d(x, 2) if self.pool == "max" else functional.avg_pool2d(x, 2)
 
     def forward(self, x: torch.Tensor, tap=None) -> list[torch.Tensor]:
         """Features of images.
@@ -426,17 +426,17 @@ class PyramidFeatures(nn.Module):
 
     @staticmethod
     def _up(x: torch.Tensor, size) -> torch.Tensor:
-        return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
+        return functional.interpolate(x, size=size, mode="bilinear", align_corners=False)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         """Features of images ``[N, 3, H, W]`` in [0, 1]; see the class docstring."""
         if x.ndim != 4 or x.shape[1] != 3:
             raise ModelError(f"pyramid input must be [N, 3, H, W], got {list(x.shape)}")
-        dx = F.pad(x[..., :, 1:] - x[..., :, :-1], (0, 1, 0, 0))
-        dy = F.pad(x[..., 1:, :] - x[..., :-1, :], (0, 0, 0, 1))
+        dx = functional.pad(x[..., :, 1:] - x[..., :, :-1], (0, 1, 0, 0))
+        dy = functional.pad(x[..., 1:, :] - x[..., :-1, :], (0, 0, 0, 1))
         g = [x]
         for _ in range(4):
-            g.append(F.avg_pool2d(g[-1], 2))
+            g.append(functional.avg_pool2d(g[-1], 2))
 
         def band(k):
             return g[k] - self._up(g[k + 1], g[k].shape[-2:])

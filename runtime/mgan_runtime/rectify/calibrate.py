@@ -5,18 +5,19 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from .. import markers as MK
+from .. import markers
 from ..errors import MarkerError
-from .config import Intrinsics, _tuple2
+from .config import Intrinsics, matrix_tuple
 from .detect import Detection
 
 log = logging.getLogger(__name__)
 
 
 def _object_points(size: float, ids: np.ndarray) -> np.ndarray:
-    return MK.marker_corners_3d(size)[ids].reshape(-1, 3).astype(np.float32)
+    return markers.marker_corners_3d(size)[ids].reshape(-1, 3).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -56,7 +57,6 @@ def calibrate(detections: list[Detection], width: int, height: int, size: float,
     Raises:
         MarkerError: the optimisation fails.
     """
-    import cv2
     obj = [_object_points(size, d.ids) for d in detections]
     img = [d.corners.reshape(-1, 1, 2).astype(np.float32) for d in detections]
     simple = (cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_PRINCIPAL_POINT
@@ -92,7 +92,7 @@ def calibrate(detections: list[Detection], width: int, height: int, size: float,
     f = 0.5 * (K[0, 0] + K[1, 1])
     std = np.asarray(std_int).ravel()
     rel = float(max(std[0], std[1]) / f) if std.size >= 2 else float("nan")
-    intr = Intrinsics(_tuple2(K), tuple(float(v) for v in np.ravel(dist)), width, height)
+    intr = Intrinsics(matrix_tuple(K), tuple(float(v) for v in np.ravel(dist)), width, height)
     return Calibration(intr, float(rms), tuple(float(v) for v in np.ravel(per_view)), rel)
 
 
@@ -112,7 +112,6 @@ class Pose:
 
     @property
     def R(self) -> np.ndarray:                      # noqa: N802
-        import cv2
         return cv2.Rodrigues(np.array(self.rvec, np.float64))[0]
 
     @property
@@ -122,7 +121,6 @@ class Pose:
 
 def estimate_pose(det: Detection, intr: Intrinsics, size: float) -> Pose:
     """Pose of the frame from its matched tag corners (IPPE, then Levenberg-Marquardt)."""
-    import cv2
     obj = _object_points(size, det.ids).astype(np.float64)
     img = det.corners.reshape(-1, 2).astype(np.float64)
     ok, rvec, tvec = cv2.solvePnP(obj, img, intr.K, intr.dist, flags=cv2.SOLVEPNP_IPPE)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import markers as MK
+from .. import markers
 from ..capture import DEFAULT_LIGHT_POWER
 from ..errors import MarkerError
 from ..fileio import (
@@ -42,7 +42,7 @@ class RectifyConfig:
     size: float                       # side of the marker square (outer tag edges), cm
     depth: float = 0.0                # material plane below the marker paper, cm (<0: above)
     resolution: int = 1024            # side of the rectified images, px
-    crop: float = MK.DEFAULT_CROP     # crop side as a fraction of size (authors: 1024/1600)
+    crop: float = markers.DEFAULT_CROP     # crop side as a fraction of size (authors: 1024/1600)
     flash_offset: tuple = (0.0, 0.0, 0.0)  # flash minus lens, cm: +x right, +y up, +z forward
     light_power: float = DEFAULT_LIGHT_POWER  # written to light_power.txt, per channel
     lens_model: str = "simple"        # "simple": f, k1, k2, centred principal point; "full"
@@ -73,7 +73,7 @@ class RectifyConfig:
             bad("--light-power", self.light_power, "a positive number")
         if self.lens_model not in LENS_MODELS:
             bad("--lens", self.lens_model, " or ".join(LENS_MODELS))
-        if not (isinstance(self.min_markers, int) and 4 <= self.min_markers <= MK.NUM_TAGS):
+        if not (isinstance(self.min_markers, int) and 4 <= self.min_markers <= markers.NUM_TAGS):
             bad("--min-markers", self.min_markers, "an integer in 4-16")
         if not (self.max_reprojection_px > 0 and self.max_blur > 0
                 and 0 < self.max_saturated <= 1 and 0 <= self.min_coverage <= 1
@@ -135,10 +135,11 @@ class Intrinsics:
         K[1, 1] *= sy
         K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
         K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-        return Intrinsics(_tuple2(K), self.distortion, width, height, self.source)
+        return Intrinsics(matrix_tuple(K), self.distortion, width, height, self.source)
 
 
-def _tuple2(a: np.ndarray) -> tuple:
+def matrix_tuple(a: np.ndarray) -> tuple:
+    """A matrix as a tuple of rows of floats (how :class:`Intrinsics` holds its matrix)."""
     return tuple(tuple(float(v) for v in row) for row in np.asarray(a))
 
 
@@ -180,5 +181,5 @@ def load_intrinsics(path: str | os.PathLike) -> Intrinsics:
     if size.shape != (2,) or not np.all(size >= 1) or not np.all(size == np.round(size)):
         raise MarkerError(f"{path}: image_size must be [width, height] in px, found "
                           f"{d['image_size']}")
-    return Intrinsics(_tuple2(K), tuple(map(float, dist)), int(size[0]), int(size[1]),
+    return Intrinsics(matrix_tuple(K), tuple(map(float, dist)), int(size[0]), int(size[1]),
                       str(path))

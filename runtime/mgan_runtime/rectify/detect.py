@@ -5,9 +5,10 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
-from .. import markers as MK
+from .. import markers
 
 log = logging.getLogger(__name__)
 
@@ -35,11 +36,12 @@ class Detection:
         return int(len(self.ids))
 
 
-def _detector():
-    import cv2
+def make_detector():
+    """A ``cv2.aruco.ArucoDetector`` of the frame's dictionary with sub-pixel corner refinement
+    (one serves all the photos of a capture)."""
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-    return cv2.aruco.ArucoDetector(MK.aruco_dictionary(), params)
+    return cv2.aruco.ArucoDetector(markers.aruco_dictionary(), params)
 
 
 def detect_markers(gray: np.ndarray, detector=None) -> Detection:
@@ -53,8 +55,7 @@ def detect_markers(gray: np.ndarray, detector=None) -> Detection:
         :class:`Detection`; ids outside 0-15, duplicated ids and tags far from the position
         the others predict are dropped (listed in ``dropped``).
     """
-    import cv2
-    detector = detector or _detector()
+    detector = detector or make_detector()
     corners, ids, _ = detector.detectMarkers(gray)
     empty = Detection(np.zeros(0, np.int64), np.zeros((0, 4, 2)))
     if ids is None or len(ids) == 0:
@@ -65,7 +66,7 @@ def detect_markers(gray: np.ndarray, detector=None) -> Detection:
     keep = []
     for k in np.unique(ids):
         where = np.nonzero(ids == k)[0]
-        if k >= MK.NUM_TAGS or k < 0:
+        if k >= markers.NUM_TAGS or k < 0:
             continue                              # a tag of the family that is not ours
         if len(where) > 1:
             dropped.append((int(k), "seen twice"))
@@ -79,9 +80,9 @@ def detect_markers(gray: np.ndarray, detector=None) -> Detection:
     if len(ids) >= 4:
         # match the corner order (and reject stray tags) with a homography of the centres,
         # in grid units; the centres do not depend on the corner order
-        world = MK.marker_corners_3d(MK.GRID_UNITS)[ids][:, :, :2]          # [M, 4, 2]
+        world = markers.marker_corners_3d(markers.GRID_UNITS)[ids][:, :, :2]          # [M, 4, 2]
         H, _ = cv2.findHomography(world.mean(1), pts.mean(1), cv2.RANSAC,
-                                  0.3 * _side_px(pts).mean())
+                                  0.3 * side_px(pts).mean())
         if H is not None:
             pred = cv2.perspectiveTransform(world.reshape(-1, 1, 2), H).reshape(-1, 4, 2)
             errs = [np.linalg.norm(np.roll(pts, -s, axis=1) - pred, axis=2).mean()
@@ -89,7 +90,7 @@ def detect_markers(gray: np.ndarray, detector=None) -> Detection:
             shift = int(np.argmin(errs))
             pts = np.roll(pts, -shift, axis=1)
             err = np.linalg.norm(pts - pred, axis=2).max(1)
-            good = err < 0.3 * _side_px(pts)
+            good = err < 0.3 * side_px(pts)
             for k in ids[~good]:
                 dropped.append((int(k), "not where the frame layout puts it"))
             ids, pts = ids[good], pts[good]
@@ -98,17 +99,16 @@ def detect_markers(gray: np.ndarray, detector=None) -> Detection:
     return Detection(ids, pts, shift, tuple(dropped))
 
 
-def _side_px(pts: np.ndarray) -> np.ndarray:
+def side_px(pts: np.ndarray) -> np.ndarray:
     """Mean side length of each quadrilateral ``[M, 4, 2]`` -> ``[M]`` px."""
     return np.linalg.norm(pts - np.roll(pts, 1, axis=1), axis=2).mean(1)
 
 
 def coverage(ids: np.ndarray) -> float:
     """Area of the convex hull of the tags' frame corners over the frame square's area."""
-    import cv2
     if len(ids) == 0:
         return 0.0
-    pts = MK.marker_corners_3d(1.0)[np.asarray(ids)][:, :, :2].reshape(-1, 2)
+    pts = markers.marker_corners_3d(1.0)[np.asarray(ids)][:, :, :2].reshape(-1, 2)
     return float(cv2.contourArea(cv2.convexHull(pts.astype(np.float32))))
 
 
@@ -126,13 +126,12 @@ def edge_width(gray: np.ndarray, det: Detection) -> float:
     Returns:
         the width, px (``nan`` without usable edges).
     """
-    import cv2
     if det.count == 0:
         return float("nan")
     widths = []
     along = np.linspace(0.2, 0.8, 5)
     for quad in det.corners:
-        cell = _side_px(quad[None])[0] / MK.TAG_CELLS
+        cell = side_px(quad[None])[0] / markers.TAG_CELLS
         if cell < 1.0:
             continue
         centre = quad.mean(0)

@@ -6,9 +6,10 @@ import math
 import os
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from .. import markers as MK
+from .. import markers
 from ..capture import save_capture
 from ..fileio import (
     atomic_write_bytes,
@@ -18,13 +19,12 @@ from ..fileio import (
     write_json,
 )
 from .config import RectifyConfig
-from .photos import _Photo
+from .photos import Photo
 from .report import PhotoReport, RawCaptureResult
 
 
-def _overlay(p: _Photo, r: PhotoReport, config: RectifyConfig) -> np.ndarray:
+def overlay(p: Photo, r: PhotoReport, config: RectifyConfig) -> np.ndarray:
     """Detected corners and ids (green), reprojected frame (red) and crop (blue), status."""
-    import cv2
     img = p.gray_preview.copy()
     s = p.preview_scale
     corners = p.det.corners
@@ -48,7 +48,7 @@ def _overlay(p: _Photo, r: PhotoReport, config: RectifyConfig) -> np.ndarray:
             if p.rotated:
                 uv = np.stack([uv[:, 1], p.width - 1 - uv[:, 0]], 1)
             return np.round((uv + 0.5) * s - 0.5).astype(np.int32)
-        for quad in MK.marker_corners_3d(config.size):
+        for quad in markers.marker_corners_3d(config.size):
             cv2.polylines(img, [project(quad)], True, (0, 0, 255), thick, cv2.LINE_AA)
         h = config.image_size / 2
         edge = np.linspace(-h, h, 17)
@@ -88,7 +88,6 @@ def montage(images: np.ndarray, names: list[str], tile: int = 256) -> np.ndarray
     Returns:
         float32 ``[3, rows * tile, cols * tile]``.
     """
-    import cv2
     n = len(images)
     cols = int(math.ceil(math.sqrt(n)))
     rows = int(math.ceil(n / cols))
@@ -113,7 +112,6 @@ def write_raw_capture(out_dir: str | os.PathLike, result: RawCaptureResult) -> P
     Returns:
         the folder.
     """
-    import cv2
     out = Path(out_dir)
     cap = result.capture
     save_capture(out, cap, bits=result.bits)

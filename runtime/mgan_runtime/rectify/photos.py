@@ -34,17 +34,21 @@ def list_photos(raw_dir: str | os.PathLike) -> list[Path]:
     return files
 
 
-def _bits_of(img: np.ndarray) -> int:
+def bits_of(img: np.ndarray) -> int:
+    """Bit depth of the file a photo ``[3, H, W]`` in [0, 1] came from: 8 when every sampled
+    value is a multiple of 1/255, else 16."""
     sample = img.reshape(-1)[::97] * 255.0
     return 8 if np.all(np.abs(sample - np.round(sample)) < 1e-3) else 16
 
 
-def _to_gray_u8(chw: np.ndarray) -> np.ndarray:
+def to_gray_u8(chw: np.ndarray) -> np.ndarray:
+    """The mean of the channels of ``[C, H, W]`` in [0, 1] as uint8 ``[H, W]`` (the detector's
+    input)."""
     g = chw.mean(axis=0)
     return np.clip(np.round(g * 255.0), 0, 255).astype(np.uint8)
 
 
-def _rot_points_cw(pts: np.ndarray, height: int) -> np.ndarray:
+def rot_points_cw(pts: np.ndarray, height: int) -> np.ndarray:
     """Pixel coordinates ``[..., 2]`` after turning an image ``height`` rows high 90 degrees
     clockwise (``np.rot90(image, k=-1)``)."""
     out = np.empty_like(pts)
@@ -54,7 +58,10 @@ def _rot_points_cw(pts: np.ndarray, height: int) -> np.ndarray:
 
 
 @dataclass
-class _Photo:                      # working record of one photo (private, mutable)
+class Photo:
+    """Working record of one photo in :func:`process_raw_photos` (mutable): what the stages
+    find, and the reason it was left out (empty while it is used)."""
+
     path: Path
     width: int
     height: int
@@ -72,6 +79,11 @@ class _Photo:                      # working record of one photo (private, mutab
     saturated: float | None = None
 
 
-def _read_photo(path: Path) -> np.ndarray:
+def read_photo(path: Path) -> np.ndarray:
+    """A photo as float32 ``[3, H, W]`` RGB in [0, 1] (EXIF orientation honoured).
+
+    Raises:
+        MarkerError: missing or unreadable file.
+    """
     img = read_image(path, MarkerError, channels=3)
     return np.clip(img, 0.0, 1.0)

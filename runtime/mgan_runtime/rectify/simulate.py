@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 
-from .. import maps as M
-from .. import markers as MK
+from .. import markers
 from ..capture import DEFAULT_LIGHT_POWER
+from ..maps import GAMMA
 from .calibrate import Pose
 from .config import Intrinsics
 
@@ -21,7 +22,6 @@ def look_at(camera: np.ndarray, target=(0.0, 0.0, 0.0), roll_deg: float = 0.0) -
     Returns:
         :class:`Pose` with zero errors.
     """
-    import cv2
     c = np.asarray(camera, np.float64)
     fwd = np.asarray(target, np.float64) - c
     fwd /= np.linalg.norm(fwd)
@@ -58,7 +58,6 @@ def simulate_photo(intr: Intrinsics, pose: Pose, size: float, depth: float,
     Returns:
         float32 ``[3, H, W]`` in [0, 1], H, W = ``intr.height``, ``intr.width``.
     """
-    import cv2
     opening = 0.75 * size if opening is None else opening
     W, H, ss = intr.width, intr.height, int(supersample)
     shape = (H * ss, W * ss)
@@ -93,14 +92,14 @@ def simulate_photo(intr: Intrinsics, pose: Pose, size: float, depth: float,
 
     # canvas finer than the rays, with tag edges on whole pixels (px_per_cm * size / 18 whole)
     ppc = float(np.clip(2.0 * ss * intr.K[0, 0] / max(abs(t[2]), 1e-6), 20.0, 300.0))
-    unit = size / MK.GRID_UNITS
+    unit = size / markers.GRID_UNITS
     ppc = math.ceil(ppc * unit) / unit
-    canvas = MK.draw_frame(size, ppc, margin_cm=0.3 * size, crop=0.0)
+    canvas = markers.draw_frame(size, ppc, margin_cm=0.3 * size, crop=0.0)
     n = canvas.shape[0]
     albedo = ink_albedo + (paper_albedo - ink_albedo) * canvas.astype(np.float32) / 255.0
     paper = cv2.remap(albedo, x0 * ppc + (n / 2 - 0.5), -y0 * ppc + (n / 2 - 0.5),
                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.3)
-    paper = np.clip(paper * shade, 1e-6, 1.0) ** (1 / M.GAMMA)
+    paper = np.clip(paper * shade, 1e-6, 1.0) ** (1 / GAMMA)
 
     m = material.shape[-1]
     mat = np.ascontiguousarray(np.transpose(material, (1, 2, 0)), dtype=np.float32)

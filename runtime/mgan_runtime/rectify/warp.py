@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from .calibrate import Pose
 from .config import SATURATION_LEVEL, Intrinsics, RectifyConfig
 
 
-def _turn_invariant(intr: Intrinsics) -> bool:
+def turn_invariant(intr: Intrinsics) -> bool:
     """Whether a 90-degree turn of the photo leaves the camera model unchanged."""
     K, d = intr.K, intr.dist
     centred = (abs(K[0, 2] - (intr.width - 1) / 2) < 0.005 * intr.width
@@ -18,7 +19,7 @@ def _turn_invariant(intr: Intrinsics) -> bool:
                 and np.all(extra == 0))
 
 
-def _offset_to_cv(offset, rotated: bool) -> np.ndarray:
+def offset_to_cv(offset, rotated: bool) -> np.ndarray:
     """User offset (x right, y up, z forward in the photo as displayed) -> OpenCV frame."""
     x, y, z = (float(v) for v in offset)
     if rotated:                     # the photo was turned 90 degrees clockwise to match
@@ -43,7 +44,6 @@ def _project_grid(intr: Intrinsics, pose: Pose, n: int, image_size: float, z: fl
     Returns:
         float32 ``[n, n, 2]`` (u, v), pixel centres at integer coordinates.
     """
-    import cv2
     k = -(-(n - 1) // step) + 1
     t = ((np.arange(k) * step + 0.5) / n - 0.5) * image_size
     x, y = np.meshgrid(t, -t)
@@ -72,7 +72,6 @@ def rectify_photo(photo: np.ndarray, intr: Intrinsics, pose: Pose, config: Recti
         ``(image, outside)``: float32 ``[3, R, R]`` and the fraction of its pixels that fall
         outside the photo (filled with 0).
     """
-    import cv2
     R = config.resolution
     z = -config.depth
     # photo pixels per output pixel, measured on a coarse grid of the crop

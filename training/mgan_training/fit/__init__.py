@@ -1,5 +1,15 @@
 """Fitting a material to flash photos: GAN latent optimization (the paper) and its baselines.
 
+**One capture, the whole way** (:func:`fit_capture`, what ``mgan-fit`` runs for each capture):
+the embedding of given start maps, the latent fit (or the per-pixel one), the post-refinement
+and its choice, the higher resolutions and the evaluation at the fitted and held-out views,
+set by :class:`FitOptions` and returned as a :class:`FitReport`; nothing is written::
+
+    from mgan_training.fit import FitOptions, fit_capture
+    report = fit_capture("examples/metalplates006", "models/default",
+                         FitOptions(views=range(7), holdout=(7, 8)))
+    report.metrics["holdout"]["mean_rmse"], report.maps     # [9, 256, 256]
+
 **Latent fit** (:func:`fit_latent`, reference section 4). The variables are W+ ``[S, num_ws,
 w_dim]`` and the ``num_layers`` noise maps ``[S, 1, r, r]`` of a frozen generator; the maps
 ``G.synthesis(W+, noise)`` are clamped (:class:`mgan_runtime.maps.Clamps`, roughness clamp
@@ -56,7 +66,7 @@ state, the renderer and the pixel loss stay float32, and the feature differences
 float32. bf16 weights are used rather than autocast, which re-casts every weight at every
 call; ``channels_last=True`` (the default) runs both networks on channels_last copies
 (``bench/fit_speed.py`` compares the layouts). The generator copy evaluates one start with
-fewer passes over its activations (``networks.ModulatedConv._frozen_single``), and the VGG
+fewer passes over its activations (``layers.ModulatedConv._frozen_single``), and the VGG
 feature terms are computed inside their layers (:func:`feature_distances`); both are the same
 arithmetic as the general code up to rounding (``bench/fit_paths.py`` times them against it).
 """
@@ -64,6 +74,7 @@ arithmetic as the general code up to rounding (``bench/fit_paths.py`` times them
 from __future__ import annotations
 
 from mgan_runtime.errors import MganError, ModelError  # noqa: F401
+from mgan_runtime.maps import MAP_NAMES  # noqa: F401
 
 from ..device import (  # noqa: F401
     BF16_MIN_RESOLUTION,
@@ -81,7 +92,6 @@ from ..latents import LatentCode, low_roughness_maps, mean_latent, mean_w  # noq
 from .config import (  # noqa: F401
     INITS,
     LATENT_SPACES,
-    MAP_NAMES,
     OPTIMIZERS,
     REFINE_COVERAGE_GROUPS,
     REFINE_COVERAGE_SIGMA,
@@ -134,6 +144,12 @@ from .optim import (  # noqa: F401
     make_optimizer,
     phase_of,
     smoothed,
+)
+from .pipeline import (  # noqa: F401
+    FitOptions,
+    FitReport,
+    fit_capture,
+    load_fit_model,
 )
 from .pixels import (  # noqa: F401
     choose_refinement,

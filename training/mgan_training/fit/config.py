@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from mgan_runtime import maps as M
 from mgan_runtime.capture import Capture
 from mgan_runtime.errors import MganError
+from mgan_runtime.maps import PAPER_CLAMPS, Clamps
 
 from ..device import (
     PRECISIONS,
@@ -33,8 +33,6 @@ INITS = ("auto", "mean", "low_roughness")
 LATENT_SPACES = ("w", "w+", "w+n")
 
 
-MAP_NAMES = M.MAP_NAMES
-
 
 Callback = Callable[[int, dict], Any]
 
@@ -47,7 +45,7 @@ def _positive_int(name, v, minimum=1):
 def _check_common(cfg, name):
     if cfg.precision not in PRECISIONS:
         raise MganError(f"{name}.precision must be one of {PRECISIONS}, found {cfg.precision!r}")
-    if not isinstance(cfg.clamps, M.Clamps):
+    if not isinstance(cfg.clamps, Clamps):
         raise MganError(f"{name}.clamps must be a mgan_runtime.maps.Clamps")
     lo, hi = cfg.clamps.bounds()
     if np.any(lo >= hi) or np.any(lo < -1) or np.any(hi > 1):
@@ -99,7 +97,7 @@ class FitConfig:
     latent_layer_weights: tuple[float, ...] = (1 / 14, 1 / 14, 4 / 14, 8 / 14)  # W+ phase
     noise_layer_weights: tuple[float, ...] = (8 / 19, 8 / 19, 2 / 19, 1 / 19)   # noise phase
     joint_layer_weights: tuple[float, ...] = (0.125, 0.125, 0.125, 0.125)      # strategy 2
-    clamps: M.Clamps = M.PAPER_CLAMPS      # value ranges after the generator (roughness clamp)
+    clamps: Clamps = PAPER_CLAMPS      # value ranges after the generator (roughness clamp)
     init: str = "auto"                     # "auto" (both starts, keep the better), "mean", "low_roughness"
     select_iterations: int = 80            # warm-up iterations of the two starts ("auto")
     select_window: int = 20                # iterations averaged by the start selection
@@ -149,7 +147,7 @@ class EmbedConfig:
     strategy: int = 3                      # W+N space: 2 joint or 3 alternate (1 = W+ only)
     latent_steps: int = 10                 # strategy 3 cycle
     noise_steps: int = 10
-    clamps: M.Clamps = M.PAPER_CLAMPS      # clamps applied to the generator output
+    clamps: Clamps = PAPER_CLAMPS      # clamps applied to the generator output
     precision: str = "fp32"                # "fp32" or "bf16" generator
     fused_modconv: bool = False            # generator modulation
     channels_last: bool = True             # channels_last generator copy (faster on CPU)
@@ -178,7 +176,7 @@ class PixelFitConfig:
     pixel_weight: float = 1.0              # lambda1
     feature_weight: float | None = None    # lambda2; None: extractor default; 0: pixel loss only
     layer_weights: tuple[float, ...] = (0.125, 0.125, 0.125, 0.125)  # feature layer weights
-    clamps: M.Clamps = M.PAPER_CLAMPS      # the maps are projected into these after each step
+    clamps: Clamps = PAPER_CLAMPS      # the maps are projected into these after each step
     init: str = "random"                   # start without init maps: "random" or "const"
     precision: str = "fp32"                # "fp32" or "bf16" feature network
     channels_last: bool = True             # channels_last feature network
@@ -230,7 +228,7 @@ REFINE_SELECT_DIVISOR = 3   # the choice between regularized and plain runs 1/3 
                             # measured)
 
 
-def refine_config(iterations: int = REFINE_ITERATIONS, clamps: M.Clamps = M.PAPER_CLAMPS, *,
+def refine_config(iterations: int = REFINE_ITERATIONS, clamps: Clamps = PAPER_CLAMPS, *,
                   prior_weight: float = REFINE_PRIOR_WEIGHT,
                   coverage_weight: float = REFINE_COVERAGE_WEIGHT,
                   coverage_sigma: float = REFINE_COVERAGE_SIGMA,

@@ -10,13 +10,21 @@ import numpy as np
 import torch
 from torch import nn
 
-from mgan_runtime import maps as M
 from mgan_runtime.errors import MganError
+from mgan_runtime.maps import check_maps
 
 from ..latents import LatentCode, mean_latent
 from ..render import clamp_maps
 from .config import Callback, EmbedConfig, EmbedResult
-from .engine import _FrozenModule, _LatentRows, _optimize, _synth, _t, decode_latent, generator_copy
+from .engine import (
+    FrozenModule,
+    LatentRows,
+    decode_latent,
+    float_tensor,
+    generator_copy,
+    optimize,
+    synthesize,
+)
 from .loss import map_images, map_rmse
 
 log = logging.getLogger(__name__)
@@ -56,19 +64,19 @@ def embed_maps(
     cfg = config
     dev = next(G.parameters()).device
     res = G.config.resolution
-    target_np = M.check_maps(maps).reshape(9, *np.shape(maps)[-2:])
+    target_np = check_maps(maps).reshape(9, *np.shape(maps)[-2:])
     if target_np.shape[1:] != (res, res):
         raise MganError(f"embed: the maps are {target_np.shape[2]}x{target_np.shape[1]} but the "
                         f"generator makes {res}x{res} (resize them first)")
-    target = clamp_maps(_t(target_np, dev)[None], cfg.clamps)
+    target = clamp_maps(float_tensor(target_np, dev)[None], cfg.clamps)
     target_imgs = [x.detach() for x in map_images(target)]
     code = start or mean_latent(G, cfg.seed)
     Gx = generator_copy(G, cfg.precision, cfg.channels_last)
     results = []
-    with _FrozenModule(G):
+    with FrozenModule(G):
         for space in cfg.spaces:
             t0 = time.perf_counter()
-            rows = _LatentRows([space], code.w_plus.to(dev), [n.to(dev) for n in code.noise],
+            rows = LatentRows([space], code.w_plus.to(dev), [n.to(dev) for n in code.noise],
                                optimizer=cfg.optimizer, lr=cfg.lr, betas=(0.9, 0.999), eps=1e-8,
                                device=dev, space="w" if space == "w" else "w+")
             if space == "w":
@@ -77,7 +85,7 @@ def embed_maps(
                     rows.w.copy_(code.w_plus.to(dev).mean(1, keepdim=True))
 
             def objective(w_plus, noise, phase, it):
-                m = clamp_maps(_synth(Gx, w_plus, noise, cfg.fused_modconv), cfg.clamps)
+                m = clamp_maps(synthesize(Gx, w_plus, noise, cfg.fused_modconv), cfg.clamps)
                 err = sum((a - b).square().mean(dim=(1, 2, 3))
                           for a, b in zip(map_images(m), target_imgs)) / 4
                 return err, err, torch.zeros_like(err)
@@ -89,7 +97,7 @@ def embed_maps(
                     return callback(it, dict(info, stage=f"embed-{_space}"))
                 return None
 
-            status, it, _, message = _optimize(
+            status, it, _, message = optimize(
                 rows, objective, 0, cfg.iterations, strategy=strategy, latent_steps=cfg.latent_steps,
                 noise_steps=cfg.noise_steps, stage=f"embed-{space}", batched=True, callback=cb,
                 abort=abort, snapshot=None, train_noise=space == "w+n")

@@ -10,8 +10,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from mgan_runtime import maps as M
 from mgan_runtime.latent import noise_name
+from mgan_runtime.maps import PAPER_CLAMPS, Clamps
 
 from ..device import model_copy
 from ..latents import LatentCode
@@ -23,7 +23,8 @@ from .optim import SignAdam, make_optimizer, phase_of
 log = logging.getLogger(__name__)
 
 
-def _aborted(abort) -> bool:
+def aborted(abort) -> bool:
+    """Is the abort flag set? ``abort``: None, a ``threading.Event`` or a callable."""
     if abort is None:
         return False
     if hasattr(abort, "is_set"):
@@ -31,7 +32,7 @@ def _aborted(abort) -> bool:
     return bool(abort())
 
 
-class _FrozenModule:
+class FrozenModule:
     """Context: a module's parameters do not require grad inside (restored on exit)."""
 
     def __init__(self, module: nn.Module | None):
@@ -51,11 +52,12 @@ class _FrozenModule:
         return False
 
 
-def _t(x, device) -> torch.Tensor:
+def float_tensor(x, device) -> torch.Tensor:
+    """``x`` (an array or a tensor) as a float32 tensor on ``device``."""
     return torch.as_tensor(np.asarray(x), dtype=torch.float32, device=device)
 
 
-class _LatentRows:
+class LatentRows:
     """``S`` latents being optimized: leaf W+ (or W) and noise tensors, their optimizer, bests
     and histories. ``space`` "w" stores one row of w broadcast to every W+ row."""
 
@@ -114,9 +116,9 @@ class _LatentRows:
         return LatentCode(self.best_w[s:s + 1].detach().cpu().clone(),
                           [b[s:s + 1].detach().cpu().clone() for b in self.best_noise], self.names[s])
 
-    def select(self, k: int) -> _LatentRows:
+    def select(self, k: int) -> LatentRows:
         """A one-row copy of row ``k`` with its optimizer state, bests and history."""
-        new = _LatentRows.__new__(_LatentRows)
+        new = LatentRows.__new__(LatentRows)
         new.names = [self.names[k]]
         new.space, new.num_ws, new.kind = self.space, self.num_ws, self.kind
         new.w = self.w.detach()[k:k + 1].clone().requires_grad_(True)
@@ -167,7 +169,8 @@ class _LatentRows:
                 self.opt.state[p] = st
 
 
-def _state_of(rows: _LatentRows, iteration, stage, selection, config) -> FitState:
+def fit_state_of(rows: LatentRows, iteration, stage, selection, config) -> FitState:
+    """A :class:`FitState` snapshot (numpy copies) of ``rows`` before ``iteration``."""
     return FitState(
         iteration=int(iteration), stage=stage, rows=list(rows.names),
         w_plus=rows.w_plus().detach().cpu().numpy().copy(),
@@ -180,15 +183,16 @@ def _state_of(rows: _LatentRows, iteration, stage, selection, config) -> FitStat
         selection=dict(selection), config=dict(config))
 
 
-def _rows_from_state(state: FitState, config: FitConfig, device) -> _LatentRows:
-    rows = _LatentRows(state.rows, _t(state.w_plus, device), [_t(n, device) for n in state.noise],
-                       optimizer=config.optimizer, lr=config.lr, betas=config.betas,
-                       eps=config.eps, device=device)
+def rows_from_state(state: FitState, config: FitConfig, device) -> LatentRows:
+    """The :class:`LatentRows` of a :class:`FitState` (its optimizer state, bests, histories)."""
+    rows = LatentRows(state.rows, float_tensor(state.w_plus, device),
+                      [float_tensor(n, device) for n in state.noise], optimizer=config.optimizer,
+                      lr=config.lr, betas=config.betas, eps=config.eps, device=device)
     rows.load_optimizer_state(state.optimizer)
     with torch.no_grad():
-        rows.best_w.copy_(_t(state.best_w_plus, device))
+        rows.best_w.copy_(float_tensor(state.best_w_plus, device))
         for b, n in zip(rows.best_noise, state.best_noise):
-            b.copy_(_t(n, device))
+            b.copy_(float_tensor(n, device))
     rows.best_loss = [float(x) for x in state.best_loss]
     rows.best_it = [int(x) for x in state.best_iteration]
     rows.history = [{k: list(v) for k, v in h.items()} for h in state.history]
@@ -199,12 +203,18 @@ def _is_oom(exc: BaseException) -> bool:
     return isinstance(exc, torch.OutOfMemoryError) or "out of memory" in str(exc).lower()
 
 
-def _optimize(rows: _LatentRows, objective, start: int, stop: int, *, strategy, latent_steps,
+def optimize(rows: LatentRows, objective, start: int, stop: int, *, strategy, latent_steps,
               noise_steps, stage, batched, callback, abort, snapshot, train_noise=True):
-    """Run iterations ``start … stop-1``. Returns ``(status, next_iteration, batched, message)``."""
+    """Run iterations ``start … stop-1`` of ``objective(w_plus, noise, phase, iteration)``
+    (returning ``(total, pixel, feature)``, each ``[S]``) on ``rows``: one optimizer step each,
+    the bests and histories recorded, ``callback(iteration, info)`` after each.
+
+    Returns:
+        ``(status, next_iteration, batched, message)``; status "done", "stopped" or "nan".
+    """
     it = start
     while it < stop:
-        if _aborted(abort):
+        if aborted(abort):
             return "stopped", it, batched, "stopped by the abort flag"
         phase = phase_of(strategy, it, latent_steps, noise_steps)
         rows.set_phase(phase, train_noise)
@@ -266,14 +276,14 @@ def generator_copy(G: nn.Module, precision: str, channels_last: bool) -> nn.Modu
     return precompute_weights(Gx) if Gx is not G else Gx
 
 
-def _synth(G, w_plus, noise, fused):
+def synthesize(G, w_plus, noise, fused):
     """The maps of ``w_plus [S, num_ws, w_dim]`` (float32). Several rows on a CPU copy with the
     one-sample path (:func:`generator_copy`) are synthesized one at a time: that path is faster
     than the general form at batch S, and the rest of the loss still sees the batch."""
     dt = next(G.parameters()).dtype
     if (w_plus.shape[0] > 1 and not fused and w_plus.device.type == "cpu"
             and G.synthesis.layers[0].one_sample_ready):
-        return torch.cat([_synth(G, w_plus[s:s + 1], [n[s:s + 1] if n.shape[0] > 1 else n
+        return torch.cat([synthesize(G, w_plus[s:s + 1], [n[s:s + 1] if n.shape[0] > 1 else n
                                                       for n in noise], fused)
                           for s in range(w_plus.shape[0])])
     maps = G.synthesis(w_plus.to(dt), [n.to(dt) for n in noise], fused_modconv=fused)
@@ -281,7 +291,7 @@ def _synth(G, w_plus, noise, fused):
 
 
 @torch.no_grad()
-def decode_latent(G: nn.Module, latent: LatentCode, clamps: M.Clamps = M.PAPER_CLAMPS,
+def decode_latent(G: nn.Module, latent: LatentCode, clamps: Clamps = PAPER_CLAMPS,
                   fused_modconv: bool = False) -> np.ndarray:
     """The clamped maps ``[9, R, R]`` of a latent (float32)."""
     dev = next(G.parameters()).device

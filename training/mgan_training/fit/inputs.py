@@ -9,6 +9,8 @@ from mgan_runtime.capture import find_capture_json
 from mgan_runtime.cliutil import parse_index_list
 from mgan_runtime.errors import CaptureError, ModelError
 
+from ..train.outputs import snapshot_kimg
+
 DEFAULT_MODEL = Path("models") / "default"
 
 
@@ -47,13 +49,26 @@ def capture_name(path: Path) -> str:
     return (path.parent if path.is_file() else path).resolve().name
 
 
-def select_views(num: int, views: str | None, holdout: str | None, where: str) -> tuple[list, list]:
-    """Fitted and held-out view indices of a capture with ``num`` images (see module docstring)."""
+def select_views(num: int, views: str | Sequence[int] | None,
+                 holdout: str | Sequence[int] | None, where: str,
+                 labels: tuple[str, str] = ("--views", "--holdout")) -> tuple[list, list]:
+    """Fitted and held-out view indices of a capture with ``num`` images (see module docstring).
+
+    Args:
+        num: images in the capture.
+        views: the fitted views, ``"0-6"`` or indices (None or empty: all not held out).
+        holdout: the views only evaluated, ``"7,8"`` or indices (None or empty: none).
+        where: the capture, named in errors.
+        labels: the names of ``views`` and ``holdout`` in errors.
+
+    Returns:
+        ``(fitted, held out)`` lists of indices.
+    """
     if num > MAX_VIEWS:
         raise CaptureError(f"{where}: {num} images; at most {MAX_VIEWS} views are supported")
-    hold = parse_index_list(holdout, "--holdout") if holdout else []
-    fit = parse_index_list(views, "--views") if views else [i for i in range(num) if i not in hold]
-    for label, idx in (("--views", fit), ("--holdout", hold)):
+    hold = _indices(holdout, labels[1]) if holdout else []
+    fit = _indices(views, labels[0]) if views else [i for i in range(num) if i not in hold]
+    for label, idx in zip(labels, (fit, hold)):
         bad = [i for i in idx if not 0 <= i < num]
         if bad:
             raise CaptureError(f"{where}: {label} indices {bad} out of range: the capture has "
@@ -67,6 +82,12 @@ def select_views(num: int, views: str | None, holdout: str | None, where: str) -
         raise CaptureError(f"{where}: the holdout leaves no view to fit ({num} image"
                            f"{'s' if num != 1 else ''}, holdout {hold})")
     return fit, hold
+
+
+def _indices(value: str | Sequence[int], label: str) -> list[int]:
+    if isinstance(value, str):
+        return parse_index_list(value, label)
+    return [int(i) for i in value]
 
 
 TRAINING_STATE = "training-state.pt"   # an unfinished run's state (scripts/train_default.sh)
@@ -100,7 +121,6 @@ def resolve_model_path(arg: str | None) -> Path:
     for name in ("model.pt", "checkpoint.pt", "latest.pt"):
         if (path / name).is_file():
             return path / name
-    from ..train import snapshot_kimg
     snaps = sorted((k, p.name, p) for p in path.glob("network-snapshot-*.pt")
                    if (k := snapshot_kimg(p)) is not None)   # by kimg, not by name
     if snaps:

@@ -22,14 +22,14 @@ from ..render import clamp_maps
 from .config import INITS, Callback, EmbedConfig, FitConfig, FitResult, FitState, Views
 from .embed import embed_maps
 from .engine import (
-    _FrozenModule,
-    _LatentRows,
-    _optimize,
-    _rows_from_state,
-    _state_of,
-    _synth,
+    FrozenModule,
+    LatentRows,
     decode_latent,
+    fit_state_of,
     generator_copy,
+    optimize,
+    rows_from_state,
+    synthesize,
 )
 from .loss import FitLoss, coverage_prior, highlight_coverage, render_views
 from .optim import choose_start, layer_weights_of
@@ -56,7 +56,7 @@ def precision_probe(G: nn.Module, extractor: nn.Module | None, device: torch.dev
         for k in range(repeats + 1):
             t0 = time.perf_counter()
             w = code.w_plus.to(device).requires_grad_(True)
-            img = (_synth(Gx, w, noise, False)[:, :3].clamp(-1, 1) + 1) * 0.5
+            img = (synthesize(Gx, w, noise, False)[:, :3].clamp(-1, 1) + 1) * 0.5
             img = img.repeat(views, 1, 1, 1)
             if Ex is not None:
                 x = img.to(precision_dtype(precision))
@@ -151,46 +151,16 @@ def fit_latent(
     """
     device = views.images.device
     cfg = config
-    loss_fn = FitLoss(views, extractor, cfg.pixel_weight, cfg.feature_weight, cfg.precision,
-                      cfg.channels_last, feature_views=cfg.feature_views)
-    Gx = generator_copy(G, cfg.precision, cfg.channels_last)
-
-    coverage = highlight_coverage(views, cfg.coverage_sigma) if cfg.coverage_weight > 0 else None
-
-    def objective(w_plus, noise, phase, it):
-        maps = _synth(Gx, w_plus, noise, cfg.fused_modconv)
-        total, pixel, feature = loss_fn(render_views(maps, views, cfg.clamps),
-                                        layer_weights_of(cfg, phase), it)
-        if coverage is not None:
-            total = total + cfg.coverage_weight * coverage_prior(clamp_maps(maps, cfg.clamps), coverage)
-        return total, pixel, feature
-
-    if resume is not None:
-        _check_resume(resume, cfg)
-        rows = _rows_from_state(resume, cfg, device)
-        start_it, stage, selection = resume.iteration, resume.stage, dict(resume.selection)
-    else:
-        if starts is None:
-            names = INITS[1:] if cfg.init == "auto" else (cfg.init,)
-            starts = initial_latents(G, None, names=names, seed=cfg.seed)
-        if not starts:
-            raise MganError("fit_latent: no starting latent")
-        names = list(starts)
-        rows = _LatentRows(names, torch.cat([starts[n].w_plus for n in names]),
-                           [torch.cat(z) for z in zip(*(starts[n].noise for n in names))],
-                           optimizer=cfg.optimizer, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps,
-                           device=device)
-        start_it, selection = 0, {}
-        stage = "select" if len(names) > 1 else "fit"
+    objective = _objective(G, views, cfg, extractor)
+    rows, start_it, stage, selection = _start_rows(G, cfg, device, starts, resume)
     n_sel = min(cfg.select_iterations, cfg.iterations)
-    state_box = {"rows": rows, "stage": stage, "it": start_it}
+    box = {"rows": rows, "stage": stage, "it": start_it, "selection": selection}
 
     def snapshot():
-        r = state_box["rows"]
-        return _state_of(r, state_box["it"], state_box["stage"], selection, cfg.to_dict())
+        return fit_state_of(box["rows"], box["it"], box["stage"], box["selection"], cfg.to_dict())
 
     def cb(it, info):
-        state_box["it"] = it + 1
+        box["it"] = it + 1
         return callback(it, info) if callback is not None else None
 
     common = dict(strategy=cfg.strategy, latent_steps=cfg.latent_steps, noise_steps=cfg.noise_steps,
@@ -198,28 +168,75 @@ def fit_latent(
     t0 = time.perf_counter()
     batched = cfg.batch_starts if cfg.batch_starts is not None else device.type == "cuda"
     status, it, message = "done", start_it, ""
-    with _FrozenModule(G):
+    with FrozenModule(G):
         if stage == "select":
-            status, it, batched, message = _optimize(rows, objective, it, n_sel, stage="select",
-                                                     batched=batched, **common)
-            state_box["it"] = it
+            status, it, batched, message = optimize(rows, objective, it, n_sel, stage="select",
+                                                    batched=batched, **common)
+            box["it"] = it
             if status == "done":
-                chosen, scores = choose_start({n: h["pixel"] for n, h in zip(rows.names, rows.history)},
-                                              cfg.select_window)
-                selection = {"iterations": n_sel, "window": cfg.select_window,
-                             "smoothed_pixel_mse": scores, "chosen": chosen,
-                             "batched": bool(batched and rows.size > 1)}
-                log.info("start selection after %d iterations: %s -> %s", n_sel,
-                         ", ".join(f"{k} {v:.5g}" for k, v in scores.items()), chosen)
-                rows = rows.select(rows.names.index(chosen))
+                rows, selection = _select_start(rows, cfg, n_sel, batched)
                 stage = "fit"
-                state_box.update(rows=rows, stage=stage)
+                box.update(rows=rows, stage=stage, selection=selection)
         if status == "done" and stage == "fit":
-            status, it, _, message = _optimize(rows, objective, it, cfg.iterations, stage="fit",
-                                               batched=True, **common)
-            state_box["it"] = it
+            status, it, _, message = optimize(rows, objective, it, cfg.iterations, stage="fit",
+                                              batched=True, **common)
+            box["it"] = it
     seconds = time.perf_counter() - t0
-    ran = it - start_it
+    return _result(G, rows, cfg, status, message, it, it - start_it, seconds, stage, selection)
+
+
+def _objective(G: nn.Module, views: Views, cfg: FitConfig, extractor: nn.Module | None):
+    """``objective(w_plus, noise, phase, iteration) -> (total, pixel, feature)`` of the fit."""
+    loss_fn = FitLoss(views, extractor, cfg.pixel_weight, cfg.feature_weight, cfg.precision,
+                      cfg.channels_last, feature_views=cfg.feature_views)
+    Gx = generator_copy(G, cfg.precision, cfg.channels_last)
+    coverage = highlight_coverage(views, cfg.coverage_sigma) if cfg.coverage_weight > 0 else None
+
+    def objective(w_plus, noise, phase, it):
+        maps = synthesize(Gx, w_plus, noise, cfg.fused_modconv)
+        total, pixel, feature = loss_fn(render_views(maps, views, cfg.clamps),
+                                        layer_weights_of(cfg, phase), it)
+        if coverage is not None:
+            total = total + cfg.coverage_weight * coverage_prior(clamp_maps(maps, cfg.clamps),
+                                                                 coverage)
+        return total, pixel, feature
+
+    return objective
+
+
+def _start_rows(G: nn.Module, cfg: FitConfig, device, starts, resume: FitState | None):
+    """``(rows, first iteration, stage, selection)``: of a resumed state, or of the starts."""
+    if resume is not None:
+        check_resume(resume, cfg)
+        rows = rows_from_state(resume, cfg, device)
+        return rows, resume.iteration, resume.stage, dict(resume.selection)
+    if starts is None:
+        names = INITS[1:] if cfg.init == "auto" else (cfg.init,)
+        starts = initial_latents(G, None, names=names, seed=cfg.seed)
+    if not starts:
+        raise MganError("fit_latent: no starting latent")
+    names = list(starts)
+    rows = LatentRows(names, torch.cat([starts[n].w_plus for n in names]),
+                      [torch.cat(z) for z in zip(*(starts[n].noise for n in names))],
+                      optimizer=cfg.optimizer, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps,
+                      device=device)
+    return rows, 0, "select" if len(names) > 1 else "fit", {}
+
+
+def _select_start(rows: LatentRows, cfg: FitConfig, n_sel: int, batched: bool):
+    """After the warm-up: the row of the chosen start (:func:`choose_start`) and the choice."""
+    chosen, scores = choose_start({n: h["pixel"] for n, h in zip(rows.names, rows.history)},
+                                  cfg.select_window)
+    selection = {"iterations": n_sel, "window": cfg.select_window,
+                 "smoothed_pixel_mse": scores, "chosen": chosen,
+                 "batched": bool(batched and rows.size > 1)}
+    log.info("start selection after %d iterations: %s -> %s", n_sel,
+             ", ".join(f"{k} {v:.5g}" for k, v in scores.items()), chosen)
+    return rows.select(rows.names.index(chosen)), selection
+
+
+def _result(G, rows: LatentRows, cfg: FitConfig, status, message, it, ran, seconds, stage,
+            selection) -> FitResult:
     # the row to report: the chosen one, or (stopped during the warm-up) the best so far
     k = int(np.argmin(rows.best_loss)) if rows.size > 1 else 0
     if not math.isfinite(rows.best_loss[k]):  # nothing evaluated: the start itself
@@ -228,9 +245,10 @@ def fit_latent(
     else:
         code = rows.best_code(k)
     maps = decode_latent(G, code, cfg.clamps, cfg.fused_modconv)
-    state = _state_of(rows, it, stage, selection, cfg.to_dict())
+    state = fit_state_of(rows, it, stage, selection, cfg.to_dict())
     if status == "done":
-        message = f"{it} iterations, best pixel MSE {rows.best_loss[k]:.6g} at iteration {rows.best_it[k]}"
+        message = (f"{it} iterations, best pixel MSE {rows.best_loss[k]:.6g} at iteration "
+                   f"{rows.best_it[k]}")
     log.info("fit_latent: %s (%.1f s, %.3f s/iteration)", message, seconds, seconds / max(ran, 1))
     return FitResult(latent=code, maps=maps, history=rows.history[k], best_loss=rows.best_loss[k],
                      best_iteration=rows.best_it[k], start=rows.names[k], selection=selection,
@@ -241,7 +259,10 @@ def fit_latent(
 _PERF_FIELDS = ("iterations", "precision", "fused_modconv", "channels_last", "batch_starts")
 
 
-def _check_resume(state: FitState, config: FitConfig) -> None:
+def check_resume(state: FitState, config: FitConfig) -> None:
+    """Refuse (:class:`MganError`) to resume ``state`` with a ``config`` that differs from its
+    own in anything but the iterations and the performance fields; a field added after the
+    state was saved counts as its default."""
     mine = config.to_dict()
     # a field added after the state was saved counts as its default (older states resume)
     defaults = FitConfig().to_dict()

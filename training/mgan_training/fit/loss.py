@@ -8,9 +8,18 @@ import numpy as np
 import torch
 from torch import nn
 
-from mgan_runtime import maps as M
 from mgan_runtime.fileio import resize
 from mgan_runtime.mapio import maps_to_images
+from mgan_runtime.maps import (
+    ALBEDO,
+    MAP_NAMES,
+    NORMAL,
+    PAPER_CLAMPS,
+    ROUGHNESS,
+    SPECULAR,
+    Clamps,
+    check_maps,
+)
 
 from ..device import (
     model_copy,
@@ -25,17 +34,17 @@ from ..vgg import (
     conv_relu_input_grad,
     fused_conv_relu,
 )
-from .config import MAP_NAMES, Views
-from .engine import _t
+from .config import Views
+from .engine import float_tensor
 
 
 def map_images(maps: torch.Tensor) -> list[torch.Tensor]:
     """The four encoded map images of ``[S, 9, H, W]`` maps (already clamped), each ``[S, 3, H, W]``
     in [0, 1]: albedo, normal ``(n + 1) / 2``, roughness (grey, 3 channels), specular."""
     enc = (maps + 1) * 0.5
-    n = normal_from_xy(maps[:, M.NORMAL])
-    return [enc[:, M.ALBEDO], (n + 1) * 0.5, enc[:, M.ROUGHNESS].expand(-1, 3, -1, -1),
-            enc[:, M.SPECULAR]]
+    n = normal_from_xy(maps[:, NORMAL])
+    return [enc[:, ALBEDO], (n + 1) * 0.5, enc[:, ROUGHNESS].expand(-1, 3, -1, -1),
+            enc[:, SPECULAR]]
 
 
 def map_rmse(pred: np.ndarray, target: np.ndarray) -> dict:
@@ -47,8 +56,8 @@ def map_rmse(pred: np.ndarray, target: np.ndarray) -> dict:
     Returns:
         ``{"albedo", "normal", "roughness", "specular", "mean"}`` (mean of the four).
     """
-    pred = M.check_maps(pred, "predicted maps").reshape(9, *np.shape(pred)[-2:])
-    target = M.check_maps(target, "target maps").reshape(9, *np.shape(target)[-2:])
+    pred = check_maps(pred, "predicted maps").reshape(9, *np.shape(pred)[-2:])
+    target = check_maps(target, "target maps").reshape(9, *np.shape(target)[-2:])
     if pred.shape != target.shape:
         pred = np.clip(resize(pred, target.shape[1:]), -1, 1)
     a, b = maps_to_images(pred), maps_to_images(target)
@@ -59,13 +68,13 @@ def map_rmse(pred: np.ndarray, target: np.ndarray) -> dict:
 
 def upsample_maps(maps: np.ndarray, resolution: int) -> np.ndarray:
     """Resize maps ``[9, H, W]`` to ``[9, R, R]`` (Lanczos, as the newer code), clipped to [-1, 1]."""
-    maps = M.check_maps(maps).reshape(9, *np.shape(maps)[-2:])
+    maps = check_maps(maps).reshape(9, *np.shape(maps)[-2:])
     if maps.shape[1] == resolution and maps.shape[2] == resolution:
         return maps.copy()
     return np.clip(resize(maps, (resolution, resolution)), -1.0, 1.0).astype(np.float32)
 
 
-def render_views(maps: torch.Tensor, views: Views, clamps: M.Clamps) -> torch.Tensor:
+def render_views(maps: torch.Tensor, views: Views, clamps: Clamps) -> torch.Tensor:
     """Render ``S`` materials ``[S, 9, R, R]`` at every view: ``[S * V, 3, R, R]`` (start-major)."""
     # each material broadcast over the views (decoding S·V repeated maps cost V times more)
     g = views.geometry(1)
@@ -339,7 +348,7 @@ def coverage_prior(maps: torch.Tensor, coverage: torch.Tensor,
     the mean of all (a pseudo-count of ``GROUP_PSEUDO_PIXELS`` fully covered pixels).
     """
     w = coverage
-    spec = maps[:, M.ROUGHNESS.start:M.SPECULAR.stop]             # roughness, specular: 4 channels
+    spec = maps[:, ROUGHNESS.start:SPECULAR.stop]             # roughness, specular: 4 channels
     mean = ((spec * w).sum(dim=(2, 3), keepdim=True) / w.sum().clamp(min=1e-6)).detach()
     if groups is not None:
         g = groups.to(spec.dtype)                                  # [1, K, R, R]
@@ -359,7 +368,7 @@ def albedo_groups(maps: torch.Tensor, k: int, seed: int = 0, iterations: int = 2
     albedo: k-means (k-means++ start, ``seed``) in the albedo's [-1, 1] units. Pixels of one
     material in a multi-material sample (the tiles and grout of a mosaic) fall into one group,
     so :func:`coverage_prior` can give each its own specular behaviour."""
-    a = maps[0, M.ALBEDO].reshape(3, -1).T.float()                 # [P, 3]
+    a = maps[0, ALBEDO].reshape(3, -1).T.float()                 # [P, 3]
     n = a.shape[0]
     k = max(1, min(int(k), n))
     gen = torch.Generator(device="cpu").manual_seed(int(seed))
@@ -383,13 +392,13 @@ def albedo_groups(maps: torch.Tensor, k: int, seed: int = 0, iterations: int = 2
 
 
 @torch.no_grad()
-def views_mse(maps: torch.Tensor, views: Views, clamps: M.Clamps = M.PAPER_CLAMPS) -> float:
+def views_mse(maps: torch.Tensor, views: Views, clamps: Clamps = PAPER_CLAMPS) -> float:
     """Pixel MSE (gamma space) of maps ``[1, 9, R, R]`` (a tensor on the views' device) rendered
     at ``views``."""
     return float((render_views(maps, views, clamps) - views.images).square().mean())
 
 
-def image_loss(maps: np.ndarray, views: Views, clamps: M.Clamps = M.PAPER_CLAMPS) -> float:
+def image_loss(maps: np.ndarray, views: Views, clamps: Clamps = PAPER_CLAMPS) -> float:
     """Pixel MSE (gamma space) of maps ``[9, R, R]`` rendered at ``views``."""
-    m = _t(M.check_maps(maps).reshape(1, 9, *np.shape(maps)[-2:]), views.images.device)
+    m = float_tensor(check_maps(maps).reshape(1, 9, *np.shape(maps)[-2:]), views.images.device)
     return views_mse(m, views, clamps)

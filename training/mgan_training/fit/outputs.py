@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from mgan_runtime.capture import Capture
+from mgan_runtime.figures import fit_summary
 from mgan_runtime.mapio import maps_to_images, save_maps
 from mgan_runtime.preview import view_metrics
 from mgan_runtime.render import render_flash as np_render
@@ -19,7 +20,6 @@ def summary_image(maps: np.ndarray, photos: np.ndarray, renders: np.ndarray, hel
     """Named maps and the loss plot (axes, ticks), then rows "photos" / "renders" of every view
     with view names; held-out renders tagged "held out" in the picture and framed:
     float32 ``[3, H, W]`` (:func:`mgan_runtime.figures.fit_summary`)."""
-    from mgan_runtime.figures import fit_summary
     return fit_summary(maps_to_images(maps), photos, renders, held, loss, names=names,
                        per_row=per_row)
 

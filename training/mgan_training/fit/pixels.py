@@ -10,11 +10,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from mgan_runtime import maps as M
 from mgan_runtime.errors import MganError
+from mgan_runtime.maps import check_maps
 
 from .config import REFINE_SELECT_DIVISOR, Callback, PixelFitConfig, PixelFitResult, Views
-from .engine import _aborted, _t
+from .engine import aborted, float_tensor
 from .loss import (
     FitLoss,
     albedo_groups,
@@ -84,83 +84,36 @@ def fit_pixels(
     """
     cfg = config
     dev = views.images.device
-    res = views.resolution
-    start = pixel_start(res, cfg.init, cfg.seed) if init_maps is None else \
-        M.check_maps(init_maps).reshape(9, *np.shape(init_maps)[-2:])
-    if start.shape[1:] != (res, res):
-        raise MganError(f"per-pixel fit: the maps are {start.shape[2]}x{start.shape[1]} but the "
-                        f"photos are {res}x{res}")
-    if validation is not None and validation.resolution != res:
-        raise MganError(f"per-pixel fit: the validation photos are {validation.resolution} px, "
-                        f"the fitted ones {res} px")
-    lo, hi = (torch.as_tensor(b, device=dev).reshape(1, 9, 1, 1) for b in cfg.clamps.bounds())
-    x0 = torch.maximum(torch.minimum(_t(start, dev)[None], hi), lo)
-    scale = int(cfg.residual_scale)
-    if scale == 1:
-        x = x0.clone().requires_grad_(True)
-
-        def current():
-            return x
-    else:
-        coarse = max(1, -(-res // scale))
-        x = torch.zeros((1, 9, coarse, coarse), device=dev, requires_grad=True)
-
-        def current():
-            up = torch.nn.functional.interpolate(x, size=(res, res), mode="bilinear",
-                                                 align_corners=False)
-            return torch.maximum(torch.minimum(x0 + up, hi), lo)
-    opt = torch.optim.Adam([x], lr=cfg.lr, betas=tuple(cfg.betas))
+    start = _start_maps(init_maps, cfg, views, validation)
+    var = _MapVariable(float_tensor(start, dev)[None], cfg.clamps, int(cfg.residual_scale))
+    opt = torch.optim.Adam([var.x], lr=cfg.lr, betas=tuple(cfg.betas))
     loss_fn = FitLoss(views, extractor, cfg.pixel_weight, cfg.feature_weight, cfg.precision,
                       cfg.channels_last)
-    prior_w = float(cfg.prior_weight)
-    cover_w = float(cfg.coverage_weight)
-    coverage = highlight_coverage(views, cfg.coverage_sigma) if cover_w > 0 else None
-    groups = albedo_groups(x0, cfg.coverage_groups, cfg.seed) \
-        if coverage is not None and cfg.coverage_groups > 1 else None
-    best, best_loss, best_it, best_obj = x0.clone(), math.inf, -1, math.inf
-    val = None
-    if validation is not None:
-        val = {"views": list(validation.names), "history": [], "best_mse": math.inf,
-               "best_iteration": -1}
-
-    def validate(it: int, maps: torch.Tensor) -> bool:
-        """Record the validation MSE of ``maps`` (after ``it`` steps); keep them if it is the
-        lowest so far (returns True then)."""
-        v = views_mse(maps.detach(), validation, cfg.clamps)
-        val["history"].append([it, v])
-        val.setdefault("start_mse", v)
-        if v < val["best_mse"]:
-            val["best_mse"], val["best_iteration"] = v, it
-            best.copy_(maps.detach())
-            return True
-        return False
-
+    regularizer = _Regularizer(var.x0, views, cfg)
+    best, best_loss, best_it, best_obj = var.x0.clone(), math.inf, -1, math.inf
+    val = _Validation(validation, cfg.clamps, best) if validation is not None else None
     hist = {"loss": [], "pixel": [], "feature": []}
     status, message = "done", ""
     t0 = time.perf_counter()
     it = 0
     for it in range(cfg.iterations):
-        if _aborted(abort):
+        if aborted(abort):
             status, message = "stopped", "stopped by the abort flag"
             break
-        maps = current()
+        maps = var.maps()
         if val is not None and it % cfg.validation_every == 0:
-            if not validate(it, maps) and cfg.patience and \
-                    it - val["best_iteration"] >= cfg.patience:
+            if not val.check(it, maps) and cfg.patience and \
+                    it - val.info["best_iteration"] >= cfg.patience:
                 message = (f"stopped early at iteration {it}: the validation MSE was last "
-                           f"better at iteration {val['best_iteration']}")
+                           f"better at iteration {val.info['best_iteration']}")
                 break
         total, pixel, feature = loss_fn(render_views(maps, views, cfg.clamps), cfg.layer_weights)
-        reg = torch.zeros_like(pixel)
-        if prior_w > 0:
-            reg = reg + prior_w * (maps - x0).square().mean()
-        if coverage is not None:
-            reg = reg + cover_w * coverage_prior(maps, coverage, groups)
+        reg = regularizer(maps, pixel)
         total = total + reg
         stats = torch.cat([total, pixel, feature, reg]).detach().double().cpu().numpy()  # one sync
         if not np.isfinite(stats[0]):
             status = "nan"
-            kept = val["best_iteration"] if val is not None else best_it
+            kept = val.info["best_iteration"] if val is not None else best_it
             message = (f"the loss became {stats[0]} at iteration {it}; kept the best "
                        f"maps (iteration {kept})")
             break
@@ -178,9 +131,7 @@ def fit_pixels(
         opt.zero_grad(set_to_none=True)
         total.sum().backward()
         opt.step()
-        if scale == 1:
-            with torch.no_grad():
-                x.copy_(torch.maximum(torch.minimum(x, hi), lo))
+        var.project()
         if callback is not None and callback(it, {"stage": stage, "loss": [hist["loss"][-1]],
                                                   "pixel": [p], "best_loss": best_loss,
                                                   "iterations": cfg.iterations}):
@@ -191,22 +142,113 @@ def fit_pixels(
         it = cfg.iterations
         if val is not None and status == "done":   # the last iterate is a candidate too
             with torch.no_grad():
-                validate(it, current())
+                val.check(it, var.maps())
     seconds = time.perf_counter() - t0
     ran = len(hist["loss"])
     if val is not None:
         # the kept maps are the validation's choice: report their own pixel MSE on the views
-        best_it = val["best_iteration"]
+        best_it = val.info["best_iteration"]
         best_loss = hist["pixel"][best_it] if 0 <= best_it < ran else image_loss(
             best[0].cpu().numpy(), views, cfg.clamps)
     if status == "done" and not message:
         message = f"{ran} iterations, best pixel MSE {best_loss:.6g} at iteration {best_it}"
         if val is not None:
-            message += f" (chosen by the validation views {', '.join(val['views'])})"
+            message += f" (chosen by the validation views {', '.join(val.info['views'])})"
     return PixelFitResult(maps=best[0].cpu().numpy(), history=hist, best_loss=best_loss,
                           best_iteration=best_it, iterations=ran, seconds=seconds,
                           seconds_per_iteration=seconds / max(ran, 1), status=status,
-                          message=message, validation=val)
+                          message=message, validation=val.info if val is not None else None)
+
+
+def _start_maps(init_maps, cfg: PixelFitConfig, views: Views, validation: Views | None):
+    """The start ``[9, R, R]``: ``init_maps`` or :func:`pixel_start`, checked against the views."""
+    res = views.resolution
+    start = pixel_start(res, cfg.init, cfg.seed) if init_maps is None else \
+        check_maps(init_maps).reshape(9, *np.shape(init_maps)[-2:])
+    if start.shape[1:] != (res, res):
+        raise MganError(f"per-pixel fit: the maps are {start.shape[2]}x{start.shape[1]} but the "
+                        f"photos are {res}x{res}")
+    if validation is not None and validation.resolution != res:
+        raise MganError(f"per-pixel fit: the validation photos are {validation.resolution} px, "
+                        f"the fitted ones {res} px")
+    return start
+
+
+class _MapVariable:
+    """What a per-pixel fit optimizes: the maps ``x`` themselves (projected back into the clamps
+    after every step), or with ``residual_scale`` > 1 a residual ``x`` that many times coarser,
+    upsampled (bilinear) and added to the start maps ``x0``."""
+
+    def __init__(self, start: torch.Tensor, clamps, scale: int):
+        dev = start.device
+        lo, hi = (torch.as_tensor(b, device=dev).reshape(1, 9, 1, 1) for b in clamps.bounds())
+        self.lo, self.hi, self.scale = lo, hi, scale
+        self.x0 = torch.maximum(torch.minimum(start, hi), lo)      # [1, 9, R, R]
+        res = start.shape[-1]
+        if scale == 1:
+            self.x = self.x0.clone().requires_grad_(True)
+        else:
+            coarse = max(1, -(-res // scale))
+            self.x = torch.zeros((1, 9, coarse, coarse), device=dev, requires_grad=True)
+
+    def maps(self) -> torch.Tensor:
+        """The current maps ``[1, 9, R, R]``."""
+        if self.scale == 1:
+            return self.x
+        res = self.x0.shape[-1]
+        up = torch.nn.functional.interpolate(self.x, size=(res, res), mode="bilinear",
+                                             align_corners=False)
+        return torch.maximum(torch.minimum(self.x0 + up, self.hi), self.lo)
+
+    def project(self) -> None:
+        """After a step: the maps back into the clamps (a residual is clamped in :meth:`maps`)."""
+        if self.scale == 1:
+            with torch.no_grad():
+                self.x.copy_(torch.maximum(torch.minimum(self.x, self.hi), self.lo))
+
+
+class _Regularizer:
+    """The refinement's own terms: ``prior_weight`` times the mean squared change from the
+    start, plus ``coverage_weight`` times :func:`coverage_prior` (per albedo group with
+    ``coverage_groups`` > 1)."""
+
+    def __init__(self, x0: torch.Tensor, views: Views, cfg: PixelFitConfig):
+        self.x0 = x0
+        self.prior_w = float(cfg.prior_weight)
+        self.cover_w = float(cfg.coverage_weight)
+        self.coverage = highlight_coverage(views, cfg.coverage_sigma) if self.cover_w > 0 else None
+        self.groups = albedo_groups(x0, cfg.coverage_groups, cfg.seed) \
+            if self.coverage is not None and cfg.coverage_groups > 1 else None
+
+    def __call__(self, maps: torch.Tensor, pixel: torch.Tensor) -> torch.Tensor:
+        reg = torch.zeros_like(pixel)
+        if self.prior_w > 0:
+            reg = reg + self.prior_w * (maps - self.x0).square().mean()
+        if self.coverage is not None:
+            reg = reg + self.cover_w * coverage_prior(maps, self.coverage, self.groups)
+        return reg
+
+
+class _Validation:
+    """The validation views of a refinement: their pixel MSE every few iterations; the maps of
+    the lowest are copied into ``best``. ``info`` is :attr:`PixelFitResult.validation`."""
+
+    def __init__(self, views: Views, clamps, best: torch.Tensor):
+        self.views, self.clamps, self.best = views, clamps, best
+        self.info = {"views": list(views.names), "history": [], "best_mse": math.inf,
+                     "best_iteration": -1}
+
+    def check(self, it: int, maps: torch.Tensor) -> bool:
+        """Record the validation MSE of ``maps`` (after ``it`` steps); keep them if it is the
+        lowest so far (returns True then)."""
+        v = views_mse(maps.detach(), self.views, self.clamps)
+        self.info["history"].append([it, v])
+        self.info.setdefault("start_mse", v)
+        if v < self.info["best_mse"]:
+            self.info["best_mse"], self.info["best_iteration"] = v, it
+            self.best.copy_(maps.detach())
+            return True
+        return False
 
 
 def select_refinement(views: Views, start: np.ndarray, candidates: dict[str, PixelFitConfig],

@@ -13,11 +13,13 @@ from mgan_runtime.errors import MganError
 from mgan_runtime.fileio import atomic_write_bytes
 from mgan_runtime.latent import noise_name
 
+from .config import FitState
+
 STATE_FILE = "fit_state.npz"
 
 
-def load_state(path: Path) -> dict:
-    from .config import FitState
+def load_state(path: Path) -> FitState:
+    """The :class:`FitState` saved in ``path`` (:func:`save_state`)."""
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
@@ -48,7 +50,8 @@ def state_provenance(path: Path) -> dict | None:
         return None
 
 
-def save_state(path: Path, state, provenance: dict | None = None) -> None:
+def save_state(path: Path, state: FitState, provenance: dict | None = None) -> None:
+    """Write ``state`` (and what the fit was made with, ``provenance``) to ``path``, atomically."""
     meta = {"iteration": state.iteration, "stage": state.stage, "rows": state.rows,
             "provenance": provenance,
             "best_loss": [x if math.isfinite(x) else None for x in state.best_loss],

@@ -9,9 +9,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from mgan_runtime import maps as M
-
-from .materials import _dielectric_f0
+from mgan_runtime.maps import srgb_to_linear
 
 
 def normals_from_height(height_cm: np.ndarray, pitch_cm: float, strength: float = 1.0
@@ -79,56 +77,59 @@ def noise_fields(rng: np.random.Generator, size: int, count: int = 1, *, slope: 
     return out
 
 
-def _smoothstep(e0, e1, x):
+def smoothstep(e0, e1, x):
+    """Hermite step from 0 at ``e0`` to 1 at ``e1`` (``3t² - 2t³`` of the clipped ramp)."""
     t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
 
 
-def _blur(img: np.ndarray, sigma_px: float) -> np.ndarray:
+def blur(img: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Gaussian blur with reflected borders (``img`` as is below 0.05 px)."""
     if sigma_px <= 0.05:
         return img
     return cv2.GaussianBlur(img, (0, 0), sigma_px, borderType=cv2.BORDER_REFLECT)
 
 
-def _cavity(h: np.ndarray, sigma_px: float) -> np.ndarray:
+def cavity(h: np.ndarray, sigma_px: float) -> np.ndarray:
     """Local concavity in [-1, 1]-ish: negative in crevices, positive on ridges."""
-    c = h - _blur(h, sigma_px)
+    c = h - blur(h, sigma_px)
     return c / (np.abs(c).max() + 1e-12)
 
 
-def _hsv(rng: np.random.Generator, h, s, v) -> np.ndarray:
+def hsv(rng: np.random.Generator, h, s, v) -> np.ndarray:
     """A random colour, linear RGB float32 ``[3]``; each of h, s, v is a (lo, hi) range."""
     hh = rng.uniform(*h) % 1.0
     rgb = colorsys.hsv_to_rgb(hh, rng.uniform(*s), rng.uniform(*v))
-    return M.srgb_to_linear(np.array(rgb, np.float32))
+    return srgb_to_linear(np.array(rgb, np.float32))
 
 
-def _vary(color: np.ndarray, rng: np.random.Generator, n: int, value: float, tint: float
-          ) -> np.ndarray:
+def vary(color: np.ndarray, rng: np.random.Generator, n: int, value: float, tint: float
+         ) -> np.ndarray:
     """``n`` variations ``[n, 3]`` of a linear colour: brightness +-value, per-channel +-tint."""
     v = 1.0 + value * rng.uniform(-1, 1, (n, 1))
     t = 1.0 + tint * rng.uniform(-1, 1, (n, 3))
     return np.clip(color[None] * v * t, 0.0, 1.0).astype(np.float32)
 
 
-def _lerp(a, b, t):
+def lerp(a, b, t):
+    """``a + (b - a) · t``."""
     return a + (b - a) * t
 
 
-def _chw(color: np.ndarray, field_: np.ndarray) -> np.ndarray:
+def chw(color: np.ndarray, field_: np.ndarray) -> np.ndarray:
     """Colour ``[3]`` times a scalar field ``[S, S]`` -> ``[3, S, S]``."""
     return color.reshape(3, 1, 1) * field_[None]
 
 
-def _coords(size: int, width_cm: float):
+def coords(size: int, width_cm: float):
     """Pixel-centre positions in cm: x ``[1, S]`` along columns, y ``[S, 1]`` along rows."""
     t = ((np.arange(size, dtype=np.float32) + 0.5) / size * width_cm)
     return t[None, :], t[:, None]
 
 
 @dataclass
-class _Layers:
-    """What a family function returns (private working record, linear quantities)."""
+class Layers:
+    """What a family function returns (a working record of linear quantities)."""
 
     albedo: np.ndarray        # [3, S, S] linear diffuse albedo
     height: np.ndarray        # [S, S] cm
@@ -140,7 +141,7 @@ class _Layers:
     params: dict = field(default_factory=dict)
 
 
-def _cell_table(rng, ids_r, ids_c, k):
+def cell_table(rng, ids_r, ids_c, k):
     """Random values ``[..., k]`` per cell of integer ids (rows, columns)."""
     r0, c0 = int(ids_r.min()), int(ids_c.min())
     table = rng.random((int(ids_r.max()) - r0 + 1, int(ids_c.max()) - c0 + 1, k),
@@ -148,13 +149,13 @@ def _cell_table(rng, ids_r, ids_c, k):
     return table[ids_r - r0, ids_c - c0]
 
 
-def _grid(size, width_cm, cell_w, cell_h, row_offsets, warp):
+def grid(size, width_cm, cell_w, cell_h, row_offsets, warp):
     """Running-bond grid: per-pixel distance to the nearest cell edge (cm) and cell ids.
 
     ``row_offsets[row % len]`` is the horizontal shift of each row in cell widths; ``warp`` is
     ``(dx, dy)`` in cm added to the coordinates (irregular laying).
     """
-    x, y = _coords(size, width_cm)
+    x, y = coords(size, width_cm)
     x = x + warp[0]
     y = y + warp[1]
     v = y / np.float32(cell_h)
@@ -168,7 +169,7 @@ def _grid(size, width_cm, cell_w, cell_h, row_offsets, warp):
     return d, row, col, fu, fv
 
 
-def _voronoi(size: int, points: np.ndarray):
+def voronoi(size: int, points: np.ndarray):
     """Labels of the nearest seed ``[S, S]`` int32 and distance (px) to the nearest cell edge.
 
     Args:
@@ -186,12 +187,13 @@ def _voronoi(size: int, points: np.ndarray):
     return labels.astype(np.int32), dist.astype(np.float32)
 
 
-def _label_values(rng, labels, k):
+def label_values(rng, labels, k):
+    """Random values ``[..., k]`` per integer label."""
     table = rng.random((int(labels.max()) + 1, k), dtype=np.float32)
     return table[labels]
 
 
-def _transpose(L: _Layers) -> None:
+def transpose(L: Layers) -> None:
     """Mirror the fields across the diagonal (before normals are derived, so it stays exact)."""
     L.albedo = np.ascontiguousarray(np.swapaxes(L.albedo, -1, -2))
     L.height = np.ascontiguousarray(L.height.T)
@@ -201,28 +203,7 @@ def _transpose(L: _Layers) -> None:
     L.params["transposed"] = True
 
 
-def _noise(rng: np.random.Generator, S: int) -> _Layers:
-    width = rng.uniform(5.0, 60.0)
-    n = noise_fields(rng, S, 4, slope=rng.uniform(0.8, 2.2), fmin=rng.uniform(1.0, 6.0))
-    corr = rng.uniform(-1, 1)
-    t = _smoothstep(-1.5, 1.5, corr * n[0] + (1 - abs(corr)) * n[1])
-    k = int(rng.integers(2, 4))
-    cols = np.stack([_hsv(rng, (0, 1), (0, 0.8), (0.05, 0.9)) for _ in range(k)])
-    pos = t * (k - 1)
-    i0 = np.clip(np.floor(pos).astype(np.int32), 0, k - 2)
-    w = (pos - np.floor(pos))[..., None]
-    w = np.where((pos >= k - 1)[..., None], 1.0, w).astype(np.float32)
-    albedo = np.transpose(cols[i0] * (1 - w) + cols[i0 + 1] * w, (2, 0, 1))
-    height = n[0] * rng.uniform(0.0, 0.05) * width / 10
-    rough = np.clip(rng.uniform(0.2, 0.8) + rng.uniform(-0.3, 0.3) * n[2]
-                    + rng.uniform(-0.2, 0.2) * (t - 0.5), 0.1, 1.0)
-    f0 = _dielectric_f0(rng)
-    spec = np.float32(f0) * (1.0 + 0.1 * np.clip(n[3], -2, 2))
-    return _Layers(albedo.astype(np.float32), height.astype(np.float32), rough,
-                   np.clip(spec, 0.02, 0.06), width, rng.uniform(0.5, 1.5))
-
-
-def _scratch_mask(rng, S, count, direction, spread, max_len):
+def scratch_mask(rng, S, count, direction, spread, max_len):
     """Float ``[S, S]`` mask of anti-aliased random line scratches."""
     canvas = np.zeros((S, S), np.uint8)
     sub = 4                                                     # fixed-point bits of cv2.line

@@ -71,11 +71,13 @@ class Material:
     params: dict = field(default_factory=dict)
 
 
-def _dielectric_f0(rng: np.random.Generator, lo: float = 0.02, hi: float = 0.06) -> float:
+def dielectric_f0(rng: np.random.Generator, lo: float = 0.02, hi: float = 0.06) -> float:
+    """A grey dielectric F0 drawn uniformly in ``[lo, hi]``."""
     return float(rng.uniform(lo, hi))
 
 
-def _metal_f0(rng: np.random.Generator) -> tuple[str, np.ndarray]:
+def metal_f0(rng: np.random.Generator) -> tuple[str, np.ndarray]:
+    """A measured metal (common ones drawn twice as often): its name and a varied F0 ``[3]``."""
     names = list(METAL_F0) + list(_COMMON_METALS)
     name = names[int(rng.integers(len(names)))]
     f0 = np.array(METAL_F0[name], np.float32) * rng.uniform(0.9, 1.02)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mgan_runtime import maps as M
+from mgan_runtime.maps import encode
 
-from .families import _BUILDERS
+from .families import BUILDERS
 from .fields import normals_from_height
 from .materials import FAMILIES, Material
 
@@ -25,19 +25,19 @@ def synthesize_material(family: str, size: int, rng: np.random.Generator) -> Mat
     Raises:
         ValueError: unknown family or size below 16.
     """
-    if family not in _BUILDERS:
+    if family not in BUILDERS:
         raise ValueError(f"unknown procedural family {family!r}; expected one of {FAMILIES}")
     if int(size) != size or size < 16:
         raise ValueError(f"procedural size must be an integer >= 16, found {size}")
     size = int(size)
-    L = _BUILDERS[family](rng, size)
+    L = BUILDERS[family](rng, size)
     f32 = np.float32
     L.albedo, L.height, L.rough = (np.asarray(a, f32) for a in (L.albedo, L.height, L.rough))
     L.spec = np.asarray(L.spec, f32)
     pitch = L.width_cm / size
     normal = normals_from_height(L.height, pitch, L.strength)             # [3, S, S]
     spec = L.spec if L.spec.ndim == 3 else np.broadcast_to(L.spec[None], (3, size, size))
-    maps = M.encode(np.clip(L.albedo, 0.0, 1.0),
+    maps = encode(np.clip(L.albedo, 0.0, 1.0),
                     normal,
                     np.clip(L.rough, 0.0, 1.0)[None],
                     np.clip(spec, 0.0, 1.0))                              # [9, S, S]
@@ -64,7 +64,7 @@ def synthesize(family: str, size: int, rng: np.random.Generator) -> np.ndarray:
 def choose_family(rng: np.random.Generator, families=None) -> str:
     """Draw a family name uniformly from ``families`` (default :data:`FAMILIES`)."""
     fams = tuple(FAMILIES if families is None else families)
-    unknown = [f for f in fams if f not in _BUILDERS]
+    unknown = [f for f in fams if f not in BUILDERS]
     if not fams or unknown:
         raise ValueError(f"procedural families: expected a non-empty subset of {FAMILIES}, "
                          f"found {list(fams)}")

@@ -41,8 +41,6 @@ from .config import (  # noqa: F401
     CONFIGS,
     TRAINING_STATE_VERSION,
     TrainConfig,
-    embed_maps,
-    low_roughness_target,
 )
 from .dataset import (  # noqa: F401
     batch_iterator,

@@ -10,23 +10,11 @@ from dataclasses import dataclass
 from mgan_runtime.errors import MganError
 
 from ..device import PRECISIONS
-from ..latents import embed_latent, low_roughness_maps
 from ..networks import (
     DiscriminatorConfig,
     GeneratorConfig,
     config_from_dict,
 )
-
-# the initial latents moved to .latents; their old names here
-embed_maps = embed_latent
-
-
-low_roughness_target = low_roughness_maps
-
-
-# Phase ids of the counter-based random streams.
-_PHASE_G_MAIN, _PHASE_G_REG, _PHASE_D_MAIN, _STREAM_SAMPLES = 0, 1, 2, 3
-
 
 TRAINING_STATE_VERSION = 1
 

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from mgan_runtime.errors import DataError, MganError
 
+from .. import data
 from .distributed import DistInfo
 
 
@@ -24,7 +25,6 @@ def open_dataset(spec: str, resolution: int, seed: int = 0):
     Raises:
         DataError: unknown spec, missing or empty folder, unreadable or mismatched materials.
     """
-    from .. import data as D
     spec = str(spec).strip()
     try:
         if not spec:
@@ -33,16 +33,16 @@ def open_dataset(spec: str, resolution: int, seed: int = 0):
             parts = [p.strip() for p in spec[4:].split(",") if p.strip()]
             if not parts:
                 raise DataError("dataset mix: expected mix:SPEC,SPEC (for example mix:procedural,DIR)")
-            return D.MixedDataset([open_dataset(p, resolution, seed + 1 + i) for i, p in enumerate(parts)],
+            return data.MixedDataset([open_dataset(p, resolution, seed + 1 + i) for i, p in enumerate(parts)],
                                   seed=seed)
         if spec == "procedural":
-            return D.ProceduralDataset(resolution, seed)
+            return data.ProceduralDataset(resolution, seed)
         if spec.startswith("deschaintre:"):
-            return D.DeschaintreDataset(spec[len("deschaintre:"):], resolution, seed)
+            return data.DeschaintreDataset(spec[len("deschaintre:"):], resolution, seed)
         if not Path(spec).is_dir():
             raise DataError(f"dataset {spec}: not 'procedural', 'deschaintre:DIR', 'mix:A,B' or an "
                             f"existing folder")
-        return D.MapFolderDataset(spec, resolution, seed)
+        return data.MapFolderDataset(spec, resolution, seed)
     except ValueError as e:  # bad resolution or weights
         raise DataError(f"dataset {spec}: {e}") from None
 
@@ -68,14 +68,13 @@ def batch_iterator(dataset, batch_total: int, info: DistInfo, start_step: int = 
     (:class:`mgan_training.data.BatchDataset`), so the stream does not depend on the workers
     and a resumed run reads what the uninterrupted one would have.
     """
-    from .. import data as D
     if batch_total % info.world_size:
         raise MganError(f"batch {batch_total} is not divisible by the {info.world_size} processes")
     per_rank = batch_total // info.world_size
     chunk = 1 << 20
     k = int(start_step)
     while True:
-        loader = D.make_loader(dataset, per_rank, rank=info.rank, world_size=info.world_size,
+        loader = data.make_loader(dataset, per_rank, rank=info.rank, world_size=info.world_size,
                                start_batch=k, num_batches=chunk, num_workers=workers,
                                pin_memory=pin_memory)
         yield from loader

@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import torch
+import torch.distributed as dist
 from torch import nn
 
 from mgan_runtime.errors import MganError
@@ -54,7 +55,6 @@ def init_distributed(device: str | None = None) -> tuple[DistInfo, torch.device]
     if use_cuda:
         torch.cuda.set_device(dev)
     if world > 1:
-        import torch.distributed as dist
         if not dist.is_initialized():
             dist.init_process_group(backend="nccl" if use_cuda else "gloo",
                                     device_id=dev if use_cuda else None)
@@ -63,18 +63,18 @@ def init_distributed(device: str | None = None) -> tuple[DistInfo, torch.device]
     return DistInfo(rank=rank, world_size=world, local_rank=local), dev
 
 
-def _all_reduce_mean(t: torch.Tensor, info: DistInfo) -> torch.Tensor:
+def all_reduce_mean(t: torch.Tensor, info: DistInfo) -> torch.Tensor:
+    """``t`` summed over the ranks and divided by their number, in place (as is, alone)."""
     if info.distributed:
-        import torch.distributed as dist
         dist.all_reduce(t)
         t /= info.world_size
     return t
 
 
-def _broadcast_module(module: nn.Module, info: DistInfo) -> None:
+def broadcast_module(module: nn.Module, info: DistInfo) -> None:
+    """Copy rank 0's parameters and buffers of ``module`` to every rank (in place)."""
     if not info.distributed:
         return
-    import torch.distributed as dist
     with torch.no_grad():
         for t in list(module.parameters()) + list(module.buffers()):
             dist.broadcast(t.data, src=0)
@@ -93,7 +93,6 @@ def check_consistency(modules: Mapping[str, nn.Module], info: DistInfo, device) 
     """Raise ``RuntimeError`` if any module differs from rank 0's (bitwise fingerprint)."""
     if not info.distributed:
         return
-    import torch.distributed as dist
     for name, m in modules.items():
         fp = module_fingerprint(m).to(device)
         ref = fp.clone()

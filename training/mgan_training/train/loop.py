@@ -14,42 +14,40 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from torch import nn
 
 from mgan_runtime.errors import CheckpointError, DataError, MganError, ModelError
 
 from .. import checkpoint as ckpt_io
+from ..discriminator import Discriminator
 from ..latents import compute_initial_latents, mean_latent
 from ..networks import (
-    Discriminator,
     DiscriminatorConfig,
     Generator,
     GeneratorConfig,
 )
-from . import losses as L
+from . import losses
 from .config import (
-    _PHASE_D_MAIN,
-    _PHASE_G_MAIN,
-    _PHASE_G_REG,
-    _STREAM_SAMPLES,
     TRAINING_STATE_VERSION,
     TrainConfig,
 )
 from .dataset import batch_iterator
-from .distributed import DistInfo, _all_reduce_mean, _broadcast_module, check_consistency
+from .distributed import DistInfo, all_reduce_mean, broadcast_module, check_consistency
 from .outputs import (
-    _append_jsonl,
-    _arch,
-    _crossed,
-    _peak_rss_gb,
-    _status_line,
-    _truncate_stats,
-    _write_sheet,
+    append_jsonl,
     kimg_tag,
     make_noise_cpu,
+    peak_rss_gb,
+    status_line,
+    truncate_stats,
+    write_sheet,
 )
 
 log = logging.getLogger(__name__)
+
+# Phase ids of the counter-based random streams.
+_PHASE_G_MAIN, _PHASE_G_REG, _PHASE_D_MAIN, _STREAM_SAMPLES = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)
@@ -99,7 +97,7 @@ class Trainer:
         self.pl_batch = max(1, self.batch_per_rank // config.pl_batch_shrink)
         # Same weights on every rank: the init draws from the seed (and rank 0 broadcasts).
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(L._seed_of(config.seed, 101))
+            torch.manual_seed(losses.seed_of(config.seed, 101))
             self.G = Generator(G_config)
             self.D = Discriminator(D_config)
             self.G_ema = Generator(G_config)
@@ -110,8 +108,8 @@ class Trainer:
         if config.channels_last:
             for m in (self.G, self.D, self.G_ema):
                 m.to(memory_format=torch.channels_last)
-        lr_g, betas_g = L.lazy_adam_params(config.lr_g, config.betas, config.pl_interval)
-        lr_d, betas_d = L.lazy_adam_params(config.lr_d, config.betas, config.r1_interval)
+        lr_g, betas_g = losses.lazy_adam_params(config.lr_g, config.betas, config.pl_interval)
+        lr_d, betas_d = losses.lazy_adam_params(config.lr_d, config.betas, config.r1_interval)
         self.G_opt = torch.optim.Adam(self.G.parameters(), lr=lr_g, betas=betas_g, eps=config.adam_eps)
         self.D_opt = torch.optim.Adam(self.D.parameters(), lr=lr_d, betas=betas_d, eps=config.adam_eps)
         self.pl_mean = torch.zeros([], device=self.device)
@@ -119,9 +117,9 @@ class Trainer:
         self.batch_idx = 0
         self.cur_tick = 0
         self.train_seconds = 0.0
-        _broadcast_module(self.G, dist_info)
-        _broadcast_module(self.D, dist_info)
-        _broadcast_module(self.G_ema, dist_info)
+        broadcast_module(self.G, dist_info)
+        broadcast_module(self.D, dist_info)
+        broadcast_module(self.G_ema, dist_info)
 
     # -- state ----------------------------------------------------------------------------
 
@@ -177,8 +175,8 @@ class Trainer:
             log.warning("%s: no optimizer state; Adam starts afresh", source)
         # Adam keeps the lr in its state dict: use the configured (possibly changed) one.
         cfg_t = self.config
-        lr_g, betas_g = L.lazy_adam_params(cfg_t.lr_g, cfg_t.betas, cfg_t.pl_interval)
-        lr_d, betas_d = L.lazy_adam_params(cfg_t.lr_d, cfg_t.betas, cfg_t.r1_interval)
+        lr_g, betas_g = losses.lazy_adam_params(cfg_t.lr_g, cfg_t.betas, cfg_t.pl_interval)
+        lr_d, betas_d = losses.lazy_adam_params(cfg_t.lr_d, cfg_t.betas, cfg_t.r1_interval)
         for opt, lr, betas in ((self.G_opt, lr_g, betas_g), (self.D_opt, lr_d, betas_d)):
             for gr in opt.param_groups:
                 gr["lr"], gr["betas"] = lr, betas
@@ -215,11 +213,11 @@ class Trainer:
         return x.contiguous(memory_format=torch.channels_last) if self.config.channels_last else x
 
     def _draw(self, phase: int, n: int) -> dict:
-        g = L.torch_rng(self.device, self.config.seed, self.dist.rank, self.batch_idx, phase)
+        g = losses.torch_rng(self.device, self.config.seed, self.dist.rank, self.batch_idx, phase)
         cfg = self.G.config
         z = torch.randn(n, cfg.z_dim, generator=g, device=self.device)
         z2 = torch.randn(n, cfg.z_dim, generator=g, device=self.device)
-        cutoff = L.mixing_cutoffs(n, cfg.num_ws, self.config.style_mixing_prob, g, self.device)
+        cutoff = losses.mixing_cutoffs(n, cfg.num_ws, self.config.style_mixing_prob, g, self.device)
         noise = self.G.make_noise(n, "random", generator=g, device=self.device)
         return {"z": z, "z2": z2, "cutoff": cutoff, "noise": noise, "generator": g}
 
@@ -236,7 +234,7 @@ class Trainer:
         w_plus = w[:, None, :].repeat(1, num_ws, 1)
         if self.config.style_mixing_prob > 0:  # no .any() test: it would sync a GPU every call
             w2 = G.mapping(draw["z2"])[:, None, :].expand(-1, num_ws, -1)
-            w_plus = L.style_mix(w_plus, w2, draw["cutoff"])
+            w_plus = losses.style_mix(w_plus, w2, draw["cutoff"])
         maps = G.synthesis(w_plus, draw["noise"], fused_modconv=self.config.fused_modconv)
         if self.config.channels_last:
             maps = maps.contiguous(memory_format=torch.channels_last)
@@ -248,7 +246,6 @@ class Trainer:
             if p.grad is None:
                 p.grad = torch.zeros_like(p)
         if self.dist.distributed and params:
-            import torch.distributed as dist
             flat = torch.cat([p.grad.flatten() for p in params])
             dist.all_reduce(flat)
             flat /= self.dist.world_size
@@ -267,12 +264,12 @@ class Trainer:
         with self._autocast():
             maps, _, w = self.run_G(draw)
             logits = self.D(maps)
-        loss = L.g_loss_nonsat(logits)
+        loss = losses.g_loss_nonsat(logits)
         self.G_opt.zero_grad(set_to_none=True)
         loss.backward()
         self._sync_grads(self.G)
         self.G_opt.step()
-        w_mean = _all_reduce_mean(w.detach().float().mean(dim=0, keepdim=True), self.dist)
+        w_mean = all_reduce_mean(w.detach().float().mean(dim=0, keepdim=True), self.dist)
         self.G.update_w_avg(w_mean)
         return {"loss/G": loss.detach(), "scores/fake": logits.detach().float().mean()}
 
@@ -283,9 +280,9 @@ class Trainer:
         maps, w_plus, _ = self.run_G(draw)
         h, w = maps.shape[-2:]
         pl_noise = torch.randn(maps.shape, generator=draw["generator"], device=self.device) / math.sqrt(h * w)
-        lengths = L.path_lengths(maps, w_plus, pl_noise)
-        batch_mean = _all_reduce_mean(lengths.detach().mean().clone(), self.dist)
-        penalty, self.pl_mean = L.path_length_penalty(lengths, self.pl_mean, self.config.pl_decay,
+        lengths = losses.path_lengths(maps, w_plus, pl_noise)
+        batch_mean = all_reduce_mean(lengths.detach().mean().clone(), self.dist)
+        penalty, self.pl_mean = losses.path_length_penalty(lengths, self.pl_mean, self.config.pl_decay,
                                                       batch_mean)
         loss = penalty.mean() * (self.config.pl_weight * self.config.pl_interval)
         self.G_opt.zero_grad(set_to_none=True)
@@ -303,7 +300,7 @@ class Trainer:
                 fake, _, _ = self.run_G(draw)
             fake_logits = self.D(fake.detach())
             real_logits = self.D(real)
-        loss = L.d_loss_logistic(real_logits, fake_logits)
+        loss = losses.d_loss_logistic(real_logits, fake_logits)
         self.D_opt.zero_grad(set_to_none=True)
         loss.backward()
         self._sync_grads(self.D)
@@ -313,7 +310,7 @@ class Trainer:
     def _d_reg(self, real: torch.Tensor) -> dict:
         self.G.requires_grad_(False)
         self.D.requires_grad_(True)
-        r1 = L.r1_penalty(self.D, real)
+        r1 = losses.r1_penalty(self.D, real)
         loss = r1.mean() * (self.config.r1_gamma / 2 * self.config.r1_interval)
         self.D_opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -343,8 +340,8 @@ class Trainer:
             stats.update(self._d_reg(real))
         self.G.requires_grad_(False)
         self.D.requires_grad_(False)
-        beta = L.ema_beta(cfg.batch, cfg.ema_kimg, self.cur_nimg, cfg.ema_rampup)
-        L.ema_update(self.G_ema, self.G, beta)
+        beta = losses.ema_beta(cfg.batch, cfg.ema_kimg, self.cur_nimg, cfg.ema_rampup)
+        losses.ema_update(self.G_ema, self.G, beta)
         self.cur_nimg += cfg.batch
         self.batch_idx += 1
         return stats
@@ -382,7 +379,7 @@ class Trainer:
 
     def sample_latents(self) -> dict:
         """Fixed latents of the sample grids: z ``[S, z_dim]`` and noise, from the seed."""
-        g = L.torch_rng("cpu", self.config.seed, _STREAM_SAMPLES)
+        g = losses.torch_rng("cpu", self.config.seed, _STREAM_SAMPLES)
         cfg = self.G.config
         z = torch.randn(self.config.num_samples, cfg.z_dim, generator=g)
         noise = make_noise_cpu(cfg, self.config.num_samples, g)
@@ -437,7 +434,7 @@ class Trainer:
         opts = dict(training_options or {})
         if out is not None:
             out.mkdir(parents=True, exist_ok=True)
-            _truncate_stats(out / "stats.jsonl", self.cur_nimg)
+            truncate_stats(out / "stats.jsonl", self.cur_nimg)
         sample_lat = self.sample_latents()
         last_ckpt = None
         session_start = time.perf_counter()
@@ -447,8 +444,8 @@ class Trainer:
                               pin_memory=self.device.type == "cuda")
         if out is not None and self.cur_nimg == 0:
             reals = torch.from_numpy(np.stack([dataset[i] for i in range(cfg.num_samples)]))
-            _write_sheet(out / "reals.png", reals)
-            _write_sheet(out / f"samples-{0:06d}.png", self.samples(sample_lat))
+            write_sheet(out / "reals.png", reals)
+            write_sheet(out / f"samples-{0:06d}.png", self.samples(sample_lat))
         tick_start_nimg = self.cur_nimg
         acc: dict[str, list[torch.Tensor]] = {}
         aborted = False
@@ -468,7 +465,6 @@ class Trainer:
                 # all-reduce per step would stall a GPU pipeline).
                 stop = False
                 if at_tick or self.batch_idx % 16 == 0:
-                    import torch.distributed as dist
                     flag = torch.tensor([1.0 if stop_local else 0.0], device=self.device)
                     dist.all_reduce(flag, op=dist.ReduceOp.MAX)
                     stop = bool(flag.item() > 0)
@@ -487,15 +483,15 @@ class Trainer:
             t_prev = now
             prev_nimg, tick_start_nimg = tick_start_nimg, self.cur_nimg
             if out is not None:
-                _append_jsonl(out / "stats.jsonl", stats)
-            log.info(_status_line(stats))
+                append_jsonl(out / "stats.jsonl", stats)
+            log.info(status_line(stats))
             if progress_fn is not None:
                 progress_fn(self.cur_nimg, total_nimg, stats)
             self.cur_tick += 1
             snap = _crossed(prev_nimg, self.cur_nimg, cfg.snapshot_kimg) or done
             if _crossed(prev_nimg, self.cur_nimg, cfg.sample_kimg) or done:
                 if out is not None:
-                    _write_sheet(out / f"samples-{kimg_tag(self.cur_nimg)}.png", self.samples(sample_lat))
+                    write_sheet(out / f"samples-{kimg_tag(self.cur_nimg)}.png", self.samples(sample_lat))
             if snap:
                 check_consistency({"G": self.G, "D": self.D, "G_ema": self.G_ema}, self.dist, self.device)
                 latents = None
@@ -519,7 +515,6 @@ class Trainer:
                 for k in keys]
         vals = torch.stack(rows) if rows else torch.zeros(1, 2, dtype=torch.float64, device=self.device)
         if self.dist.distributed:
-            import torch.distributed as dist
             dist.all_reduce(vals)
         vals = vals.cpu()
         stats: dict[str, Any] = {
@@ -537,9 +532,9 @@ class Trainer:
             stats[k] = s / n if n else None
         stats["lr_g"] = self.G_opt.param_groups[0]["lr"]
         stats["lr_d"] = self.D_opt.param_groups[0]["lr"]
-        stats["ema_beta"] = L.ema_beta(self.config.batch, self.config.ema_kimg, self.cur_nimg,
+        stats["ema_beta"] = losses.ema_beta(self.config.batch, self.config.ema_kimg, self.cur_nimg,
                                      self.config.ema_rampup)
-        stats["mem_cpu_peak_gb"] = round(_peak_rss_gb(), 3)
+        stats["mem_cpu_peak_gb"] = round(peak_rss_gb(), 3)
         if self.device.type == "cuda":
             stats["mem_gpu_peak_gb"] = round(torch.cuda.max_memory_allocated(self.device) / 2**30, 3)
             torch.cuda.reset_peak_memory_stats(self.device)
@@ -561,3 +556,13 @@ class Trainer:
                 tmp.unlink()
             ckpt_io.write_checkpoint(latest, ck)
         return path
+
+
+def _arch(cfg: GeneratorConfig) -> str:
+    return (f"{cfg.resolution}², w_dim {cfg.w_dim}, z_dim {cfg.z_dim}, {cfg.mapping_layers} mapping layers, "
+            f"fmaps {cfg.fmaps_base}/{cfg.fmaps_max}")
+
+
+def _crossed(prev_nimg: int, cur_nimg: int, every_kimg: float) -> bool:
+    every = every_kimg * 1000.0
+    return math.floor(cur_nimg / every) > math.floor(prev_nimg / every)

@@ -6,8 +6,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
+from torch.nn import functional
 
 from mgan_runtime.errors import ModelError
 
@@ -21,7 +21,7 @@ def g_loss_nonsat(fake_logits: torch.Tensor) -> torch.Tensor:
     Returns:
         Scalar loss.
     """
-    return F.softplus(-fake_logits.float()).mean()
+    return functional.softplus(-fake_logits.float()).mean()
 
 
 def d_loss_logistic(real_logits: torch.Tensor, fake_logits: torch.Tensor) -> torch.Tensor:
@@ -34,7 +34,7 @@ def d_loss_logistic(real_logits: torch.Tensor, fake_logits: torch.Tensor) -> tor
     Returns:
         Scalar loss.
     """
-    return F.softplus(fake_logits.float()).mean() + F.softplus(-real_logits.float()).mean()
+    return functional.softplus(fake_logits.float()).mean() + functional.softplus(-real_logits.float()).mean()
 
 
 def r1_penalty(D: Callable[[torch.Tensor], torch.Tensor], real: torch.Tensor) -> torch.Tensor:
@@ -165,12 +165,13 @@ def lazy_adam_params(lr: float, betas: Sequence[float], interval: int) -> tuple[
     return lr * ratio, (betas[0] ** ratio, betas[1] ** ratio)
 
 
-def _seed_of(*keys: int) -> int:
+def seed_of(*keys: int) -> int:
+    """A 64-bit seed from a tuple of non-negative ints (numpy's SeedSequence)."""
     return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1, np.uint64)[0])
 
 
 def torch_rng(device: torch.device | str, *keys: int) -> torch.Generator:
     """A torch.Generator on ``device`` seeded from a tuple of non-negative ints (counter-based)."""
     g = torch.Generator(device=device)
-    g.manual_seed(_seed_of(*keys))
+    g.manual_seed(seed_of(*keys))
     return g

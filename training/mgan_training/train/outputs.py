@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import resource
 from collections.abc import Mapping, Sequence
@@ -13,6 +12,9 @@ import numpy as np
 import torch
 
 from mgan_runtime.capture import PREVIEW_IMAGE_SIZE
+from mgan_runtime.fileio import write_image, write_text
+from mgan_runtime.mapio import tex_strip
+from mgan_runtime.preview import image_grid
 
 from ..networks import (
     GeneratorConfig,
@@ -42,8 +44,6 @@ def map_sheet(maps: np.ndarray | torch.Tensor, image_size: float = SAMPLE_IMAGE_
     Returns:
         float32 ``[3, H, W]`` in [0, 1].
     """
-    from mgan_runtime.mapio import tex_strip
-    from mgan_runtime.preview import image_grid
     t = torch.as_tensor(maps).detach().float().cpu()
     pos = torch.tensor(views, dtype=torch.float32)
     rows = []
@@ -57,18 +57,14 @@ def map_sheet(maps: np.ndarray | torch.Tensor, image_size: float = SAMPLE_IMAGE_
     return image_grid(rows, pad=max(1, r // 64), fill=1.0)
 
 
-def _peak_rss_gb() -> float:
+def peak_rss_gb() -> float:
+    """The peak resident memory of this process so far, GiB."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # Linux: KiB
 
 
 def make_noise_cpu(config: GeneratorConfig, n: int, generator: torch.Generator) -> list[torch.Tensor]:
     """``num_layers`` noise tensors ``[n, 1, r, r]`` from a CPU generator."""
     return [torch.randn((n,) + s[1:], generator=generator) for s in config.noise_shapes]
-
-
-def _arch(cfg: GeneratorConfig) -> str:
-    return (f"{cfg.resolution}², w_dim {cfg.w_dim}, z_dim {cfg.z_dim}, {cfg.mapping_layers} mapping layers, "
-            f"fmaps {cfg.fmaps_base}/{cfg.fmaps_max}")
 
 
 def kimg_tag(cur_nimg: int) -> str:
@@ -89,24 +85,20 @@ def snapshot_kimg(path: str | os.PathLike) -> float | None:
         return None
 
 
-def _crossed(prev_nimg: int, cur_nimg: int, every_kimg: float) -> bool:
-    every = every_kimg * 1000.0
-    return math.floor(cur_nimg / every) > math.floor(prev_nimg / every)
-
-
-def _write_sheet(path: Path, maps: torch.Tensor) -> None:
-    from mgan_runtime.fileio import write_image
+def write_sheet(path: Path, maps: torch.Tensor) -> None:
+    """Write :func:`map_sheet` of ``maps [N, 9, R, R]`` as an image file."""
     write_image(path, map_sheet(maps))
 
 
-def _append_jsonl(path: Path, row: Mapping) -> None:
+def append_jsonl(path: Path, row: Mapping) -> None:
+    """Append one JSON line to ``path`` and sync it to disk."""
     with open(path, "a", encoding="utf-8") as f:
         f.write(json.dumps(row, allow_nan=False) + "\n")
         f.flush()
         os.fsync(f.fileno())
 
 
-def _truncate_stats(path: Path, cur_nimg: int) -> None:
+def truncate_stats(path: Path, cur_nimg: int) -> None:
     """On resume, drop the stats rows written after the checkpoint (atomic rewrite)."""
     if not path.is_file():
         return
@@ -117,11 +109,11 @@ def _truncate_stats(path: Path, cur_nimg: int) -> None:
                 keep.append(line)
         except (ValueError, AttributeError):
             continue  # a line cut by a kill
-    from mgan_runtime.fileio import write_text
     write_text(path, "".join(k + "\n" for k in keep))
 
 
-def _status_line(s: Mapping) -> str:
+def status_line(s: Mapping) -> str:
+    """The one-line log summary of a tick's stats row."""
     def f(k, fmt):
         v = s.get(k)
         return "-" if v is None else format(v, fmt)

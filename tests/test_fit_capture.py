@@ -1,0 +1,132 @@
+"""``mgan_training.fit.fit_capture``: the whole mgan-fit pipeline as a function, with no CLI.
+
+A small random generator (32 px) and a synthetic capture of one of its latents: the function
+fits it from a folder and a checkpoint path, returns the record that ``report.json`` holds
+(the same numbers as ``mgan-fit`` on the same settings), stops on its callback's word and
+rejects bad options in one line.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mgan_runtime.errors import MganError
+from mgan_runtime.render import render_flash
+from mgan_training.fit import FitOptions, FitReport, fit_capture, mean_latent
+
+from helpers_fit import fit_files, run_fit_cli, small_generator, synthetic_capture, target_latent
+
+OPTIONS = dict(views=range(6), holdout=(6, 7), iterations=40, select_iterations=6, refine=10,
+               vgg="none", precision="fp32", seed=3)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One torch thread (see tests/test_fit_cli.py)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    G = small_generator()
+    cap, _ = synthetic_capture(G, target_latent(G), views=9)
+    return fit_files(G, cap, tmp_path_factory.mktemp("fit_capture")), G
+
+
+@pytest.fixture(scope="module")
+def report(files):
+    paths, _ = files
+    seen: list[tuple[str, int, int]] = []
+
+    def callback(stage, it, info):
+        seen.append((stage, it, info["total"]))
+        return False
+
+    rec = fit_capture(paths["capture"], paths["ckpt"], FitOptions(**OPTIONS), callback=callback)
+    return rec, seen
+
+
+def test_fits_a_capture_from_paths(report, files):
+    rec, _ = report
+    paths, G = files
+    assert isinstance(rec, FitReport)
+    assert rec.status == "done", rec.message
+    assert rec.fitted == list(range(6)) and rec.holdout == [6, 7]
+    assert rec.maps.shape == (9, 32, 32) and rec.maps.dtype == np.float32
+    assert np.all(np.abs(rec.maps) <= 1)
+    assert rec.renders.shape == (9, 3, 32, 32)
+    assert [s["stage"] for s in rec.stages][:2] == ["latent", "refine"]
+    assert rec.latent is not None and rec.latent.w_plus.shape[-1] == G.config.w_dim
+    # the renders are the maps seen by the reference renderer at the capture's views
+    cap = rec.capture
+    again = render_flash(rec.maps, cap.camera_pos, cap.light_pos, cap.light_power,
+                         cap.image_size)
+    np.testing.assert_allclose(rec.renders, again, atol=2e-5)
+    # the fit moved the held-out error well below that of the mean latent it started from
+    with torch.no_grad():
+        start = mean_latent(G)
+        start_maps = G.synthesis(start.w_plus, start.noise)
+        from_start = render_flash(start_maps[0].clamp(-1, 1).numpy(), cap.camera_pos,
+                                  cap.light_pos, cap.light_power, cap.image_size)
+    start_rmse = float(np.sqrt(np.mean((from_start[6:8] - cap.images[6:8]) ** 2)))
+    assert rec.metrics["holdout"]["mean_rmse"] < 0.7 * start_rmse, (rec.metrics, start_rmse)
+    assert rec.metrics["fitted"]["mean_rmse"] < rec.metrics["holdout"]["mean_rmse"] * 1.5
+
+
+def test_callback_sees_every_iteration_of_every_stage(report):
+    rec, seen = report
+    latent = [it for stage, it, _ in seen if stage == "latent"]
+    assert latent == list(range(OPTIONS["iterations"]))
+    assert {total for stage, _, total in seen if stage == "latent"} == {OPTIONS["iterations"]}
+    assert any(stage.startswith("refine") for stage, _, _ in seen)
+    assert len(rec.history["pixel"]) == OPTIONS["iterations"]
+
+
+def test_the_record_is_what_mgan_fit_writes(report, files, tmp_path, capsys):
+    rec, _ = report
+    paths, _ = files
+    out = tmp_path / "out"
+    code, _, err = run_fit_cli([paths["capture"], "--model", paths["ckpt"], "--out", out,
+                                "--views", "0-5", "--holdout", "6,7", "--iters", "40",
+                                "--select-iters", "6", "--refine", "10", "--vgg", "none",
+                                "--precision", "fp32", "--seed", "3", "--quiet"], capsys)
+    assert code == 0, err
+    written = json.loads((out / "synth" / "report.json").read_text())
+    assert written["metrics"] == json.loads(json.dumps(rec.metrics))
+    assert written["best"] == json.loads(json.dumps(rec.best))
+    assert written["loss"]["pixel"] == pytest.approx(rec.history["pixel"], rel=0, abs=0)
+    assert [s["stage"] for s in written["stages"]] == [s["stage"] for s in rec.stages]
+
+
+def test_callback_can_stop_the_run(files):
+    paths, G = files
+
+    def stop_at_5(stage, it, info):
+        return stage == "latent" and it == 5
+
+    rec = fit_capture(paths["capture"], G, FitOptions(**OPTIONS), callback=stop_at_5)
+    assert rec.status == "stopped"
+    assert len(rec.history["pixel"]) == 6
+    assert rec.maps.shape == (9, 32, 32) and np.all(np.isfinite(rec.maps))
+
+
+@pytest.mark.parametrize("bad, words", [
+    (dict(iterations=0), "iterations must be an integer >= 1"),
+    (dict(prior="vae"), "prior must be one of"),
+    (dict(precision="fp16"), "precision must be auto, fp32 or bf16"),
+    (dict(lr=-1.0), "lr must be > 0"),
+])
+def test_bad_options_are_one_line_errors(bad, words):
+    with pytest.raises(MganError, match=words):
+        FitOptions(**bad)
+
+
+def test_views_out_of_range_are_a_clear_error(files):
+    paths, G = files
+    with pytest.raises(MganError, match="view"):
+        fit_capture(paths["capture"], G, FitOptions(views=(0, 1, 12), iterations=2, vgg="none"))
