@@ -32,7 +32,12 @@ def samples(bundle, tmp_path_factory):
 
 def test_sample_writes_latents_maps_and_a_sheet(bundle, samples):
     model = Model.load(bundle[0])
+    seams = json.loads((samples / "metrics.json").read_text())["seams"]
+    assert sorted(seams) == ["seed0000", "seed0001", "seed0002"]
     for s in range(3):
+        own = json.loads((samples / f"seed{s:04d}" / "metrics.json").read_text())["seams"]
+        assert own == seams[f"seed{s:04d}"] and own["max"] is not None
+        assert set(own) >= {"albedo", "normal", "roughness", "specular", "render", "tileable"}
         lat = load_latent(samples / f"seed{s:04d}" / "latent.npz")
         assert lat.seed == s and lat.model_sha256 == model.model_sha256
         assert lat.w_plus.shape == (1, model.num_ws, model.w_dim)

@@ -100,7 +100,7 @@ def _own(parser) -> set[str]:
 
 
 SUB_COMMANDS = [(render_parser, render_main, name) for name in
-                ("render", "sample", "morph", "vary", "refine")] + \
+                ("render", "sample", "morph", "vary", "refine", "tile")] + \
                [(capture_parser, capture_main, name) for name in ("capture", "frame")]
 
 
@@ -126,7 +126,7 @@ def test_sample_help_is_samples(capsys):
 
 
 @pytest.mark.parametrize("main,prog,names", [
-    (render_main, "mgan-render", ("render", "sample", "morph", "vary", "refine")),
+    (render_main, "mgan-render", ("render", "sample", "morph", "vary", "refine", "tile")),
     (capture_main, "mgan-capture", ("capture", "frame")),
 ])
 def test_tool_help_lists_the_commands_and_the_default_usage(main, prog, names, capsys):

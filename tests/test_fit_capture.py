@@ -101,6 +101,21 @@ def test_the_record_is_what_mgan_fit_writes(report, files, tmp_path, capsys):
     assert written["best"] == json.loads(json.dumps(rec.best))
     assert written["loss"]["pixel"] == pytest.approx(rec.history["pixel"], rel=0, abs=0)
     assert [s["stage"] for s in written["stages"]] == [s["stage"] for s in rec.stages]
+    assert written["seams"] == json.loads(json.dumps(rec.seams))
+    assert set(rec.seams) >= {"albedo", "normal", "roughness", "specular", "render", "max"}
+    assert written["seams_latent"]["max"] is not None            # refined: the latent's too
+
+
+def test_tileable_adds_a_tile_stage_and_tiles(files):
+    paths, G = files
+    rec = fit_capture(paths["capture"], G, FitOptions(**{**OPTIONS, "tileable": True}))
+    assert rec.status == "done"
+    assert rec.stages[-1]["stage"] == "tile" and rec.stages[-1]["change_rmse"] > 0
+    assert rec.seams["max"] <= 1.2, rec.seams
+    # the held-out error is measured on the tileable maps
+    again = render_flash(rec.maps, rec.capture.camera_pos, rec.capture.light_pos,
+                         rec.capture.light_power, rec.capture.image_size)
+    np.testing.assert_allclose(rec.renders, again, atol=2e-5)
 
 
 def test_callback_can_stop_the_run(files):

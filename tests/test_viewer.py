@@ -203,6 +203,51 @@ def test_live_view_matches_render_flash_in_chromium(page, chromium, tmp_path):
     assert errors == []
 
 
+def test_tiled_view_matches_render_flash_of_the_repeated_maps(page, chromium):
+    """tile=3: the canvas is the material repeated 3x3 (centred) under the same flash, equal
+    to render_flash of the 3x3 tiled maps over 3 times the width; the photo is hidden."""
+    maps = page["maps"]
+    tiled = np.tile(maps, (1, 3, 3))
+    with Browser(chromium) as b:
+        p = b.open(page["path"].as_uri() + "#view=1&zoom=1&tile=3")
+        assert p.evaluate("mgan.ready", await_promise=True)["webgl2"] is True
+        assert p.evaluate("mgan.state().tile") == 3
+        assert p.evaluate("document.getElementById('ctl-tile').checked")
+        assert p.evaluate("document.getElementById('live-photo').hidden")
+        shot = _canvas(p)
+        assert shot.shape == (3, 3 * SIZE, 3 * SIZE)
+        ref = render_flash(tiled, CAM[1:2], LIGHT[1:2], POWER, 3 * IMAGE_SIZE,
+                           clamps=FULL_RANGE)[0]
+        err = {"view 1": gamma_rmse(shot, ref)}
+        # the centre repeat is the untiled render at the same flash
+        centre = shot[:, SIZE:2 * SIZE, SIZE:2 * SIZE]
+        err["centre"] = gamma_rmse(centre, reference(maps, CAM[1], LIGHT[1]))
+        # a click at 5/6 of the width and 1/6 of the height: the flash over the top-right
+        # repeat's centre, (S, S) cm
+        box = p.evaluate("(() => { const r = document.getElementById('live-canvas')"
+                         ".getBoundingClientRect(); return [r.left, r.top, r.width]; })()")
+        x, y = box[0] + box[2] * 5 / 6, box[1] + box[2] / 6
+        for kind in ("mousePressed", "mouseReleased"):
+            p.send("Input.dispatchMouseEvent", {"type": kind, "x": x, "y": y, "button": "left",
+                                                "clickCount": 1})
+        flash = p.evaluate("mgan.state().light")
+        np.testing.assert_allclose(flash[:2], [IMAGE_SIZE, IMAGE_SIZE], atol=0.2)
+        err["clicked"] = gamma_rmse(_canvas(p), render_flash(
+            tiled, np.asarray([flash]), np.asarray([flash]), POWER, 3 * IMAGE_SIZE,
+            clamps=FULL_RANGE)[0])
+        # the switch turns it off again: the maps' own size
+        p.evaluate("(() => { const e = document.getElementById('ctl-tile'); e.checked = false;"
+                   " e.dispatchEvent(new Event('change')); })()")
+        assert p.evaluate("mgan.state().tile") == 1
+        assert _canvas(p).shape == (3, SIZE, SIZE)
+        p.evaluate("mgan.set({tile: 2})")                     # not 1 or 3: ignored, warned
+        assert p.evaluate("mgan.state().tile") == 1
+        errors = p.console_errors
+    for where, e in err.items():
+        assert e <= 0.003, f"{where}: gamma RMSE {e:.5f} between the tiled canvas and render_flash"
+    assert errors == []
+
+
 def test_bad_url_parameters_are_ignored_not_fatal(page, chromium):
     with Browser(chromium) as b:
         p = b.open(page["path"].as_uri() + "#view=99&exposure=abc&mode=sepia&zoom=1")

@@ -8,12 +8,14 @@
     mgan-render morph A.npz B.npz --model BUNDLE --steps 9 --out OUT
     mgan-render vary LATENT.npz --model BUNDLE --seeds 0-7 --keep coarse|fine --out OUT
     mgan-render refine LATENT.npz --capture DIR --out OUT
+    mgan-render tile MAPS --out OUT                         tileable maps, tiled preview, seams
     mgan-render render sample --views grid3x3 --out OUT     a SOURCE named like a sub-command
 
 SOURCE is any map input that :func:`mgan_runtime.mapio.load_maps` reads, or a latent.npz
 (decoded with ``--model``, or its stored maps when no model is given). Renders at capture
-views go to ``OUT/NN.png`` with ``compare.png`` (photos above renders) and ``metrics.json``
-(per-view RMSE and SSIM in gamma space) when there are photos.
+views go to ``OUT/NN.png`` with ``compare.png`` (photos above renders) and ``metrics.json``:
+per-view RMSE and SSIM in gamma space when there are photos, and the seam measure of the maps
+(:func:`mgan_runtime.seams.seam_scores`) whenever maps are written.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import cli_latent
+from . import cli_latent, cli_tile
 from .capture import (
     DEFAULT_LIGHT_POWER,
     PREVIEW_IMAGE_SIZE,
@@ -59,6 +61,7 @@ from .model import Model
 from .outputs import check_new_file, check_target, is_within, staged_output
 from .preview import image_grid, relight_positions, view_metrics
 from .render import render_flash
+from .seams import seam_scores
 from .viewer import ViewerView, write_viewer
 
 log = logging.getLogger(__name__)
@@ -70,7 +73,7 @@ DEFAULT_COMMAND = "render"
 def build_parser() -> ArgParser:
     """The parser of ``mgan-render``: the default command ``render`` and the latent-space
     sub-commands of :mod:`mgan_runtime.cli_latent`."""
-    names = ", ".join(cli_latent.COMMANDS)
+    names = ", ".join([*cli_latent.COMMANDS, "tile"])
     parser = ArgParser(
         prog=PROG, description="Render a material (maps or latent.npz) at a capture's views or "
         f"at synthetic flash views ({PROG} SOURCE ...), or work in a model's latent space "
@@ -80,6 +83,7 @@ def build_parser() -> ArgParser:
     commands = parser.add_subparsers(default=DEFAULT_COMMAND, title="commands")
     add_render_parser(commands)
     cli_latent.add_parsers(commands)
+    cli_tile.add_parser(commands)
     return parser
 
 
@@ -399,9 +403,12 @@ def _write_render(out: Path, args: argparse.Namespace, material: Material,
         [list(renders[i:i + 3]) for i in range(0, len(renders), 3)] if len(renders) == 9 \
         else [list(renders)]
     write_image(out / "compare.png", image_grid(rows))
-    if metrics is not None:
+    if metrics is not None or args.save_capture or material.latent is not None:
+        # the views' errors (with photos) and the seam measure of the maps (mgan_runtime.seams)
+        metrics = dict(metrics or {})
         metrics.update({"source": str(args.source), "capture": str(args.capture),
-                        "resolution": material.resolution, "clamps": clamps.to_dict()})
+                        "resolution": material.resolution, "clamps": clamps.to_dict(),
+                        "seams": seam_scores(clamp(maps, clamps))})
         write_json(out / "metrics.json", metrics)
     if novel is not None:
         for i, img in enumerate(novel):
@@ -512,7 +519,8 @@ def _html_only(args: argparse.Namespace, html: tuple, material: Material, image_
     return 0
 
 
-COMMANDS = {DEFAULT_COMMAND: render_command, **cli_latent.COMMANDS}
+COMMANDS = {DEFAULT_COMMAND: render_command, **cli_latent.COMMANDS,
+            "tile": cli_tile.tile_command}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -33,6 +33,7 @@ from .maps import MAP_NAMES, clamp
 from .outputs import check_target, staged_output
 from .preview import image_grid, material_row, view_metrics
 from .render import render_flash
+from .seams import seam_scores
 
 log = logging.getLogger(__name__)
 
@@ -123,9 +124,14 @@ def _latent_for(model, w_plus, noise, extra=None, **kw) -> Latent:
                   extra={**clamps_extra(model.clamps), **(extra or {})}, **kw)
 
 
-def _save_material(folder: Path, lat: Latent, maps: np.ndarray, clamps) -> None:
+def _save_material(folder: Path, lat: Latent, maps: np.ndarray, clamps) -> dict:
+    """latent.npz, maps/ and metrics.json (the seam measure of the maps) of one material;
+    returns the seam measure."""
     save_latent(folder / "latent.npz", lat)
     save_maps(folder / "maps", maps, clamps=clamps)
+    measure = seam_scores(clamp(maps, clamps))
+    write_json(folder / "metrics.json", {"seams": measure})
+    return measure
 
 
 def _target(args, name: str, *inputs) -> str:
@@ -146,7 +152,7 @@ def sample_command(args) -> int:
         raise MganError(f"--truncation must be in [0, 2], found {args.truncation}")
     out = Path(args.out)
     mode = _target(args, "sample")
-    rows = []
+    rows, measures = [], {}
     with staged_output(out, "mgan-render sample", mode) as tmp:
         for seed in seeds:          # one material in memory at a time, written as it comes
             z = _sample_z(model, seed)
@@ -156,7 +162,8 @@ def sample_command(args) -> int:
             maps = clamp(model.synthesis(w_plus, noise), model.clamps)
             lat = _latent_for(model, w_plus, noise, maps=maps, seed=seed,
                               extra={"z": z, "truncation": np.array(args.truncation)})
-            _save_material(tmp / f"seed{seed:04d}", lat, maps, model.clamps)
+            measures[f"seed{seed:04d}"] = _save_material(tmp / f"seed{seed:04d}", lat, maps,
+                                                         model.clamps)
             if len(rows) < SHEET_MAX_ROWS:
                 rows.append(material_row(maps, args.image_size, model.clamps))
         write_image(tmp / "sheet.png", image_grid(rows))
@@ -164,6 +171,7 @@ def sample_command(args) -> int:
                                          "truncation": args.truncation, "noise": args.noise,
                                          "sheet_seeds": seeds[:SHEET_MAX_ROWS],
                                          "sheet_columns": [*MAP_NAMES, "flash render"]})
+        write_json(tmp / "metrics.json", {"seams": measures})
     if not args.quiet:
         print(f"mgan-render sample: {len(seeds)} materials -> {out} (sheet.png) "
               f"({time.perf_counter() - t0:.2f} s)")
@@ -356,6 +364,7 @@ def _write_refined(out: Path, args, lat, cap, result, clamps, fit_idx, hold_idx,
                          "after": result.holdout_rmse_after} if hold else None,
         "loss_history": result.loss_history,
         "after": view_metrics(cap.images, renders, cap.names),
+        "seams": seam_scores(clamp(result.maps, clamps)),
     }
     write_json(out / "report.json", report)
 

@@ -235,7 +235,7 @@ MAP_CAPTIONS = {
 
 def fit_summary(map_images: dict, photos: np.ndarray, renders: np.ndarray,
                 held: Sequence[bool], loss: Sequence, names: Sequence[str] | None = None,
-                per_row: int = 9) -> np.ndarray:
+                per_row: int = 9, extra: tuple[np.ndarray, str] | None = None) -> np.ndarray:
     """The labelled ``summary.png`` of a fit: named maps and the loss plot with axes, then rows
     ``photos`` / ``renders`` of every view, view names above, held-out views tagged
     "held out" (text in the picture) and framed.
@@ -246,6 +246,8 @@ def fit_summary(map_images: dict, photos: np.ndarray, renders: np.ndarray,
         held: per view, whether it was held out.
         loss: loss per iteration.
         names: per view name (default 00, 01, ...).
+        extra: one more tile after the loss plot in the maps row, with its caption (a fit
+            shows its material repeated 2x2 there, :func:`mgan_runtime.seams.tiled_thumbnail`).
     """
     r = photos.shape[-1]
     names = list(names) if names is not None else [f"{i:02d}" for i in range(len(photos))]
@@ -253,6 +255,9 @@ def fit_summary(map_images: dict, photos: np.ndarray, renders: np.ndarray,
     rows = [[map_images[k] for k in keys] + [loss_plot(loss, (r, r))]]
     labels = ["maps"]
     captions: list = [[MAP_CAPTIONS[k] for k in keys] + ["loss (log scale)"]]
+    if extra is not None:
+        rows[0].append(extra[0])
+        captions[0].append(extra[1])
     colors: list = [None]
     for i in range(0, len(photos), per_row):
         sl = slice(i, i + per_row)

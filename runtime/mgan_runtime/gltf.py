@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from .fileio import write_image, write_json
-from .maps import FULL_RANGE, Clamps, check_maps, decode, linear_to_srgb, normal_to_rgb
+from .maps import FULL_RANGE, Clamps, check_maps, clamp, decode, linear_to_srgb, normal_to_rgb
+from .seams import seam_scores
 
 
 def material_textures(maps: np.ndarray, clamps: Clamps | None = FULL_RANGE) -> dict:
@@ -79,8 +80,14 @@ def write_gltf(out_dir: str | os.PathLike, maps: np.ndarray, image_size: float,
 
     Returns:
         path of the ``.gltf`` file.
+
+    The samplers repeat (REPEAT, the glTF default, written out); the material's ``extras``
+    say whether the maps tile (``"tileable"``: every map's seam score at most
+    :data:`mgan_runtime.seams.TILEABLE_SCORE`) with the largest score (``"seam_score"``).
     """
     out = Path(out_dir)
+    seams = seam_scores(clamp(maps[0] if np.ndim(maps) == 4 else maps,
+                              clamps or FULL_RANGE), render=False)
     tex = material_textures(maps, clamps)
     for fname, img in tex.items():
         write_image(out / fname, img)
@@ -110,6 +117,8 @@ def write_gltf(out_dir: str | os.PathLike, maps: np.ndarray, image_size: float,
                                            "specularColorTexture": {"index": 3}},
                 "KHR_materials_ior": {"ior": 0.0},
             },
+            "extras": {"tileable": bool(seams["tileable"]) if seams["tileable"] is not None
+                       else True, "seam_score": seams["max"]},
         }],
         "textures": [{"source": i, "sampler": 0} for i in range(4)],
         "images": images,

@@ -440,6 +440,7 @@ point light with 1/d\u00b2 falloff, gamma 1/2.2.</p>
 <label><input type="radio" name="ctl-mode" value="specular"> specular only</label>
 <label><input type="radio" name="ctl-mode" value="normals"> normals</label><br>
 <label><input type="checkbox" id="ctl-normalmap" checked> normal map (off: flat)</label>
+<label><input type="checkbox" id="ctl-tile"> tile 3x3 (see the seams)</label>
 </fieldset>
 <div class="viewbuttons">{live_buttons}
 <button type="button" id="ctl-reset">reset</button></div>

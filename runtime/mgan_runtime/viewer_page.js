@@ -6,7 +6,8 @@
   var DATA = JSON.parse(document.getElementById("mgan-data").textContent);
   var W = DATA.width, H = DATA.height, S = DATA.image_size;
   var state = {cam: null, light: null, ev: 0, mode: "full", normalMap: true, view: null,
-               compare: 0.5, zoom: null};
+               compare: 0.5, zoom: null, tile: 1};
+  var TILED = 3;                     // repeats per side of the tiled view
   var gl = null, prog = null, uni = {}, drawn = 0;
   var resolveReady;
   var ready = new Promise(function (r) { resolveReady = r; });
@@ -65,7 +66,7 @@
     }
     gl.useProgram(prog);
     ["uCam", "uLight", "uPower", "uSize", "uImageSize", "uMode", "uNormalMap", "uCollocated",
-     "uMaps0", "uMaps1", "uMaps2"].forEach(function (k) {
+     "uTile", "uMaps0", "uMaps1", "uMaps2"].forEach(function (k) {
       uni[k] = gl.getUniformLocation(prog, k);
     });
     gl.pixelStorei(gl.UNPACK_ALIGNMENT, 1);
@@ -83,7 +84,16 @@
       gl.uniform1i(uni["uMaps" + t], t);
     }
     gl.bindVertexArray(gl.createVertexArray());
-    gl.viewport(0, 0, W, H);
+  }
+
+  function resizeCanvas() {          // the canvas: the maps' size, times 3 when tiled
+    var t = state.tile;
+    if (canvas.width !== W * t || canvas.height !== H * t) {
+      canvas.width = W * t;
+      canvas.height = H * t;
+    }
+    if (gl) gl.viewport(0, 0, W * t, H * t);
+    layout();
   }
 
   function draw() {
@@ -94,6 +104,7 @@
     gl.uniform3f(uni.uPower, p[0] * k, p[1] * k, p[2] * k);
     gl.uniform2f(uni.uSize, W, H);
     gl.uniform1f(uni.uImageSize, S);
+    gl.uniform1i(uni.uTile, state.tile);
     gl.uniform1i(uni.uMode, {full: 0, diffuse: 1, specular: 2, normals: 3}[state.mode] || 0);
     gl.uniform1i(uni.uNormalMap, state.normalMap ? 1 : 0);
     var same = state.cam[0] === state.light[0] && state.cam[1] === state.light[1] &&
@@ -123,8 +134,8 @@
     }
     var photo = el("live-photo"), cmp = el("compare-box");
     var showPhoto = v !== null && !!v.photo && state.mode === "full" && state.ev === 0 &&
-      state.normalMap;
-    cmp.hidden = !(v !== null && !!v.photo);
+      state.normalMap && state.tile === 1;
+    cmp.hidden = !(v !== null && !!v.photo) || state.tile !== 1;
     if (showPhoto) {
       if (photo.dataset.src !== v.photo) {
         photo.src = el(v.photo).getAttribute("src");
@@ -145,6 +156,8 @@
     var modes = document.getElementsByName("ctl-mode");
     for (var m = 0; m < modes.length; m++) modes[m].checked = modes[m].value === state.mode;
     el("ctl-normalmap").checked = state.normalMap;
+    el("ctl-tile").checked = state.tile !== 1;
+    resizeCanvas();
     draw();
   }
 
@@ -177,7 +190,8 @@
 
   // URL parameters (after # or ?): view=N, cam=x,y,z (flash and camera together),
   // light=x,y,z (the light alone), exposure=EV, mode=full|diffuse|specular|normals,
-  // normalmap=0|1, compare=0..1, zoom=N (CSS pixels per map pixel)
+  // normalmap=0|1, compare=0..1, zoom=N (CSS pixels per map pixel), tile=3|1 (the material
+  // repeated 3x3 under the flash, so that seams show)
   var MODES = ["full", "diffuse", "specular", "normals"];
 
   function setOptions(opts) {        // exposure, mode, normal map, compare; bad values ignored
@@ -195,6 +209,11 @@
       var c = Number(opts.compare);
       if (isFinite(c)) state.compare = Math.min(1, Math.max(0, c));
     }
+    if ("tile" in opts) {
+      var t = Number(opts.tile === true ? TILED : opts.tile === false ? 1 : opts.tile);
+      if (t === 1 || t === TILED) state.tile = t;
+      else console.warn("mgan viewer: tile " + opts.tile + " is not 1 or " + TILED + ", ignored");
+    }
   }
 
   function applyParams() {
@@ -209,6 +228,7 @@
     if (q.has("mode")) opts.mode = q.get("mode");
     if (q.has("normalmap")) opts.normalMap = q.get("normalmap");
     if (q.has("compare")) opts.compare = q.get("compare");
+    if (q.has("tile")) opts.tile = q.get("tile");
     setOptions(opts);
     if (q.has("view")) {
       try { setView(q.get("view")); } catch (e) { console.warn("mgan viewer: " + e.message); }
@@ -220,11 +240,12 @@
     refresh();
   }
 
-  function layout() {
-    var zoom = state.zoom || Math.max(1, Math.floor(512 / Math.max(W, H)));
-    if (!state.zoom && Math.max(W, H) > 720) zoom = 720 / Math.max(W, H);
-    el("live-stage").style.width = (W * zoom) + "px";
-    el("live-stage").style.height = (H * zoom) + "px";
+  function layout() {                // CSS size: zoom (or fit about 512-720 px) per canvas pixel
+    var side = Math.max(W, H) * state.tile;
+    var zoom = state.zoom || Math.max(1, Math.floor(512 / side));
+    if (!state.zoom && side > 720) zoom = 720 / side;
+    el("live-stage").style.width = (W * state.tile * zoom) + "px";
+    el("live-stage").style.height = (H * state.tile * zoom) + "px";
   }
 
   function pointer(e) {
@@ -232,7 +253,8 @@
     var u = (e.clientX - r.left) / r.width, v = (e.clientY - r.top) / r.height;
     u = Math.min(1, Math.max(0, u));
     v = Math.min(1, Math.max(0, v));
-    setFlash((u - 0.5) * S, (0.5 - v) * S, state.light[2]);
+    var span = S * state.tile;       // the canvas shows tile x tile repeats, centred
+    setFlash((u - 0.5) * span, (0.5 - v) * span, state.light[2]);
   }
 
   function bind() {
@@ -266,8 +288,12 @@
       state.normalMap = e.target.checked;
       refresh();
     });
+    el("ctl-tile").addEventListener("change", function (e) {
+      state.tile = e.target.checked ? TILED : 1;
+      refresh();
+    });
     el("ctl-reset").addEventListener("click", function () {
-      state.ev = 0; state.mode = "full"; state.normalMap = true;
+      state.ev = 0; state.mode = "full"; state.normalMap = true; state.tile = 1;
       if (DATA.views.length) setView(0); else setFlash(0, 0, DATA.default_distance);
     });
     var buttons = document.querySelectorAll("[data-view]");

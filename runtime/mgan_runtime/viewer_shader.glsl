@@ -5,8 +5,9 @@
 // Schlick F in spherical-Gaussian form; Smith-Schlick G with k = alpha/2 + 1e-6; specular
 // D F G / (4 n.v n.l + 1e-6); diffuse albedo/pi (1 - F0); L = I f n.l / d^2;
 // output clamp(L, 1e-6, 1)^(1/2.2). Maps arrive as uint16 (t = v / 65535 * 2 - 1), one texel
-// per pixel (the canvas has the maps' size); pixel (i, j) is at x = ((j+0.5)/W - 0.5) S,
-// y = -((i+0.5)/H - 0.5) S cm (image row 0 is +y).
+// per pixel (the canvas has the maps' size, times uTile when tiled); pixel (i, j) is at
+// x = ((j+0.5)/W - 0.5 uTile) S, y = -((i+0.5)/H - 0.5 uTile) S cm (image row 0 is +y), and
+// reads the texel (i mod H, j mod W): the material repeated uTile x uTile, centred.
 precision highp float;
 precision highp int;
 precision highp usampler2D;
@@ -17,7 +18,8 @@ uniform usampler2D uMaps2;   // specular r, g, b (channels 6-8)
 uniform vec3 uCam;           // camera, cm
 uniform vec3 uLight;         // light, cm
 uniform vec3 uPower;         // intensity per channel (light power x 2^exposure)
-uniform vec2 uSize;          // W, H in pixels
+uniform vec2 uSize;          // W, H in pixels (of the maps)
+uniform int uTile;           // repeats per side: 1, or 3 for the tiled view
 uniform float uImageSize;    // material width, cm
 uniform int uMode;           // 0 full, 1 diffuse only, 2 specular only, 3 normals as colours
 uniform int uNormalMap;      // 0: flat normal (0, 0, 1)
@@ -49,9 +51,10 @@ vec3 unitTo(vec3 pos, vec3 p, out float d2) {
 }
 
 void main() {
+  int mapW = int(uSize.x), mapH = int(uSize.y);
   int j = int(gl_FragCoord.x);
-  int i = int(uSize.y) - 1 - int(gl_FragCoord.y);
-  ivec2 ij = ivec2(j, i);
+  int i = mapH * uTile - 1 - int(gl_FragCoord.y);
+  ivec2 ij = ivec2(j % mapW, i % mapH);
   vec3 ta = encoded(texelFetch(uMaps0, ij, 0).rgb);
   vec3 tn = encoded(texelFetch(uMaps1, ij, 0).rgb);
   vec3 ts = encoded(texelFetch(uMaps2, ij, 0).rgb);
@@ -73,8 +76,9 @@ void main() {
     return;
   }
 
-  vec3 p = vec3(((float(j) + 0.5) / uSize.x - 0.5) * uImageSize,
-                -((float(i) + 0.5) / uSize.y - 0.5) * uImageSize, 0.0);
+  float half_ = 0.5 * float(uTile);
+  vec3 p = vec3(((float(j) + 0.5) / uSize.x - half_) * uImageSize,
+                -((float(i) + 0.5) / uSize.y - half_) * uImageSize, 0.0);
   float d2;
   vec3 v = unitTo(uCam, p, d2);
   vec3 l, h;

@@ -156,7 +156,7 @@ def _options(ctx: _Context, job: _Job) -> FitOptions:
                       pixel_weight=a.pixel_weight, feature_weight=a.feature_weight,
                       feature_views=a.feature_views, vgg=a.vgg, vgg_pool=a.vgg_pool,
                       clamps=ctx.clamps, device=str(ctx.device), precision=ctx.precision,
-                      channels_last=a.channels_last, seed=a.seed)
+                      channels_last=a.channels_last, seed=a.seed, tileable=a.tileable)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -287,6 +287,8 @@ def _report(ctx: _Context, job: _Job, rec: FitReport, wall: float) -> dict:
                                **rec.init_maps}
     if rec.metrics_latent is not None:
         report["metrics_latent"] = rec.metrics_latent
+    if rec.seams_latent is not None:
+        report["seams_latent"] = rec.seams_latent
     h = rec.history
     report.update({
         "status": rec.status, "message": rec.message,
@@ -299,6 +301,7 @@ def _report(ctx: _Context, job: _Job, rec: FitReport, wall: float) -> dict:
         "views": rec.view_names,
         "resolution": rec.resolution,
         "metrics": rec.metrics,
+        "seams": rec.seams,
         "loss": {"total": h.get("loss", []), "pixel": h.get("pixel", []),
                  "feature": h.get("feature", []), "phase": h.get("phase", [])},
         "iterations": rec.iterations,

@@ -93,21 +93,22 @@ def _seconds_per_iteration(run, warmup: int, timed: int) -> float:
     return (stamps[-1] - stamps[warmup - 1]) / timed
 
 
-def measure(G, views: Views, extractor, precision: str, *, timed: int = 3, warmup: int = 2,
-            seed: int = 0) -> dict:
+def measure(G, views: Views, extractor, precision: str, *, free_precision: str | None = None,
+            timed: int = 3, warmup: int = 2, seed: int = 0) -> dict:
     """``{"t_free", "t_vgg1", "t_refine"}``: seconds per iteration of the latent fit with the
-    weight-free loss and with ``extractor`` on one view per iteration, and of the refinement."""
+    weight-free loss (in ``free_precision``, default ``precision``) and with ``extractor`` on
+    one view per iteration (in ``precision``), and of the refinement."""
     start = initial_latents(G, None, names=["mean"], seed=seed)
 
-    def latent(extr, feature_views):
+    def latent(extr, feature_views, prec):
         def run(n, cb):
-            cfg = FitConfig(iterations=n, init="mean", precision=precision, seed=seed,
+            cfg = FitConfig(iterations=n, init="mean", precision=prec, seed=seed,
                             feature_views=feature_views)
             fit_latent(G, views, cfg, extr, start, callback=cb)
         return _seconds_per_iteration(run, warmup, timed)
 
-    t_free = latent(PyramidFeatures(), 0)
-    t_vgg1 = latent(extractor, 1) if extractor is not None else t_free
+    t_free = latent(PyramidFeatures(), 0, free_precision or precision)
+    t_vgg1 = latent(extractor, 1, precision) if extractor is not None else t_free
     maps = np.zeros((9, views.resolution, views.resolution), np.float32)
 
     def refine(n, cb):
@@ -170,17 +171,22 @@ def choose_feature_loss(capture, model, views: Sequence[int], *, iterations: int
     cap = load_capture(capture, G.config.resolution).select(list(views))
     fit_views = Views.from_capture(cap, device)
     extractor = load_feature_extractor(found).to(device) if found else None
-    precision, _ = choose_precision("auto", device, G.config.resolution,
-                                    precision_probe(G, extractor, device))
-    times = measure(G, fit_views, extractor, precision, seed=seed)
+    # each loss in the precision that mgan-fit --precision auto would take for it
+    free_precision, _ = choose_precision("auto", device, G.config.resolution,
+                                         precision_probe(G, PyramidFeatures(), device))
+    precision = free_precision if extractor is None else choose_precision(
+        "auto", device, G.config.resolution, precision_probe(G, extractor, device))[0]
+    times = measure(G, fit_views, extractor, precision, free_precision=free_precision, seed=seed)
     predicted = predict(times, len(views), iterations, select_iterations, refine)
     spent = time.perf_counter() - t0
     k, reason = decide(predicted, budget - spent, found is not None)
     info = cpu_info()
+    isa = " ".join(info["isa"]) or "no AVX"
+    caps = "".join(f", {name}={value}" for name, value in info.get("isa_caps", {}).items())
     return LossChoice(feature_views=k, reason=reason, predicted=predicted,
                       t_free=times["t_free"], t_view=max(times["t_vgg1"] - times["t_free"], 0.0),
                       t_refine=times["t_refine"], precision=precision,
-                      vgg=str(found or ""), cpu=f"{info['model']} ({' '.join(info['isa']) or 'no AVX'})")
+                      vgg=str(found or ""), cpu=f"{info['model']} ({isa}{caps})")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -12,16 +12,18 @@ from mgan_runtime.figures import fit_summary
 from mgan_runtime.mapio import maps_to_images, save_maps
 from mgan_runtime.preview import view_metrics
 from mgan_runtime.render import render_flash as np_render
+from mgan_runtime.seams import tiled_thumbnail
 
 
 def summary_image(maps: np.ndarray, photos: np.ndarray, renders: np.ndarray, held: Sequence[bool],
                   loss: Sequence[float], per_row: int = 9,
                   names: Sequence[str] | None = None) -> np.ndarray:
-    """Named maps and the loss plot (axes, ticks), then rows "photos" / "renders" of every view
+    """Named maps, the loss plot (axes, ticks) and the material repeated 2x2 under a head-on
+    flash with its seam score, then rows "photos" / "renders" of every view
     with view names; held-out renders tagged "held out" in the picture and framed:
     float32 ``[3, H, W]`` (:func:`mgan_runtime.figures.fit_summary`)."""
     return fit_summary(maps_to_images(maps), photos, renders, held, loss, names=names,
-                       per_row=per_row)
+                       per_row=per_row, extra=tiled_thumbnail(maps))
 
 
 def evaluate(maps: np.ndarray, capture: Capture, fit_idx, hold_idx, clamps) -> tuple[np.ndarray, dict]:

@@ -27,7 +27,8 @@ from torch import nn
 from mgan_runtime.capture import Capture, load_capture
 from mgan_runtime.errors import MganError
 from mgan_runtime.mapio import load_maps
-from mgan_runtime.maps import PAPER_CLAMPS, Clamps
+from mgan_runtime.maps import PAPER_CLAMPS, Clamps, clamp
+from mgan_runtime.seams import make_tileable, seam_scores
 
 from ..checkpoint import generator_from_checkpoint, load_checkpoint
 from ..device import PRECISIONS, choose_precision, log_precision, resolve_device
@@ -103,6 +104,8 @@ class FitOptions:
                                            # "fp32" or "bf16"
     channels_last: bool = True             # channels_last generator and feature network
     seed: int = 0                          # seed of everything random
+    tileable: bool = False                 # make the final maps tileable (a "tile" stage:
+                                           # mgan_runtime.seams.make_tileable)
 
     def __post_init__(self):
         for name in ("views", "holdout"):
@@ -198,6 +201,9 @@ class FitReport:
     latent_maps: np.ndarray | None = None  # [9, r, r] the latent's clamped decode
     latent: LatentCode | None = None       # the best latent (prior "gan")
     state: FitState | None = None          # the latent fit's state: ``resume=`` continues it
+    seams: dict | None = None              # the seam measure of the final maps
+                                           # (mgan_runtime.seams.seam_scores)
+    seams_latent: dict | None = None       # the same of the latent's own maps (when refined)
 
     @property
     def resolution(self) -> int:
@@ -350,10 +356,14 @@ def fit_capture(
     final = run.capture
     if rec["status"] == "done":
         rec["maps"], final = _refine_stages(run, rec)
+    if opts.tileable and rec["status"] == "done":
+        rec["maps"] = _tile_stage(rec, opts.clamps)
     renders, metrics = evaluate(rec["maps"], final, run.fitted, run.holdout, opts.clamps)
     if rec.get("latent_maps") is not None and len(rec["stages"]) > 1:
         _, rec["metrics_latent"] = evaluate(rec["latent_maps"], run.capture, run.fitted,
                                             run.holdout, opts.clamps)
+        rec["seams_latent"] = seam_scores(clamp(rec["latent_maps"], opts.clamps))
+    rec["seams"] = seam_scores(clamp(rec["maps"], opts.clamps))
     if run.stopped and rec["status"] == "stopped":
         rec["message"] = "stopped by the callback"
     stages = rec["stages"]
@@ -523,6 +533,20 @@ def _refine_stages(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
             rec["status"], rec["message"] = rr.status, rr.message
             break
     return maps, final
+
+
+def _tile_stage(rec: dict, clamps: Clamps) -> np.ndarray:
+    """The final maps made tileable (within the fit's ``clamps``), the stage added to
+    ``rec``."""
+    t0 = time.perf_counter()
+    before = rec["maps"]
+    maps = clamp(make_tileable(before), clamps)
+    rec["stages"].append({"stage": "tile", "resolution": int(maps.shape[-1]), "iterations": 0,
+                          "seconds": time.perf_counter() - t0, "status": "done",
+                          "method": "gradient-domain periodic blend (mgan_runtime.seams)",
+                          "seam_max_before": seam_scores(before, render=False)["max"],
+                          "change_rmse": float(np.sqrt(np.mean((maps - before) ** 2)))})
+    return maps
 
 
 def _capture_at(run: _Run, resolution: int) -> Capture:
