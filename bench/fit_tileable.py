@@ -1,11 +1,13 @@
 """What ``mgan-fit --tileable`` costs in held-out error, on the bundled example and real captures.
 
-For each capture, one fit through the library (``mgan_training.fit.fit_capture``: views 0-6
-fitted, 7-8 held out, the default model, the weight-free feature loss unless ``--vgg``), then
-its final maps as they are and made tileable (``mgan_runtime.seams.make_tileable``, what
-``--tileable`` adds as its last stage), both evaluated at every view: held-out RMSE (gamma
-space), the seam score (the largest over the four maps) and the change's RMSE. Prints JSON
-with the CPU.
+For each capture, through the library (``mgan_training.fit.fit_capture``: views 0-6 fitted,
+7-8 held out, the default model, the weight-free feature loss unless ``--vgg``): the plain
+fit; its final maps blended afterwards (``mgan_runtime.seams.make_tileable`` alone); and the
+fit with ``tileable=True`` (``mgan-fit --tileable``: the latent fit through the generator with
+circular padding, then the blend). Each is evaluated at every view: held-out RMSE (gamma
+space), the seam score (the largest over the four maps, of the final maps and of the latent's
+own) and the frame (the largest difference of an edge row's or column's mean from the
+inside's mean, over the channels). Prints JSON with the CPU.
 
     python bench/fit_tileable.py [--captures examples/metalplates006,yellow_box,bath_tile]
                                  [--iters 500] [--threads 1] [--vgg none]
@@ -17,6 +19,7 @@ only: nothing of it is written anywhere).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -25,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from mgan_runtime.maps import clamp
 from mgan_runtime.seams import make_tileable, seam_scores
 from mgan_runtime.sysinfo import cpu_info
 from mgan_training.fit import FitOptions, fit_capture
@@ -37,6 +41,19 @@ CAPTURES = REPO.parent / "shared" / "data" / "captures"
 def capture_path(name: str) -> Path:
     path = Path(name)
     return path if path.exists() else CAPTURES / name
+
+
+def frame(maps) -> float | None:
+    """The largest difference of an edge row's or column's mean from the inside's mean (at
+    least 1/8 of the side from the edges), over the nine channels: the zero padding's rim."""
+    if maps is None:
+        return None
+    m = np.asarray(maps, np.float64)
+    k = m.shape[-1] // 8
+    inside = m[:, k:-k, k:-k].mean(axis=(1, 2))
+    edges = [m[:, 0].mean(axis=1), m[:, -1].mean(axis=1), m[:, :, 0].mean(axis=1),
+             m[:, :, -1].mean(axis=1)]
+    return float(max(np.abs(e - inside).max() for e in edges))
 
 
 def main(argv=None) -> int:
@@ -57,17 +74,27 @@ def main(argv=None) -> int:
             continue
         t0 = time.perf_counter()
         rec = fit_capture(path, args.model, options)
-        tiled = make_tileable(rec.maps)
-        _, metrics = evaluate(tiled, rec.capture, rec.fitted, rec.holdout, options.clamps)
+        plain_seconds = time.perf_counter() - t0
+        blended = clamp(make_tileable(rec.maps), options.clamps)
+        _, metrics = evaluate(blended, rec.capture, rec.fitted, rec.holdout, options.clamps)
+        t0 = time.perf_counter()
+        wrapped = fit_capture(path, args.model, dataclasses.replace(options, tileable=True))
         plain = rec.metrics["holdout"]["mean_rmse"]
-        tile = metrics["holdout"]["mean_rmse"]
         rows.append({
-            "capture": name, "status": rec.status, "seconds": time.perf_counter() - t0,
-            "heldout_rmse": plain, "heldout_rmse_tileable": tile, "ratio": tile / plain,
-            "seam": seam_scores(rec.maps, render=False)["max"],
-            "seam_tileable": seam_scores(tiled, render=False)["max"],
-            "seam_latent": (rec.seams_latent or {}).get("max"),
-            "change_rmse": float(np.sqrt(np.mean((tiled - rec.maps) ** 2))),
+            "capture": name,
+            "plain": {"heldout_rmse": plain, "seconds": plain_seconds,
+                      "seam": rec.seams["max"], "seam_latent": (rec.seams_latent or {}).get("max"),
+                      "frame": frame(rec.maps), "frame_latent": frame(rec.latent_maps)},
+            "blend_only": {"heldout_rmse": metrics["holdout"]["mean_rmse"],
+                           "ratio": metrics["holdout"]["mean_rmse"] / plain,
+                           "seam": seam_scores(blended, render=False)["max"],
+                           "change_rmse": float(np.sqrt(np.mean((blended - rec.maps) ** 2)))},
+            "tileable": {"heldout_rmse": wrapped.metrics["holdout"]["mean_rmse"],
+                         "ratio": wrapped.metrics["holdout"]["mean_rmse"] / plain,
+                         "seconds": time.perf_counter() - t0, "status": wrapped.status,
+                         "seam": wrapped.seams["max"],
+                         "seam_latent": (wrapped.seams_latent or {}).get("max"),
+                         "frame": frame(wrapped.maps), "frame_latent": frame(wrapped.latent_maps)},
         })
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"iters": args.iters, "threads": args.threads, "vgg": args.vgg,

@@ -13,9 +13,11 @@ import pytest
 import torch
 
 from mgan_runtime.errors import MganError
+from mgan_runtime.latent import is_wrapped, load_latent
 from mgan_runtime.render import render_flash
 from mgan_training.fit import FitOptions, FitReport, fit_capture, mean_latent
 
+from helpers import REPO
 from helpers_fit import fit_files, run_fit_cli, small_generator, synthetic_capture, target_latent
 
 OPTIONS = dict(views=range(6), holdout=(6, 7), iterations=40, select_iterations=6, refine=10,
@@ -145,3 +147,28 @@ def test_views_out_of_range_are_a_clear_error(files):
     paths, G = files
     with pytest.raises(MganError, match="view"):
         fit_capture(paths["capture"], G, FitOptions(views=(0, 1, 12), iterations=2, vgg="none"))
+
+
+def test_no_model_means_the_default_model():
+    """As mgan-fit without --model: the bundled default model, here for two iterations."""
+    rec = fit_capture(REPO / "examples" / "metalplates006", None,
+                      FitOptions(views=range(7), holdout=(7, 8), iterations=2,
+                                 select_iterations=1, refine=0, vgg="none", precision="fp32"))
+    assert rec.status == "done" and rec.maps.shape == (9, 256, 256)
+    assert rec.metrics["holdout"]["mean_rmse"] > 0
+
+
+def test_mgan_fit_tileable_records_the_padding(files, tmp_path, capsys):
+    paths, _ = files
+    out = tmp_path / "tiled"
+    args = [paths["capture"], "--model", paths["ckpt"], "--out", out, "--views", "0-5",
+            "--holdout", "6,7", "--iters", "6", "--select-iters", "2", "--refine", "4",
+            "--vgg", "none", "--tileable", "--quiet"]
+    code, _, err = run_fit_cli(args, capsys)
+    assert code == 0, err
+    report = json.loads((out / "synth" / "report.json").read_text())
+    assert report["stages"][-1]["stage"] == "tile" and report["seams"]["max"] <= 1.2
+    assert is_wrapped(load_latent(out / "synth" / "latent.npz"))
+    # a resume without --tileable is refused, naming it
+    code, _, err = run_fit_cli([a for a in args if a != "--tileable"] + ["--resume"], capsys)
+    assert code == 2 and "--tileable" in err, err

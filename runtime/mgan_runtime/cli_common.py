@@ -11,7 +11,7 @@ import numpy as np
 
 from . import video
 from .errors import MganError, ModelError
-from .latent import Latent, latent_clamps
+from .latent import Latent, is_wrapped, latent_clamps
 from .model import Model
 from .outputs import check_new_file
 
@@ -72,6 +72,9 @@ def latent_maps(lat: Latent, model, where: str) -> np.ndarray:
     """Maps ``[N, 9, R, R]`` of a latent: its stored maps when they are authoritative (a
     refined latent: the maps are no longer what W+ decodes to), else decoded by the model,
     else the stored maps."""
+    if lat.maps is not None and is_wrapped(lat):
+        log.info("%s: fitted with circular padding, using its stored maps", where)
+        return lat.maps.astype(np.float32)
     if model is not None:
         model.check_latent(lat, where)
     if lat.maps is not None and bool(lat.extra.get("refined", False)):

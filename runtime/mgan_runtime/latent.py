@@ -249,6 +249,15 @@ def load_latent(path: str | os.PathLike) -> Latent:
         raise LatentError(f"{path}: {e}".replace(": latent:", ":")) from None
 
 
+WRAP_KEY = "circular_padding"   # extra: decoded through the generator with circular padding
+
+
+def is_wrapped(lat: Latent) -> bool:
+    """Was the latent fitted through the generator with circular padding (``mgan-fit
+    --tileable``)? Then a bundle's zero-padded synthesis decodes it to other maps."""
+    return bool(lat.extra.get(WRAP_KEY, False))
+
+
 def latent_clamps(lat: Latent, model) -> Clamps:
     """The clamps of a latent's maps: those recorded in the latent (the fit's), else the
     model's, else none beyond the valid range (stored maps were clamped when they were made)."""

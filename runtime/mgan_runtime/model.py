@@ -37,7 +37,7 @@ import numpy as np
 
 from .errors import MapsError, ModelError
 from .fileio import read_json, sha256_file
-from .latent import Latent, check_compatible, noise_name
+from .latent import Latent, check_compatible, is_wrapped, noise_name
 from .maps import CHANNEL_LAYOUT, NUM_CHANNELS, Clamps, clamp
 
 log = logging.getLogger(__name__)
@@ -446,6 +446,11 @@ class Model:
         check_compatible(lat, num_ws=self.num_ws, w_dim=self.w_dim,
                          noise_shapes=self.noise_shapes, model_sha256=self.model_sha256,
                          model=f"model {self.name}", where=where)
+        if is_wrapped(lat):
+            raise ModelError(f"{where}: fitted through the generator with circular padding "
+                             f"(mgan-fit --tileable), which model {self.name}'s synthesis graph "
+                             f"does not have (it pads with zeros and would decode other maps); "
+                             f"use the maps stored in the latent (leave out --model)")
 
     def zero_noise(self, n: int = 1) -> list[np.ndarray]:
         return [np.zeros((n,) + s, np.float32) for s in self.noise_shapes]

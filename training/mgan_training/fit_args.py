@@ -81,8 +81,10 @@ def build_parser() -> ArgParser:
     g.add_argument("--out-res-iters", type=int, default=20,
                    help="refinement iterations per doubling of --out-res (default 20)")
     g.add_argument("--tileable", action="store_true",
-                   help="make the final maps tileable (a gradient-domain blend of the wrap, as "
-                   "mgan-render tile; report.json's seams says how well they tile)")
+                   help="maps that tile: the latent fit through the generator with circular "
+                   "padding (its latent.npz then decodes only through such a generator: "
+                   "mgan-render uses its stored maps), and the final maps blended as by "
+                   "mgan-render tile; report.json's seams says how well they tile")
     g = p.add_argument_group("loss")
     g.add_argument("--vgg", help="VGG-19 weights (vgg19-dcbb9e9d.pth or vgg_conv.pt; default "
                    "$MGAN_VGG, then torch hub's cache; without: a weight-free fallback). 'none' "

@@ -63,7 +63,7 @@ from mgan_runtime.capture import Capture, load_capture
 from mgan_runtime.cliutil import parse_cli, progress_bar, run_cli, setup_logging
 from mgan_runtime.errors import CaptureError, MganError
 from mgan_runtime.fileio import jsonable, read_json, write_image, write_json
-from mgan_runtime.latent import Latent, clamps_extra, load_latent, save_latent
+from mgan_runtime.latent import WRAP_KEY, Latent, clamps_extra, load_latent, save_latent
 from mgan_runtime.mapio import load_maps, maps_to_images
 from mgan_runtime.maps import Clamps
 from mgan_runtime.outputs import (
@@ -207,6 +207,8 @@ def _latent_record(ctx: _Context, job: _Job | None, code, maps, loss, extra) -> 
                   light_power=cap.light_power if cap else None,
                   image_size=cap.image_size if cap else None,
                   extra={**clamps_extra(ctx.clamps),
+                         **({WRAP_KEY: np.asarray(True)} if job is not None and ctx.args.tileable
+                            else {}),
                          **{k: np.asarray(v) for k, v in extra.items()}})
 
 
@@ -417,14 +419,15 @@ def _provenance(ctx: _Context, job: _Job) -> dict:
             "feature_weight": feature_weight_of(a.feature_weight, ctx.extractor),
             "features": getattr(ctx.extractor, "kind", "none"),
             "clamps": ctx.clamps.to_dict(), "strategy": a.strategy, "optimizer": a.optimizer,
-            "lr": a.lr}
+            "lr": a.lr, "tileable": bool(a.tileable)}
 
 
 PROVENANCE_LABELS = {"model_sha256": "model weights", "views": "--views",
                      "holdout": "--holdout", "resolution": "--resolution", "prior": "--prior",
                      "features": "feature loss", "pixel_weight": "--pixel-weight",
                      "feature_weight": "--feature-weight", "clamps": "--clamps",
-                     "strategy": "--strategy", "optimizer": "--optimizer", "lr": "--lr"}
+                     "strategy": "--strategy", "optimizer": "--optimizer", "lr": "--lr",
+                     "tileable": "--tileable"}
 
 
 def _check_provenance(ctx: _Context, job: _Job) -> None:

@@ -74,18 +74,60 @@ def fir_filter(x: torch.Tensor, kernel: torch.Tensor, pad: tuple[int, int, int, 
     return functional.conv2d(x, k, groups=k.shape[0])
 
 
-def fir_upsample_2x(x: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+def fir_filter_wrap(x: torch.Tensor, kernel: torch.Tensor, left: int, right: int) -> torch.Tensor:
+    """:func:`fir_filter` of a periodic image: circular padding ``left`` before and ``right``
+    after each axis (``left + right = k - 1`` keeps the size)."""
+    k = _as_depthwise(kernel, x).flip(2, 3)
+    x = functional.pad(x, [left, right, left, right], mode="circular")
+    return functional.conv2d(x, k, groups=k.shape[0])
+
+
+def conv_same(x: torch.Tensor, weight: torch.Tensor, wrap: bool = False,
+              groups: int = 1) -> torch.Tensor:
+    """A stride-1 convolution that keeps the size: zero padding of ``k // 2``, or circular
+    padding (``wrap``: the image is one period of a repeating one)."""
+    p = weight.shape[-1] // 2
+    if wrap and p:
+        return functional.conv2d(functional.pad(x, [p, p, p, p], mode="circular"), weight,
+                                 groups=groups)
+    return functional.conv2d(x, weight, padding=p, groups=groups)
+
+
+def wrap_fold(x: torch.Tensor, size: int, offset: int = 0) -> torch.Tensor:
+    """One period ``[N, C, size, size]`` of a transposed convolution's full output ``x`` of a
+    periodic input: the rows and columns outside ``[offset, offset + size)`` are added onto
+    those they wrap to (what the zero-padded output crops away)."""
+    for dim in (2, 3):
+        main = x.narrow(dim, offset, size)
+        if offset:
+            head = x.narrow(dim, 0, offset)                  # belongs to size-offset .. size-1
+            main = torch.cat([main.narrow(dim, 0, size - offset),
+                              main.narrow(dim, size - offset, offset) + head], dim)
+        extra = x.shape[dim] - offset - size
+        if extra > 0:
+            tail = x.narrow(dim, offset + size, extra)       # belongs to 0 .. extra-1
+            main = torch.cat([main.narrow(dim, 0, extra) + tail,
+                              main.narrow(dim, extra, size - extra)], dim)
+        x = main
+    return x
+
+
+def fir_upsample_2x(x: torch.Tensor, kernel: torch.Tensor, wrap: bool = False) -> torch.Tensor:
     """Zero-insertion x2, pad (k/2, k/2 - 1) per axis, FIR: ``[N, C, H, W] -> [N, C, 2H, 2W]``.
 
     ``kernel`` (``[k, k]`` or ``[C, 1, k, k]``) carries the gain (4 for the authors' skip
     up-sampling, whose padding is (2, 1) for k = 4). Done as one depthwise transposed
-    convolution, which is the same arithmetic.
+    convolution, which is the same arithmetic. ``wrap``: the input is one period of a
+    repeating image and so is the output (:func:`wrap_fold`).
     """
     k = _as_depthwise(kernel, x)
     # conv_transpose2d(stride 2, padding p) = zero insertion (2H-1 samples), padding k-1-p per
     # side, true convolution with its weight. p = k/2 - 1 gives k/2 zeros on the left and
     # k/2 - 1 + the trailing inserted zero on the right.
     p = k.shape[-1] // 2 - 1
+    if wrap:
+        full = functional.conv_transpose2d(x, k, stride=2, groups=k.shape[0])
+        return wrap_fold(full, 2 * x.shape[-1], p)
     return functional.conv_transpose2d(x, k, stride=2, padding=p, groups=k.shape[0])
 
 
@@ -222,6 +264,7 @@ class ModulatedConv(nn.Module):
         self._memory_format: torch.memory_format | None = None  # precompute(): _frozen_single's
         self._fir_weight: torch.Tensor | None = None             # precompute(): fir, that format
         self.one_sample_path = True  # precomputed, one sample: _frozen_single (False: unfused)
+        self.wrap = False            # circular padding: the maps are one period of a tiling
         if up:
             # FIR after the transposed conv: gain 4 (= up**2), padding 1 on every side.
             self.register_buffer("fir", fir_depthwise(fir_kernel, 4.0, out_channels), persistent=False)
@@ -231,7 +274,15 @@ class ModulatedConv(nn.Module):
     def extra_repr(self) -> str:
         return (f"in={self.in_channels}, out={self.out_channels}, k={self.kernel_size}, "
                 f"up={self.up}, demod={self.demodulate}, noise={self.add_noise}, "
-                f"act={self.activation}")
+                f"act={self.activation}" + (", wrap" if self.wrap else ""))
+
+    def _up_blur(self, x: torch.Tensor, fir: torch.Tensor, size: int) -> torch.Tensor:
+        """The FIR after the transposed convolution ``x`` ``[N, O, 2H+1, 2W+1]``: ``[N, O,
+        size, size]`` (size = 2H), zero-padded, or folded and circular with ``wrap``."""
+        if not self.wrap:
+            return fir_filter(x, fir, self._fir_pad)
+        left = self._fir_pad[0]
+        return fir_filter_wrap(wrap_fold(x, size), fir, left, fir.shape[-1] - 1 - left)
 
     def _fused(self, x: torch.Tensor, styles: torch.Tensor) -> torch.Tensor:
         n, c, h, w_ = x.shape
@@ -246,7 +297,7 @@ class ModulatedConv(nn.Module):
             x = functional.conv_transpose2d(x, wt, stride=2, groups=n)  # [1, N*O, 2H+1, 2W+1]
         else:
             wt = wt.reshape(n * self.out_channels, c, k, k)
-            x = functional.conv2d(x, wt, padding=k // 2, groups=n)  # [1, N*O, H, W]
+            x = conv_same(x, wt, self.wrap, groups=n)  # [1, N*O, H, W]
         return x.reshape(n, self.out_channels, x.shape[2], x.shape[3])
 
     def _weight_terms(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -295,7 +346,7 @@ class ModulatedConv(nn.Module):
         if self.up:
             x = functional.conv_transpose2d(x, wt, stride=2)  # [N, O, 2H+1, 2W+1]
         else:
-            x = functional.conv2d(x, wt, padding=self.kernel_size // 2)  # [N, O, H, W]
+            x = conv_same(x, wt, self.wrap)  # [N, O, H, W]
         if self.demodulate:
             x = x * _demodulation(styles, wsq)[:, :, None, None]
         return x
@@ -309,15 +360,16 @@ class ModulatedConv(nn.Module):
         for ``g > 0``) and the activation in place. Same values as :meth:`forward`'s other path
         up to rounding."""
         wt, wsq = self._weight_terms()
+        size = 2 * x.shape[-1]
         x = _channel_affine(x.contiguous(memory_format=self._memory_format), styles[0], None)
         if self.up:
             if x.dtype == torch.bfloat16 and x.device.type == "cpu":  # [1, O, 2H+1, 2W+1]
                 x = TransposedConvStride2.apply(x, wt)
             else:   # fp32 (as fast) or a GPU (not measured): conv_transpose2d
                 x = functional.conv_transpose2d(x, wt, stride=2)
-            x = fir_filter(x, self._fir_weight, self._fir_pad)  # [1, O, 2H, 2W]
+            x = self._up_blur(x, self._fir_weight, size)  # [1, O, 2H, 2W]
         else:
-            x = functional.conv2d(x, wt, padding=self.kernel_size // 2)  # [1, O, H, W]
+            x = conv_same(x, wt, self.wrap)  # [1, O, H, W]
         gain = LRELU_GAIN if self.activation == "lrelu" else 1.0
         scale = _demodulation(styles, wsq)[0] if self.demodulate else None
         if gain != 1.0:
@@ -338,9 +390,10 @@ class ModulatedConv(nn.Module):
         if (self.one_sample_ready and not fused_modconv
                 and x.shape[0] == 1 and styles.shape[0] == 1):
             return self._frozen_single(x, styles, noise)
+        size = 2 * x.shape[-1]
         x = self._fused(x, styles) if fused_modconv else self._unfused(x, styles)
         if self.up:
-            x = fir_filter(x, self.fir, self._fir_pad)  # [N, O, 2H, 2W]
+            x = self._up_blur(x, self.fir, size)  # [N, O, 2H, 2W]
         if self.add_noise and noise is not None:
             x = x + noise * self.noise_strength
         x = x + self.bias[None, :, None, None]

@@ -255,6 +255,7 @@ class SynthesisNetwork(nn.Module):
         self.torgbs = nn.ModuleList(torgbs)
         self.register_buffer("skip_fir", fir_depthwise(cfg.fir_kernel, 4.0, cfg.img_channels),
                              persistent=False)
+        self.wrap = False   # circular padding everywhere (set_wrap): maps that tile
 
     def forward(
         self,
@@ -290,7 +291,7 @@ class SynthesisNetwork(nn.Module):
             x = layer(x, w_plus[:, idx], noise[idx], fused_modconv)  # [N, C, r, r]
             if idx % 2 == 0:
                 y = self.torgbs[idx // 2](x, w_plus[:, idx + 1], None, fused_modconv)  # [N, 9, r, r]
-                img = y if img is None else y + fir_upsample_2x(img, self.skip_fir)
+                img = y if img is None else y + fir_upsample_2x(img, self.skip_fir, self.wrap)
         return img
 
 
@@ -427,6 +428,19 @@ def toy_generator(seed: int = 0) -> Generator:
 # threads, Intel Xeon AMX); 47-49 ms either way on one thread. The paper's generator (128 or
 # more channels) is unchanged: NCHW made it slower (260 -> 395 ms for its 128 -> 9 ToRGB).
 NCHW_MAX_CHANNELS = 16
+
+
+def set_wrap(module: nn.Module, wrap: bool = True) -> nn.Module:
+    """Switch every padding of a generator (or its synthesis network) between zeros and
+    circular, in place; returns the module. With ``wrap`` the convolutions, the transposed
+    convolutions of the up-sampling layers with their FIR, and the skip up-sampling all treat
+    their input as one period of a repeating image, so the maps tile exactly (TileGen, Zhou et
+    al. 2022); the weights are the same, so a model trained with zero padding runs unchanged
+    inside and without the border it learned at the edges. Copy first to keep the original."""
+    for m in module.modules():
+        if isinstance(m, (ModulatedConv, SynthesisNetwork)):
+            m.wrap = bool(wrap)
+    return module
 
 
 def precompute_weights(module: nn.Module, nchw_max_channels: int = NCHW_MAX_CHANNELS) -> nn.Module:

@@ -10,6 +10,7 @@ function writes nothing: ``mgan-fit`` (:mod:`mgan_training.fit_cli`) writes the 
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 import math
@@ -33,6 +34,7 @@ from mgan_runtime.seams import make_tileable, seam_scores
 from ..checkpoint import generator_from_checkpoint, load_checkpoint
 from ..device import PRECISIONS, choose_precision, log_precision, resolve_device
 from ..latents import LatentCode
+from ..networks import set_wrap
 from ..vgg import DEFAULT_FEATURE_WEIGHTS, load_feature_extractor
 from .config import (
     INITS,
@@ -104,7 +106,9 @@ class FitOptions:
                                            # "fp32" or "bf16"
     channels_last: bool = True             # channels_last generator and feature network
     seed: int = 0                          # seed of everything random
-    tileable: bool = False                 # make the final maps tileable (a "tile" stage:
+    tileable: bool = False                 # maps that tile: the latent fit through the
+                                           # generator with circular padding (set_wrap), the
+                                           # final maps blended (a "tile" stage,
                                            # mgan_runtime.seams.make_tileable)
 
     def __post_init__(self):
@@ -314,8 +318,9 @@ def fit_capture(
             ``options.resolution``). ``options.out_res`` reads the photos again at the higher
             resolutions from that path (a ``Capture``'s ``source``).
         model: the generator (a module: the fit runs on its device, frozen), or a checkpoint
-            file or folder (:func:`load_fit_model`; its stored starts are used). Not used with
-            ``options.prior == "none"`` (None is fine then).
+            file or folder (:func:`load_fit_model`; its stored starts are used), or None: the
+            default model (``models/default/``, as ``mgan-fit`` without ``--model``). Not used
+            with ``options.prior == "none"``.
         options: :class:`FitOptions`.
         callback: ``callback(stage, iteration, info)`` after every iteration of every stage:
             ``stage`` is "embed", "latent", "per-pixel", "refine" or "refine-<R>" (the names in
@@ -384,9 +389,6 @@ def _prepare(capture, model, opts: FitOptions, with_init_maps: bool, resume, sta
     """Everything checked and loaded before the first iteration."""
     G, stored = None, None
     if opts.prior == "gan":
-        if model is None:
-            raise MganError("fit_capture: a latent fit (prior 'gan') needs a model: a generator "
-                            "or a checkpoint")
         if isinstance(model, nn.Module):
             G, device = model, next(model.parameters()).device
         else:
@@ -394,6 +396,8 @@ def _prepare(capture, model, opts: FitOptions, with_init_maps: bool, resume, sta
             G, stored, _ = load_fit_model(model, device)
     else:
         device = resolve_device(opts.device)
+    if G is not None and opts.tileable:
+        G = set_wrap(copy.deepcopy(G))      # circular padding on a copy: the latent's maps tile
     model_res = G.config.resolution if G is not None else None
     if opts.resolution is not None and model_res is not None and opts.resolution != model_res:
         raise MganError(f"resolution {opts.resolution}: the model makes {model_res}x{model_res} "
