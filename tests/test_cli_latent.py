@@ -8,8 +8,9 @@ import pytest
 
 from mgan_runtime.capture import grid_views
 from mgan_runtime.cli import main
+from mgan_runtime.errors import ModelError
 from mgan_runtime.fileio import read_image
-from mgan_runtime.latent import Latent, load_latent, save_latent
+from mgan_runtime.latent import Latent, is_wrapped, load_latent, save_latent
 from mgan_runtime.model import Model
 
 
@@ -195,3 +196,31 @@ def test_latent_decodes_with_the_clamps_it_was_fitted_with(bundle, samples, tmp_
     plain = Latent(lat.w_plus, lat.noise, model=lat.model, model_sha256=lat.model_sha256)
     np.testing.assert_allclose(latent_maps(plain, model, "plain"), clamp(raw, model.clamps),
                                atol=1e-6)
+
+
+def test_sample_tileable_marks_its_latents_and_needs_the_graph(bundle, tmp_path, capsys,
+                                                              monkeypatch):
+    out = tmp_path / "tiled"
+    assert main(["sample", "--model", str(bundle[0]), "--seeds", "0-1", "--tileable",
+                 "--out", str(out), "-q"]) == 0
+    model = Model.load(bundle[0])
+    assert json.loads((out / "sample.json").read_text())["tileable"] is True
+    lat = load_latent(out / "seed0001" / "latent.npz")
+    assert is_wrapped(lat)
+    np.testing.assert_allclose(model.decode_latent(lat), lat.maps, atol=1e-6)
+    plain = model.decode_latent(Latent(lat.w_plus, lat.noise, model=lat.model,
+                                       model_sha256=lat.model_sha256))
+    assert np.abs(plain - lat.maps).max() > 1e-3          # the zero-padded graph differs
+    # vary keeps the padding of its latent
+    assert main(["vary", str(out / "seed0001" / "latent.npz"), "--model", str(bundle[0]),
+                 "--seeds", "3", "--out", str(tmp_path / "vary"), "-q"]) == 0
+    assert is_wrapped(load_latent(tmp_path / "vary" / "seed0003" / "latent.npz"))
+    # a bundle without the tileable graph: one line naming it
+    monkeypatch.setattr(Model, "has_tileable", property(lambda self: False))
+    capsys.readouterr()
+    assert main(["sample", "--model", str(bundle[0]), "--tileable", "--out",
+                 str(tmp_path / "no"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "synthesis_tileable.onnx" in err and len(err.strip().splitlines()) == 1
+    with pytest.raises(ModelError, match="circular padding"):
+        model.decode_latent(lat)

@@ -121,7 +121,7 @@ def test_sub_command_help_lists_its_own_options_only(build, main, name, capsys):
 def test_sample_help_is_samples(capsys):
     assert render_main(["sample", "--help"]) == 0
     assert _options(capsys.readouterr().out) == {
-        "--help", "--seeds", "--truncation", "--noise", "--out", "--force", "--model",
+        "--help", "--seeds", "--truncation", "--noise", "--tileable", "--out", "--force", "--model",
         "--image-size", "--quiet", "--verbose"}
 
 

@@ -1,15 +1,19 @@
 """The committed default model: what mgan-fit and mgan-render pick up without --model."""
 
 import csv
+import json
 
 import numpy as np
 import pytest
 import torch
 
+from mgan_runtime.cli import main
+from mgan_runtime.latent import is_wrapped, load_latent
 from mgan_runtime.model import Model
 from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint
 from mgan_training.digest import weights_digest
 from mgan_training.fit.inputs import resolve_model_path
+from mgan_training.networks import set_wrap
 
 from helpers import REPO, SHARED_MATERIALS, needs_shared
 
@@ -66,3 +70,24 @@ def test_heldout_list_names_shared_materials(model):
         assert (r["source"], r["material"]) in index, r
     opts = model[1]["training_options"]
     assert opts["data"] == "mix:procedural,training-data/library-train"
+
+
+def test_tileable_samples_of_the_default_bundle_tile(tmp_path):
+    """mgan-render sample --tileable through the bundle's synthesis_tileable.onnx: every map
+    of every sample at most 1.2 (measured for seeds 0-7: 0.92-1.18; zero-padded 1.39-3.13),
+    and the graph is the wrapped torch generator's."""
+    out = tmp_path / "tiled"
+    assert main(["sample", "--model", str(DEFAULT / "bundle"), "--seeds", "0-7", "--tileable",
+                 "--out", str(out), "-q"]) == 0
+    seams = json.loads((out / "metrics.json").read_text())["seams"]
+    assert len(seams) == 8 and all(s["max"] <= 1.2 for s in seams.values()), \
+        {k: s["max"] for k, s in seams.items()}
+    bundle = Model.load(DEFAULT / "bundle")
+    G = set_wrap(generator_from_checkpoint(load_checkpoint(DEFAULT / "model.pt")).eval())
+    lat = load_latent(out / "seed0003" / "latent.npz")
+    assert is_wrapped(lat)
+    with torch.no_grad():
+        ref = G.synthesis(torch.from_numpy(lat.w_plus), [torch.from_numpy(n) for n in lat.noise])
+    np.testing.assert_allclose(bundle.synthesis(lat.w_plus, lat.noise, tileable=True),
+                               ref.numpy(), atol=1e-4)
+    np.testing.assert_allclose(bundle.decode_latent(lat), lat.maps, atol=1e-6)

@@ -106,11 +106,11 @@ def test_manifest(exported, model, G):
     par = man["parity"]
     assert par["batches"] == [1, 3] and par["tolerance"] == 1e-4
     assert 0 <= par["max_abs_error"] <= 1e-4
-    assert set(man["files"]) == {"mapping.onnx", "synthesis.onnx", "w_stats.npz"}
+    assert set(man["files"]) == {"mapping.onnx", "synthesis.onnx", "synthesis_tileable.onnx", "w_stats.npz"}
     for f, digest in man["files"].items():
         assert sha256_file(bundle / f) == digest
     assert sorted(p.name for p in bundle.iterdir()) == \
-        ["manifest.json", "mapping.onnx", "synthesis.onnx", "w_stats.npz"]
+        ["manifest.json", "mapping.onnx", "synthesis.onnx", "synthesis_tileable.onnx", "w_stats.npz"]
     assert not [p for p in bundle.parent.iterdir() if p.name.startswith(".")]  # no temp left
 
 

@@ -517,10 +517,10 @@ def test_12_sample_and_vary_write_each_material_before_the_next(bundles, tmp_pat
     seen = []
     real = Model.synthesis
 
-    def counting(self, w_plus, noise):
+    def counting(self, w_plus, noise, **kw):
         staged = list(tmp_path.glob(".o.mgan-tmp-*/seed*/latent.npz"))
         seen.append(len(staged))
-        return real(self, w_plus, noise)
+        return real(self, w_plus, noise, **kw)
 
     args = ["--model", str(bundles[0]), "--seeds", "0-5", "--out", str(out), "-q"]
     if sub == "vary":

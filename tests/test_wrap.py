@@ -13,7 +13,9 @@ import pytest
 import torch
 
 from mgan_runtime.latent import Latent, is_wrapped
+from mgan_runtime.maps import FULL_RANGE
 from mgan_runtime.seams import seam_scores
+from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint
 from mgan_training.fit import load_fit_model
 from mgan_training.layers import ModulatedConv, fir_depthwise, fir_upsample_2x, wrap_fold
 from mgan_training.networks import precompute_weights, set_wrap, toy_generator
@@ -121,20 +123,28 @@ def test_the_switch_goes_back():
     assert "wrap" not in repr(W.synthesis.layers[0])
 
 
-def test_a_wrapped_latent_is_refused_by_a_zero_padded_bundle(tmp_path):
+def test_a_wrapped_latent_decodes_through_the_tileable_graph_only(tmp_path, monkeypatch):
     from mgan_runtime.cli_common import latent_maps
     from mgan_runtime.errors import ModelError
     from mgan_runtime.latent import WRAP_KEY
     from mgan_runtime.model import Model
 
     from helpers_export import make_small_bundle
-    path, _ = make_small_bundle(tmp_path)
+    path, ckpt = make_small_bundle(tmp_path)
     model = Model.load(path)
+    assert model.has_tileable
     lat = model.initial_latent("mean")
-    maps = model.decode_latent(lat)
+    W = set_wrap(generator_from_checkpoint(load_checkpoint(ckpt)).eval())
+    with torch.no_grad():
+        maps = W.synthesis(torch.from_numpy(lat.w_plus),
+                           [torch.from_numpy(n) for n in lat.noise]).clamp(-1, 1).numpy()
     wrapped = Latent(lat.w_plus, lat.noise, model=lat.model, model_sha256=lat.model_sha256,
                      maps=maps, extra={WRAP_KEY: np.asarray(True)})
     assert is_wrapped(wrapped) and not is_wrapped(lat)
+    np.testing.assert_allclose(model.decode_latent(wrapped, FULL_RANGE), maps, atol=1e-4)
+    assert np.abs(model.decode_latent(lat, FULL_RANGE) - maps).max() > 1e-3   # zero-padded
+    # a bundle without the tileable graph refuses the decode and falls back to stored maps
+    monkeypatch.setattr(Model, "has_tileable", property(lambda self: False))
     with pytest.raises(ModelError, match="circular padding"):
         model.decode_latent(wrapped)
-    np.testing.assert_array_equal(latent_maps(wrapped, model, "l.npz"), maps)   # stored maps
+    np.testing.assert_array_equal(latent_maps(wrapped, model, "l.npz"), maps)

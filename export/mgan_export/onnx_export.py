@@ -4,13 +4,15 @@ The bundle (see ``mgan_runtime.model`` for the manifest schema)::
 
     mapping.onnx     z [N, z_dim] -> w [N, w_dim]
     synthesis.onnx   w_plus [N, num_ws, w_dim], noise_00 ... [N, 1, r, r] -> maps [N, 9, R, R]
+    synthesis_tileable.onnx   the same with every padding circular: maps that tile
+                     (``mgan_training.networks.set_wrap``; ``mgan-render sample --tileable``)
     w_stats.npz      w_avg [w_dim], w_std [] and the named initial latents
                      ("<name>.w_plus" [N, num_ws, w_dim], "<name>.noise_00" [N, 1, r, r] ...)
     manifest.json    written last, with the sha256 of the three files above
 
 How it is made:
 
-* both graphs are traced with the TorchScript exporter (``dynamo=False``) at opset 17, the
+* the graphs are traced with the TorchScript exporter (``dynamo=False``) at opset 17, the
   batch axis of every input and output dynamic (named ``batch``), everything else static;
 * the synthesis uses the *unfused* modulated convolution (``fused_modconv=False``): the fused
   form is a grouped convolution whose ``groups`` is the batch size, which tracing bakes in;
@@ -72,7 +74,7 @@ from mgan_runtime.outputs import check_target, owner, staged_output
 from mgan_training.checkpoint import generator_from_checkpoint, load_checkpoint
 from mgan_training.ckptfile import validate_latents
 from mgan_training.digest import weights_digest
-from mgan_training.networks import Generator, GeneratorConfig
+from mgan_training.networks import Generator, GeneratorConfig, set_wrap
 
 from ._version import __version__
 
@@ -80,6 +82,7 @@ log = logging.getLogger(__name__)
 
 MAPPING_FILE = "mapping.onnx"
 SYNTHESIS_FILE = "synthesis.onnx"
+SYNTHESIS_TILEABLE_FILE = "synthesis_tileable.onnx"
 W_STATS_FILE = "w_stats.npz"
 BATCH_AXIS = "batch"
 PARITY_BATCHES = (1, 3)
@@ -421,12 +424,14 @@ def _declared_graphs(cfg: GeneratorConfig) -> tuple[list[dict], dict]:
                       "outputs": {"maps": [-1, cfg.img_channels, cfg.resolution,
                                            cfg.resolution]}},
     }
+    graphs["synthesis_tileable"] = {**graphs["synthesis"], "file": SYNTHESIS_TILEABLE_FILE}
     return noise_decl, graphs
 
 
-def _trace_graphs(G: Generator, graphs: Mapping, opset: int):
-    """Trace the mapping and the (unfused) synthesis to ONNX and check their inputs and
-    outputs against ``graphs`` (:func:`_declared_graphs`); returns the two models."""
+def _trace_graphs(G: Generator, graphs: Mapping, opset: int) -> dict:
+    """Trace the mapping, the (unfused) synthesis and the synthesis with circular padding
+    (``W``, :func:`_wrapped`) to ONNX and check their inputs and outputs against ``graphs``
+    (:func:`_declared_graphs`); returns ``{key: model}``."""
     cfg = G.config
     noise_names = [noise_name(i) for i in range(cfg.num_layers)]
     log.info("tracing mapping (z %d -> w %d)", cfg.z_dim, cfg.w_dim)
@@ -437,33 +442,47 @@ def _trace_graphs(G: Generator, graphs: Mapping, opset: int):
              cfg.resolution, cfg.num_layers)
     syn_args = (torch.zeros(trace_b, cfg.num_ws, cfg.w_dim),
                 *[torch.zeros((trace_b,) + s[1:]) for s in cfg.noise_shapes])
-    synthesis = _trace_to_onnx(_Synthesis(G), syn_args, ["w_plus", *noise_names], "maps",
-                               opset, dynamic=True)
+    models = {"mapping": mapping}
+    for key, gen in (("synthesis", G), ("synthesis_tileable", _wrapped(G))):
+        models[key] = _trace_to_onnx(_Synthesis(gen), syn_args, ["w_plus", *noise_names],
+                                     "maps", opset, dynamic=True)
+        _set_static_output_shape(models[key], "maps", graphs[key]["outputs"]["maps"])
     _set_static_output_shape(mapping, "w", graphs["mapping"]["outputs"]["w"])
-    _set_static_output_shape(synthesis, "maps", graphs["synthesis"]["outputs"]["maps"])
-    for key, model in (("mapping", mapping), ("synthesis", synthesis)):
+    for key, model in models.items():
         ins, outs = _graph_io(model)
         g = graphs[key]
         if ins != g["inputs"] or outs != g["outputs"]:
             raise ModelError(f"exported {key} graph has inputs {ins} and outputs {outs}; "
                              f"expected {g['inputs']} and {g['outputs']}")
-    return mapping, synthesis
+    return models
 
 
-def _checked_parity(G: Generator, mapping, synthesis, opts: ExportOptions) -> dict:
-    """The manifest's ``parity`` record of onnxruntime against torch eager; raises
-    :class:`ModelError` when the error is above ``opts.tolerance`` (or not finite)."""
-    par = _measure_parity(G, _ort_session(mapping), _ort_session(synthesis),
+def _wrapped(G: Generator) -> Generator:
+    """A copy of ``G`` with every padding circular (its maps tile)."""
+    return set_wrap(copy.deepcopy(G))
+
+
+def _checked_parity(G: Generator, models: Mapping, opts: ExportOptions) -> dict:
+    """The manifest's ``parity`` record of onnxruntime against torch eager (the tileable
+    synthesis against the wrapped generator); raises :class:`ModelError` when the error is
+    above ``opts.tolerance`` (or not finite)."""
+    mapping = _ort_session(models["mapping"])
+    par = _measure_parity(G, mapping, _ort_session(models["synthesis"]),
                           opts.parity_batches, opts.seed)
-    max_err = max([*par["mapping"].values(), *par["synthesis"].values()])
+    tiled = _measure_parity(_wrapped(G), mapping, _ort_session(models["synthesis_tileable"]),
+                            opts.parity_batches, opts.seed)
+    par["synthesis_tileable"] = tiled["synthesis"]
+    max_err = max([*par["mapping"].values(), *par["synthesis"].values(),
+                   *tiled["synthesis"].values()])
     if not np.isfinite(max_err) or max_err > opts.tolerance:
         raise ModelError(f"parity check failed: onnxruntime differs from torch by {max_err:.3g} "
                          f"(tolerance {opts.tolerance:g}; mapping {par['mapping']}, synthesis "
-                         f"{par['synthesis']}); nothing written")
+                         f"{par['synthesis']}, tileable {tiled['synthesis']}); nothing written")
     return {"max_abs_error": max_err, "tolerance": opts.tolerance,
             "batches": list(opts.parity_batches), "seed": opts.seed,
             "mapping": par["mapping"], "synthesis": par["synthesis"],
-            "max_abs_value": par["max_abs_value"],
+            "synthesis_tileable": par["synthesis_tileable"],
+            "max_abs_value": max(par["max_abs_value"], tiled["max_abs_value"]),
             "reference": "torch eager fp32 (fused modulated conv), CPUExecutionProvider"}
 
 
@@ -484,7 +503,7 @@ def _write_bundle(folder: Path, manifest: dict, models: Mapping, w_arrays: Mappi
     np.savez(buf, **w_arrays)
     (folder / W_STATS_FILE).write_bytes(buf.getvalue())
     manifest["files"] = {f: sha256_file(folder / f)
-                         for f in (MAPPING_FILE, SYNTHESIS_FILE, W_STATS_FILE)}
+                         for f in [*(g["file"] for g in graphs.values()), W_STATS_FILE]}
     manifest["manifest_sha256"] = manifest_digest(manifest)
     (folder / MANIFEST).write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n",
                                    encoding="utf-8")
@@ -547,9 +566,9 @@ def export_bundle(
     named = _np_latents({**ckpt_latents, **dict(latents or {})}, cfg)
 
     noise_decl, graphs = _declared_graphs(cfg)
-    mapping, synthesis = _trace_graphs(G, graphs, opts.opset)
+    models = _trace_graphs(G, graphs, opts.opset)
     log.info("graphs traced in %.1f s; comparing onnxruntime with torch", time.perf_counter() - t0)
-    parity = _checked_parity(G, mapping, synthesis, opts)
+    parity = _checked_parity(G, models, opts)
 
     w_arrays, latent_names = _w_stats(G, named, opts.seed)
     manifest = {
@@ -578,7 +597,7 @@ def export_bundle(
     }
 
     with staged_output(out_dir, PROG, mode, owner_file=False) as tmp:
-        _write_bundle(tmp, manifest, {"mapping": mapping, "synthesis": synthesis}, w_arrays)
+        _write_bundle(tmp, manifest, models, w_arrays)
         Model.load(tmp, providers=["CPUExecutionProvider"])  # the runtime accepts what we wrote
     log.info("wrote bundle %s (%s, parity %.2e) in %.1f s", out_dir, name,
              parity["max_abs_error"], time.perf_counter() - t0)

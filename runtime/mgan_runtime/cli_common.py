@@ -72,8 +72,8 @@ def latent_maps(lat: Latent, model, where: str) -> np.ndarray:
     """Maps ``[N, 9, R, R]`` of a latent: its stored maps when they are authoritative (a
     refined latent: the maps are no longer what W+ decodes to), else decoded by the model,
     else the stored maps."""
-    if lat.maps is not None and is_wrapped(lat):
-        log.info("%s: fitted with circular padding, using its stored maps", where)
+    if lat.maps is not None and is_wrapped(lat) and not (model and model.has_tileable):
+        log.info("%s: made with circular padding, using its stored maps", where)
         return lat.maps.astype(np.float32)
     if model is not None:
         model.check_latent(lat, where)

@@ -27,7 +27,15 @@ from .cli_common import (
 from .cliutil import parse_index_list, progress_bar
 from .errors import MganError
 from .fileio import write_image, write_json
-from .latent import Latent, clamps_extra, latent_clamps, load_latent, save_latent
+from .latent import (
+    WRAP_KEY,
+    Latent,
+    clamps_extra,
+    is_wrapped,
+    latent_clamps,
+    load_latent,
+    save_latent,
+)
 from .mapio import save_maps
 from .maps import MAP_NAMES, clamp
 from .outputs import check_target, staged_output
@@ -68,6 +76,9 @@ def add_parsers(commands) -> None:
                    help="psi: 1 = none, smaller = closer to the average material")
     p.add_argument("--noise", choices=("random", "zero"), default="random",
                    help="noise maps: random from the seed (default) or zero")
+    p.add_argument("--tileable", action="store_true",
+                   help="seamless materials: the synthesis with circular padding (the bundle's "
+                   "synthesis_tileable.onnx); metrics.json gives each one's seam measure")
     _common(p)
 
     p = commands.add_parser("morph", help="interpolate two latents",
@@ -119,9 +130,10 @@ def _seeds(text: str) -> list[int]:
     return seeds
 
 
-def _latent_for(model, w_plus, noise, extra=None, **kw) -> Latent:
+def _latent_for(model, w_plus, noise, extra=None, wrapped=False, **kw) -> Latent:
     return Latent(w_plus, noise, model=model.name, model_sha256=model.model_sha256,
-                  extra={**clamps_extra(model.clamps), **(extra or {})}, **kw)
+                  extra={**clamps_extra(model.clamps), **(extra or {}),
+                         **({WRAP_KEY: np.asarray(True)} if wrapped else {})}, **kw)
 
 
 def _save_material(folder: Path, lat: Latent, maps: np.ndarray, clamps) -> dict:
@@ -151,6 +163,9 @@ def sample_command(args) -> int:
     if not 0.0 <= args.truncation <= 2.0:
         raise MganError(f"--truncation must be in [0, 2], found {args.truncation}")
     out = Path(args.out)
+    if args.tileable and not model.has_tileable:
+        raise MganError(f"--tileable: model {model.name} has no tileable synthesis graph "
+                        f"(synthesis_tileable.onnx); export the bundle again with mgan-export")
     mode = _target(args, "sample")
     rows, measures = [], {}
     with staged_output(out, "mgan-render sample", mode) as tmp:
@@ -159,8 +174,9 @@ def sample_command(args) -> int:
             w_plus = model.w_plus_from_z(z, args.truncation)
             rng = np.random.default_rng([seed, 1])
             noise = model.random_noise(rng) if args.noise == "random" else model.zero_noise()
-            maps = clamp(model.synthesis(w_plus, noise), model.clamps)
+            maps = clamp(model.synthesis(w_plus, noise, tileable=args.tileable), model.clamps)
             lat = _latent_for(model, w_plus, noise, maps=maps, seed=seed,
+                              wrapped=args.tileable,
                               extra={"z": z, "truncation": np.array(args.truncation)})
             measures[f"seed{seed:04d}"] = _save_material(tmp / f"seed{seed:04d}", lat, maps,
                                                          model.clamps)
@@ -169,6 +185,7 @@ def sample_command(args) -> int:
         write_image(tmp / "sheet.png", image_grid(rows))
         write_json(tmp / "sample.json", {"model": model.name, "seeds": seeds,
                                          "truncation": args.truncation, "noise": args.noise,
+                                         "tileable": args.tileable,
                                          "sheet_seeds": seeds[:SHEET_MAX_ROWS],
                                          "sheet_columns": [*MAP_NAMES, "flash render"]})
         write_json(tmp / "metrics.json", {"seams": measures})
@@ -202,6 +219,9 @@ def morph_command(args) -> int:
     a, b = load_latent(args.a), load_latent(args.b)
     model.check_latent(a, args.a)
     model.check_latent(b, args.b)
+    if is_wrapped(a) != is_wrapped(b):
+        raise MganError(f"{args.a if is_wrapped(a) else args.b} was made with circular padding "
+                        f"(--tileable) and the other latent was not: morph two of a kind")
     use_z = "z" in a.extra and "z" in b.extra
     ma, mb = model.decode_latent(a), model.decode_latent(b)
     frames, rows_latent, rows_naive = [], [], []
@@ -213,7 +233,7 @@ def morph_command(args) -> int:
         else:
             w_plus = (1 - t) * a.w_plus + t * b.w_plus
         noise = [(1 - t) * x + t * y for x, y in zip(a.noise, b.noise)]
-        maps = clamp(model.synthesis(w_plus, noise), model.clamps)
+        maps = clamp(model.synthesis(w_plus, noise, tileable=is_wrapped(a)), model.clamps)
         naive = (1 - t) * ma + t * mb
         row = material_row(maps, args.image_size, model.clamps)
         rows_latent.append(row)
@@ -268,10 +288,10 @@ def vary_command(args) -> int:
                 other = model.w_plus_from_z(_sample_z(model, seed))
                 rows_new = slice(split, None) if args.keep == "coarse" else slice(0, split)
                 w_plus[:, rows_new] = other[:, rows_new]
-            maps = clamp(model.synthesis(w_plus, noise), model.clamps)
+            maps = clamp(model.synthesis(w_plus, noise, tileable=is_wrapped(lat)), model.clamps)
             _save_material(tmp / f"seed{seed:04d}",
-                           _latent_for(model, w_plus, noise, maps=maps, seed=seed), maps,
-                           model.clamps)
+                           _latent_for(model, w_plus, noise, maps=maps, seed=seed,
+                                       wrapped=is_wrapped(lat)), maps, model.clamps)
             if len(rows) <= SHEET_MAX_ROWS:
                 rows.append(material_row(maps, args.image_size, model.clamps))
         write_image(tmp / "sheet.png", image_grid(rows))

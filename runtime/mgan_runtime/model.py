@@ -5,6 +5,7 @@ A bundle is a folder (written by ``mgan-export``)::
     manifest.json    the authority: nothing is guessed from shapes (schema below)
     mapping.onnx     z [N, z_dim] -> w [N, w_dim]
     synthesis.onnx   w_plus [N, num_ws, w_dim], noise_00 ... [N, 1, r, r] -> maps [N, 9, R, R]
+    synthesis_tileable.onnx   optional: the same with every padding circular (maps that tile)
     w_stats.npz      w_avg [w_dim]; named initial latents: "<name>.w_plus" [1, num_ws, w_dim]
                      and "<name>.noise_00" ... [1, 1, r, r] (e.g. mean, low_roughness)
 
@@ -12,7 +13,8 @@ A bundle is a folder (written by ``mgan-export``)::
 ``model_sha256`` (digest of the generator weights, shared with latent.npz), ``resolution``,
 ``img_channels``, ``z_dim``, ``w_dim``, ``num_ws``, ``noise`` (list of ``{"name", "shape"}``
 with the batch axis as -1), ``channel_layout``, ``clamps``, ``graphs`` (``{"mapping": {"file",
-"inputs", "outputs"}, "synthesis": {...}}``, shapes with -1 for dynamic axes), ``w_stats``
+"inputs", "outputs"}, "synthesis": {...}}`` and optionally ``"synthesis_tileable"``, shapes
+with -1 for dynamic axes), ``w_stats``
 (``{"file", "latents"}``), ``files`` (``{file: sha256}``), ``opset``, ``producer``
 (versions), ``parity`` (``{"max_abs_error", "tolerance", "batches"}``), ``created``.
 
@@ -49,6 +51,15 @@ REQUIRED_KEYS = ("format", "format_version", "name", "model_sha256", "resolution
                  "img_channels", "z_dim", "w_dim", "num_ws", "noise", "clamps", "graphs",
                  "w_stats", "files", "manifest_sha256")
 ONNX_METADATA_FIELD = 14        # ModelProto.metadata_props: left out of graph_digest
+GRAPHS = ("mapping", "synthesis")
+OPTIONAL_GRAPHS = ("synthesis_tileable",)   # the synthesis with circular padding
+
+
+def graph_keys(man: dict) -> list[str]:
+    """The graphs of a manifest: mapping, synthesis, and the optional ones it lists."""
+    graphs = man.get("graphs")
+    extra = [k for k in OPTIONAL_GRAPHS if isinstance(graphs, dict) and k in graphs]
+    return [*GRAPHS, *extra]
 
 
 def manifest_digest(man: dict) -> str:
@@ -174,7 +185,8 @@ def _check_manifest_values(path: Path, man: dict) -> None:
         fail(f"{e} (clamps must map albedo/normal/roughness/specular to [lo, hi] with "
              f"-1 <= lo < hi <= 1)")
     graphs = man["graphs"]
-    for key in ("mapping", "synthesis"):
+    keys = graph_keys(man)
+    for key in keys:
         g = graphs.get(key) if isinstance(graphs, dict) else None
         if not (isinstance(g, dict) and isinstance(g.get("file"), str)
                 and isinstance(g.get("inputs"), dict) and isinstance(g.get("outputs"), dict)):
@@ -183,13 +195,13 @@ def _check_manifest_values(path: Path, man: dict) -> None:
     if not (isinstance(ws, dict) and isinstance(ws.get("file"), str)):
         fail("w_stats must give its file")
     files = man["files"]
-    needed = [graphs["mapping"]["file"], graphs["synthesis"]["file"], ws["file"]]
+    needed = [*(graphs[k]["file"] for k in keys), ws["file"]]
     if not isinstance(files, dict) or any(f not in files for f in needed):
         fail(f"files must list the sha256 of {needed}")
     bad = [f for f in [*needed, *files] if not _plain_name(f)]
     if bad:
         fail(f"file names must be plain names inside the bundle, found {bad[0]!r}")
-    for key in ("mapping", "synthesis"):
+    for key in keys:
         if not (isinstance(graphs[key].get("sha256"), str) and len(graphs[key]["sha256"]) == 64):
             fail(f"graphs.{key} must give the sha256 of the graph (graph_digest)")
     # the graphs' declared shapes follow from the sizes (resolution included)
@@ -201,6 +213,9 @@ def _check_manifest_values(path: Path, man: dict) -> None:
                                   **{n["name"]: n["shape"] for n in noise}},
         ("synthesis", "outputs"): {"maps": [-1, man["img_channels"], res, res]},
     }
+    for key in keys[len(GRAPHS):]:                 # the tileable synthesis: the same shapes
+        want[(key, "inputs")] = want[("synthesis", "inputs")]
+        want[(key, "outputs")] = want[("synthesis", "outputs")]
     for (key, side), shapes in want.items():
         if graphs[key][side] != shapes:
             fail(f"graphs.{key}.{side} {graphs[key][side]} do not follow from the manifest's "
@@ -223,7 +238,7 @@ def verify_files(bundle: Path, man: dict) -> None:
         if got != digest:
             raise ModelError(f"{bundle}: {name} was altered (sha256 {got[:12]}..., manifest "
                              f"says {digest[:12]}...)")
-    for key in ("mapping", "synthesis"):
+    for key in graph_keys(man):
         g = man["graphs"][key]
         got = graph_digest(bundle / g["file"])
         if got != g["sha256"]:
@@ -335,7 +350,7 @@ class Model:
         so.graph_optimization_level = levels[options.graph_optimization]
         so.log_severity_level = 3
         sessions = {}
-        for key in ("mapping", "synthesis"):
+        for key in graph_keys(man):
             g = man["graphs"][key]
             path = bundle / g["file"]
             try:
@@ -404,6 +419,11 @@ class Model:
     def latent_names(self) -> list[str]:
         return list(self.manifest["w_stats"].get("latents", []))
 
+    @property
+    def has_tileable(self) -> bool:
+        """Does the bundle have the synthesis with circular padding (maps that tile)?"""
+        return "synthesis_tileable" in self._sessions
+
     # -- inference ----------------------------------------------------------------------------
 
     def mapping(self, z: np.ndarray) -> np.ndarray:
@@ -413,9 +433,13 @@ class Model:
             raise ModelError(f"mapping: z must be [N, {self.z_dim}], found {list(z.shape)}")
         return self._sessions["mapping"].run(None, {"z": z})[0]
 
-    def synthesis(self, w_plus: np.ndarray, noise) -> np.ndarray:
+    def synthesis(self, w_plus: np.ndarray, noise, tileable: bool = False) -> np.ndarray:
         """W+ ``[N, num_ws, w_dim]`` and noise (list in layer order, or dict by name) -> maps
-        ``[N, 9, R, R]`` (raw generator output, not clamped)."""
+        ``[N, 9, R, R]`` (raw generator output, not clamped); ``tileable``: through the
+        synthesis with circular padding, whose maps tile."""
+        if tileable and not self.has_tileable:
+            raise ModelError(f"model {self.name}: the bundle has no tileable synthesis graph "
+                             f"(synthesis_tileable.onnx); export it again with mgan-export")
         w_plus = np.ascontiguousarray(w_plus, np.float32)
         if w_plus.ndim != 3 or w_plus.shape[1:] != (self.num_ws, self.w_dim):
             raise ModelError(f"synthesis: w_plus must be [N, {self.num_ws}, {self.w_dim}], "
@@ -433,24 +457,26 @@ class Model:
                 raise ModelError(f"synthesis: {name} must be [N, {', '.join(map(str, shape))}]"
                                  f", found {list(arr.shape)}")
             feeds[name] = np.ascontiguousarray(np.broadcast_to(arr, (n,) + shape))
-        return self._sessions["synthesis"].run(None, feeds)[0]
+        return self._sessions["synthesis_tileable" if tileable else "synthesis"].run(None,
+                                                                                   feeds)[0]
 
     def decode_latent(self, lat: Latent, clamps: Clamps | None = None) -> np.ndarray:
         """Maps ``[N, 9, R, R]`` of a latent, clamped once: with ``clamps`` (those the latent
         was fitted with, say), else the model's."""
         self.check_latent(lat)
-        return clamp(self.synthesis(lat.w_plus, lat.noise),
+        return clamp(self.synthesis(lat.w_plus, lat.noise, tileable=is_wrapped(lat)),
                      self.clamps if clamps is None else clamps)
 
     def check_latent(self, lat: Latent, where: str = "latent") -> None:
         check_compatible(lat, num_ws=self.num_ws, w_dim=self.w_dim,
                          noise_shapes=self.noise_shapes, model_sha256=self.model_sha256,
                          model=f"model {self.name}", where=where)
-        if is_wrapped(lat):
-            raise ModelError(f"{where}: fitted through the generator with circular padding "
-                             f"(mgan-fit --tileable), which model {self.name}'s synthesis graph "
-                             f"does not have (it pads with zeros and would decode other maps); "
-                             f"use the maps stored in the latent (leave out --model)")
+        if is_wrapped(lat) and not self.has_tileable:
+            raise ModelError(f"{where}: made through the generator with circular padding "
+                             f"(--tileable), and model {self.name}'s bundle has no such graph "
+                             f"(its synthesis pads with zeros and would decode other maps): use "
+                             f"the maps stored in the latent (leave out --model), or export the "
+                             f"bundle again")
 
     def zero_noise(self, n: int = 1) -> list[np.ndarray]:
         return [np.zeros((n,) + s, np.float32) for s in self.noise_shapes]

@@ -82,8 +82,8 @@ def build_parser() -> ArgParser:
                    help="refinement iterations per doubling of --out-res (default 20)")
     g.add_argument("--tileable", action="store_true",
                    help="maps that tile: the latent fit through the generator with circular "
-                   "padding (its latent.npz then decodes only through such a generator: "
-                   "mgan-render uses its stored maps), and the final maps blended as by "
+                   "padding (its latent.npz decodes through a bundle's tileable synthesis "
+                   "graph), and the final maps blended as by "
                    "mgan-render tile; report.json's seams says how well they tile")
     g = p.add_argument_group("loss")
     g.add_argument("--vgg", help="VGG-19 weights (vgg19-dcbb9e9d.pth or vgg_conv.pt; default "
