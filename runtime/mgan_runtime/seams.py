@@ -28,8 +28,14 @@ by FFT (the periodic Laplacian is diagonal there), on all nine channels at once,
 move together; the normal's z follows from its x and y as everywhere else. The change is a
 smooth field that is largest at the borders and falls off inward: it is the periodic
 component of Moisan's periodic-plus-smooth decomposition, with the wrap given the inside's
-slope instead of none. High-frequency detail is never blurred (no pixel is averaged with
-another), which a cross-fade or a cut between shifted copies would do or need care to avoid.
+slope instead of none. A smooth field cannot match fine detail that runs across the wrap (the
+grain of brushed metal, planks), so what is left of the wrap's step is then spread over a band
+of ``side / 16`` lines beside it, a ramp per line (:func:`close_wrap`). High-frequency detail
+is never blurred (no pixel is averaged with another), which a cross-fade or a cut between
+shifted copies would do or need care to avoid. A frame (edge rows and columns unlike the
+inside, as a zero-padded generator makes them) is not removed: its steps count as the inside's
+slope, so it stays, spread; it has to be fixed where it is made
+(:func:`mgan_training.networks.set_wrap`).
 """
 
 from __future__ import annotations

@@ -83,8 +83,10 @@ def build_parser() -> ArgParser:
     g.add_argument("--tileable", action="store_true",
                    help="maps that tile: the latent fit through the generator with circular "
                    "padding (its latent.npz decodes through a bundle's tileable synthesis "
-                   "graph), and the final maps blended as by "
-                   "mgan-render tile; report.json's seams says how well they tile")
+                   "graph), and the final maps blended as by mgan-render tile; "
+                   "report.json's seams says how well they tile. With a model trained with "
+                   "zero padding (the default one) it costs held-out accuracy: 5 %%-3.2x "
+                   "measured (docs/benchmarks.md)")
     g = p.add_argument_group("loss")
     g.add_argument("--vgg", help="VGG-19 weights (vgg19-dcbb9e9d.pth or vgg_conv.pt; default "
                    "$MGAN_VGG, then torch hub's cache; without: a weight-free fallback). 'none' "
