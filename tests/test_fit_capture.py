@@ -112,7 +112,8 @@ def test_tileable_adds_a_tile_stage_and_tiles(files):
     paths, G = files
     rec = fit_capture(paths["capture"], G, FitOptions(**{**OPTIONS, "tileable": True}))
     assert rec.status == "done"
-    assert rec.stages[-1]["stage"] == "tile" and rec.stages[-1]["change_rmse"] > 0
+    assert rec.stages[-1]["stage"] == "tile" and rec.stages[-1]["change_rmse"] >= 0
+    assert "mgan_runtime.seams" in rec.stages[-1]["method"]
     assert rec.seams["max"] <= 1.2, rec.seams
     # the held-out error is measured on the tileable maps
     again = render_flash(rec.maps, rec.capture.camera_pos, rec.capture.light_pos,

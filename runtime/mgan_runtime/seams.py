@@ -198,6 +198,37 @@ def close_wrap(image: np.ndarray, axis: int, band: int) -> None:
     x[..., -band:] += residual[..., None] * ramp[::-1]
 
 
+def _unit_disc_and_range(out: np.ndarray) -> np.ndarray:
+    """float32 maps in [-1, 1] with the normal's x and y inside the unit disc."""
+    xy = out[NORMAL]
+    r = np.sqrt((xy ** 2).sum(axis=0))
+    over = r > 0.999
+    xy[:, over] *= 0.999 / r[over]
+    return clamp(out.astype(np.float32), FULL_RANGE)
+
+
+def close_seams(maps: np.ndarray) -> tuple[np.ndarray, int]:
+    """The least change that makes nearly tileable maps tile: ``(maps, band)``. Maps that
+    tile already (every score at most :data:`TILEABLE_SCORE`) come back as they are (band
+    0); else :func:`close_wrap` on both axes with the smallest band, 2 lines and doubling up
+    to ``side / 16``, that brings every map to the limit (the largest if none does). For maps
+    made through a generator with circular padding and then refined per pixel, whose wrap
+    the refinement moved a little: a wide blend would move the edges' pixels away from what
+    the photos showed there."""
+    maps = _one_material(maps, "close_seams")
+    if (seam_scores(maps, render=False)["max"] or 0.0) <= TILEABLE_SCORE:
+        return maps, 0
+    band, top = 2, max(2, min(maps.shape[1:]) // 16)
+    while True:
+        out = maps.astype(np.float64)
+        for axis in (-1, -2):
+            close_wrap(out, axis, band)
+        out = _unit_disc_and_range(out)
+        if band >= top or (seam_scores(out, render=False)["max"] or 0.0) <= TILEABLE_SCORE:
+            return out, band
+        band *= 2
+
+
 def make_tileable(maps: np.ndarray) -> np.ndarray:
     """The tileable map set nearest to ``maps`` ``[9, H, W]`` (module docstring): the
     gradient-domain blend (:func:`gradient_blend`), then what the blend leaves of the fine
@@ -210,8 +241,4 @@ def make_tileable(maps: np.ndarray) -> np.ndarray:
     out = gradient_blend(maps)
     for axis in (-1, -2):
         close_wrap(out, axis, max(2, out.shape[axis] // 16))
-    xy = out[NORMAL]
-    r = np.sqrt((xy ** 2).sum(axis=0))
-    over = r > 0.999
-    xy[:, over] *= 0.999 / r[over]
-    return clamp(out.astype(np.float32), FULL_RANGE)
+    return _unit_disc_and_range(out)

@@ -83,7 +83,7 @@ def build_parser() -> ArgParser:
     g.add_argument("--tileable", action="store_true",
                    help="maps that tile: the latent fit through the generator with circular "
                    "padding (its latent.npz decodes through a bundle's tileable synthesis "
-                   "graph), and the final maps blended as by mgan-render tile; "
+                   "graph), and the wrap the refinement moved closed with the least change; "
                    "report.json's seams says how well they tile. With a model trained with "
                    "zero padding (the default one) it costs held-out accuracy: 5 %%-3.2x "
                    "measured (docs/benchmarks.md)")

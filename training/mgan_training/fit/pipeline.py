@@ -29,7 +29,7 @@ from mgan_runtime.capture import Capture, load_capture
 from mgan_runtime.errors import MganError
 from mgan_runtime.mapio import load_maps
 from mgan_runtime.maps import PAPER_CLAMPS, Clamps, clamp
-from mgan_runtime.seams import make_tileable, seam_scores
+from mgan_runtime.seams import TILEABLE_SCORE, close_seams, make_tileable, seam_scores
 
 from ..checkpoint import generator_from_checkpoint, load_checkpoint
 from ..device import PRECISIONS, choose_precision, log_precision, resolve_device
@@ -108,8 +108,8 @@ class FitOptions:
     seed: int = 0                          # seed of everything random
     tileable: bool = False                 # maps that tile: the latent fit through the
                                            # generator with circular padding (set_wrap), the
-                                           # final maps blended (a "tile" stage,
-                                           # mgan_runtime.seams.make_tileable)
+                                           # final maps' wrap closed (a "tile" stage,
+                                           # mgan_runtime.seams.close_seams)
 
     def __post_init__(self):
         for name in ("views", "holdout"):
@@ -540,14 +540,20 @@ def _refine_stages(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
 
 
 def _tile_stage(rec: dict, clamps: Clamps) -> np.ndarray:
-    """The final maps made tileable (within the fit's ``clamps``), the stage added to
-    ``rec``."""
+    """The final maps (from the generator with circular padding, refined) made to tile with
+    the least change (:func:`mgan_runtime.seams.close_seams`; the full blend,
+    ``make_tileable``, only where that does not reach the limit), within the fit's
+    ``clamps``; the stage added to ``rec``."""
     t0 = time.perf_counter()
     before = rec["maps"]
-    maps = clamp(make_tileable(before), clamps)
+    maps, band = close_seams(before)
+    method = f"ramp of the wrap's step over {band} lines" if band else "none (the maps tile)"
+    if (seam_scores(maps, render=False)["max"] or 0.0) > TILEABLE_SCORE:
+        maps, method = make_tileable(before), "gradient-domain periodic blend"
+    maps = clamp(maps, clamps)
     rec["stages"].append({"stage": "tile", "resolution": int(maps.shape[-1]), "iterations": 0,
                           "seconds": time.perf_counter() - t0, "status": "done",
-                          "method": "gradient-domain periodic blend (mgan_runtime.seams)",
+                          "method": method + " (mgan_runtime.seams)",
                           "seam_max_before": seam_scores(before, render=False)["max"],
                           "change_rmse": float(np.sqrt(np.mean((maps - before) ** 2)))})
     return maps
