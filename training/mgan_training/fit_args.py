@@ -84,9 +84,8 @@ def build_parser() -> ArgParser:
                    help="maps that tile: the latent fit through the generator with circular "
                    "padding (its latent.npz decodes through a bundle's tileable synthesis "
                    "graph), and the wrap the refinement moved closed with the least change; "
-                   "report.json's seams says how well they tile. With a model trained with "
-                   "zero padding (the default one) it costs held-out accuracy: 5 %%-3.2x "
-                   "measured (docs/benchmarks.md)")
+                   "report.json's seams says how well they tile (held-out error against the "
+                   "plain fit: 0.59x-1.28x measured, docs/benchmarks.md)")
     g = p.add_argument_group("loss")
     g.add_argument("--vgg", help="VGG-19 weights (vgg19-dcbb9e9d.pth or vgg_conv.pt; default "
                    "$MGAN_VGG, then torch hub's cache; without: a weight-free fallback). 'none' "
