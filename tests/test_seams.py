@@ -155,14 +155,15 @@ def test_make_tileable_fixes_crops_and_keeps_the_inside(source, name, kind):
 
 def test_close_seams_takes_the_least_change():
     maps = load_maps(MATERIALS / "ambientcg" / "Metal055A")
-    same, band = seams.close_seams(maps)
+    same, band, _, _ = seams.close_seams(maps)
     assert band == 0 and same is not None
     np.testing.assert_array_equal(same, maps)                 # tiles already: untouched
     broken = maps.copy()
     broken[:, :, -3:] += 0.15 * np.linspace(0, 1, 3)           # the last columns drift away
     broken = np.clip(broken, -1, 1)
     assert max(_scores(broken).values()) > 1.2
-    fixed, band = seams.close_seams(broken)
+    fixed, band, before, after = seams.close_seams(broken)
+    assert before == max(_scores(broken).values()) and after == max(_scores(fixed).values())
     assert 2 <= band <= 8 and max(_scores(fixed).values()) <= 1.2
     inside = np.abs(fixed - broken)[:, band:-band, band:-band]
     assert inside.max() == 0                                   # only the band moved

@@ -428,9 +428,9 @@ def _declared_graphs(cfg: GeneratorConfig) -> tuple[list[dict], dict]:
     return noise_decl, graphs
 
 
-def _trace_graphs(G: Generator, graphs: Mapping, opset: int) -> dict:
+def _trace_graphs(G: Generator, W: Generator, graphs: Mapping, opset: int) -> dict:
     """Trace the mapping, the (unfused) synthesis and the synthesis with circular padding
-    (``W``, :func:`_wrapped`) to ONNX and check their inputs and outputs against ``graphs``
+    (of ``W``, :func:`_wrapped`) to ONNX and check their inputs and outputs against ``graphs``
     (:func:`_declared_graphs`); returns ``{key: model}``."""
     cfg = G.config
     noise_names = [noise_name(i) for i in range(cfg.num_layers)]
@@ -443,7 +443,7 @@ def _trace_graphs(G: Generator, graphs: Mapping, opset: int) -> dict:
     syn_args = (torch.zeros(trace_b, cfg.num_ws, cfg.w_dim),
                 *[torch.zeros((trace_b,) + s[1:]) for s in cfg.noise_shapes])
     models = {"mapping": mapping}
-    for key, gen in (("synthesis", G), ("synthesis_tileable", _wrapped(G))):
+    for key, gen in (("synthesis", G), ("synthesis_tileable", W)):
         models[key] = _trace_to_onnx(_Synthesis(gen), syn_args, ["w_plus", *noise_names],
                                      "maps", opset, dynamic=True)
         _set_static_output_shape(models[key], "maps", graphs[key]["outputs"]["maps"])
@@ -462,14 +462,14 @@ def _wrapped(G: Generator) -> Generator:
     return set_wrap(copy.deepcopy(G))
 
 
-def _checked_parity(G: Generator, models: Mapping, opts: ExportOptions) -> dict:
+def _checked_parity(G: Generator, W: Generator, models: Mapping, opts: ExportOptions) -> dict:
     """The manifest's ``parity`` record of onnxruntime against torch eager (the tileable
-    synthesis against the wrapped generator); raises :class:`ModelError` when the error is
+    synthesis against ``W``, the wrapped generator); raises :class:`ModelError` when the error is
     above ``opts.tolerance`` (or not finite)."""
     mapping = _ort_session(models["mapping"])
     par = _measure_parity(G, mapping, _ort_session(models["synthesis"]),
                           opts.parity_batches, opts.seed)
-    tiled = _measure_parity(_wrapped(G), mapping, _ort_session(models["synthesis_tileable"]),
+    tiled = _measure_parity(W, mapping, _ort_session(models["synthesis_tileable"]),
                             opts.parity_batches, opts.seed)
     par["synthesis_tileable"] = tiled["synthesis"]
     max_err = max([*par["mapping"].values(), *par["synthesis"].values(),
@@ -566,9 +566,10 @@ def export_bundle(
     named = _np_latents({**ckpt_latents, **dict(latents or {})}, cfg)
 
     noise_decl, graphs = _declared_graphs(cfg)
-    models = _trace_graphs(G, graphs, opts.opset)
+    W = _wrapped(G)     # one copy with circular padding, traced and checked
+    models = _trace_graphs(G, W, graphs, opts.opset)
     log.info("graphs traced in %.1f s; comparing onnxruntime with torch", time.perf_counter() - t0)
-    parity = _checked_parity(G, models, opts)
+    parity = _checked_parity(G, W, models, opts)
 
     w_arrays, latent_names = _w_stats(G, named, opts.seed)
     manifest = {

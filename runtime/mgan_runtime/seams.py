@@ -40,6 +40,8 @@ slope, so it stays, spread; it has to be fixed where it is made
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 
@@ -207,25 +209,40 @@ def _unit_disc_and_range(out: np.ndarray) -> np.ndarray:
     return clamp(out.astype(np.float32), FULL_RANGE)
 
 
-def close_seams(maps: np.ndarray) -> tuple[np.ndarray, int]:
-    """The least change that makes nearly tileable maps tile: ``(maps, band)``. Maps that
-    tile already (every score at most :data:`TILEABLE_SCORE`) come back as they are (band
-    0); else :func:`close_wrap` on both axes with the smallest band, 2 lines and doubling up
-    to ``side / 16``, that brings every map to the limit (the largest if none does). For maps
+class ClosedSeams(NamedTuple):
+    """What :func:`close_seams` did."""
+
+    maps: np.ndarray             # [9, H, W]
+    band: int                    # lines ramped on each side of each wrap (0: none)
+    score_before: float | None   # seam_scores(...)["max"] of the input (None: constant)
+    score_after: float | None    # the same of ``maps``
+
+
+def _max_score(maps: np.ndarray) -> float | None:
+    return seam_scores(maps, render=False)["max"]
+
+
+def close_seams(maps: np.ndarray) -> ClosedSeams:
+    """The least change that makes nearly tileable maps tile. Maps that tile already (every
+    score at most :data:`TILEABLE_SCORE`) come back as they are (band 0); else
+    :func:`close_wrap` on both axes with the smallest band, 2 lines and doubling up to
+    ``side / 16``, that brings every map to the limit (the largest if none does). For maps
     made through a generator with circular padding and then refined per pixel, whose wrap
     the refinement moved a little: a wide blend would move the edges' pixels away from what
     the photos showed there."""
     maps = _one_material(maps, "close_seams")
-    if (seam_scores(maps, render=False)["max"] or 0.0) <= TILEABLE_SCORE:
-        return maps, 0
+    before = _max_score(maps)
+    if (before or 0.0) <= TILEABLE_SCORE:
+        return ClosedSeams(maps, 0, before, before)
     band, top = 2, max(2, min(maps.shape[1:]) // 16)
     while True:
         out = maps.astype(np.float64)
         for axis in (-1, -2):
             close_wrap(out, axis, band)
         out = _unit_disc_and_range(out)
-        if band >= top or (seam_scores(out, render=False)["max"] or 0.0) <= TILEABLE_SCORE:
-            return out, band
+        after = _max_score(out)
+        if band >= top or (after or 0.0) <= TILEABLE_SCORE:
+            return ClosedSeams(out, band, before, after)
         band *= 2
 
 

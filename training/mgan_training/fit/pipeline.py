@@ -546,15 +546,17 @@ def _tile_stage(rec: dict, clamps: Clamps) -> np.ndarray:
     ``clamps``; the stage added to ``rec``."""
     t0 = time.perf_counter()
     before = rec["maps"]
-    maps, band = close_seams(before)
-    method = f"ramp of the wrap's step over {band} lines" if band else "none (the maps tile)"
-    if (seam_scores(maps, render=False)["max"] or 0.0) > TILEABLE_SCORE:
+    closed = close_seams(before)
+    maps = closed.maps
+    method = f"ramp of the wrap's step over {closed.band} lines" if closed.band else \
+        "none (the maps tile)"
+    if (closed.score_after or 0.0) > TILEABLE_SCORE:
         maps, method = make_tileable(before), "gradient-domain periodic blend"
     maps = clamp(maps, clamps)
     rec["stages"].append({"stage": "tile", "resolution": int(maps.shape[-1]), "iterations": 0,
                           "seconds": time.perf_counter() - t0, "status": "done",
                           "method": method + " (mgan_runtime.seams)",
-                          "seam_max_before": seam_scores(before, render=False)["max"],
+                          "seam_max_before": closed.score_before,
                           "change_rmse": float(np.sqrt(np.mean((maps - before) ** 2)))})
     return maps
 
