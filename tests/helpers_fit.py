@@ -23,6 +23,16 @@ POWER = [1500.0] * 3
 small_generator = toy_generator   # a random 32-px generator whose noise matters
 
 
+def single_torch_thread():
+    """The body of a module's autouse fixture: one torch thread while its tests run, then the
+    count as it was. On this shared 2-core machine two OpenMP threads wait on each other
+    (measured 5x slower under load for these small networks)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def target_latent(G, alpha=0.5, seed=1) -> LatentCode:
     """A latent between the mean and a random mapped w, with random noise."""
     g = torch.Generator().manual_seed(seed)
@@ -40,6 +50,14 @@ def synthetic_capture(G, code, views=9) -> tuple[Capture, np.ndarray]:
         maps = G.synthesis(code.w_plus, code.noise)
         imgs = render_flash(maps, pos, pos, POWER, SIZE).numpy()
     return Capture(imgs, pos, pos, POWER, SIZE), clamp(maps[0].numpy())
+
+
+def known_target(G) -> tuple[LatentCode, Capture, np.ndarray]:
+    """:func:`target_latent` of ``G`` and its :func:`synthetic_capture`: ``(code, capture,
+    maps)``."""
+    code = target_latent(G)
+    cap, maps = synthetic_capture(G, code)
+    return code, cap, maps
 
 
 def fit_files(G, capture: Capture, root: Path) -> dict:

@@ -38,22 +38,17 @@ from mgan_training.vgg import PyramidFeatures
 
 from helpers_fit import (
     EXAMPLE,
+    known_target,
     nan_renders_after,
+    single_torch_thread,
     small_generator,
-    synthetic_capture,
-    target_latent,
     views_of,
 )
 
 
 @pytest.fixture(scope="module", autouse=True)
 def one_thread():
-    """One torch thread: on this shared 2-core machine two OpenMP threads wait on each other
-    (measured 5x slower under load for these small networks)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    yield from single_torch_thread()
 
 
 @pytest.fixture(scope="module")
@@ -63,9 +58,7 @@ def gen():
 
 @pytest.fixture(scope="module")
 def target(gen):
-    code = target_latent(gen)
-    cap, maps = synthetic_capture(gen, code)
-    return code, cap, maps
+    return known_target(gen)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -18,7 +18,14 @@ from mgan_runtime.render import render_flash
 from mgan_training.fit import FitOptions, FitReport, fit_capture, mean_latent
 
 from helpers import REPO
-from helpers_fit import fit_files, run_fit_cli, small_generator, synthetic_capture, target_latent
+from helpers_fit import (
+    fit_files,
+    run_fit_cli,
+    single_torch_thread,
+    small_generator,
+    synthetic_capture,
+    target_latent,
+)
 
 OPTIONS = dict(views=range(6), holdout=(6, 7), iterations=40, select_iterations=6, refine=10,
                vgg="none", precision="fp32", seed=3)
@@ -26,11 +33,7 @@ OPTIONS = dict(views=range(6), holdout=(6, 7), iterations=40, select_iterations=
 
 @pytest.fixture(scope="module", autouse=True)
 def one_thread():
-    """One torch thread (see tests/test_fit_cli.py)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    yield from single_torch_thread()
 
 
 @pytest.fixture(scope="module")

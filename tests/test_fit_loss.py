@@ -26,17 +26,12 @@ from mgan_training.fit import (
 )
 from mgan_training.fit.loss import feature_distances, squared_distance, sum_of_squares
 
-from helpers_fit import EXAMPLE, views_of
+from helpers_fit import EXAMPLE, single_torch_thread, views_of
 
 
 @pytest.fixture(scope="module", autouse=True)
 def one_thread():
-    """One torch thread: on this shared 2-core machine two OpenMP threads wait on each other
-    (measured 5x slower under load for these small networks)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    yield from single_torch_thread()
 
 
 # ---------------------------------------------------------------------------------------------

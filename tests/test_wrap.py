@@ -20,13 +20,12 @@ from mgan_training.fit import load_fit_model
 from mgan_training.layers import ModulatedConv, fir_depthwise, fir_upsample_2x, wrap_fold
 from mgan_training.networks import precompute_weights, set_wrap, toy_generator
 
+from helpers_fit import single_torch_thread
+
 
 @pytest.fixture(autouse=True)
 def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+    yield from single_torch_thread()
 
 
 def _centre(y, h):
