@@ -2,7 +2,10 @@
 # Trains (or resumes) the default model: the "small" config on procedural materials plus the
 # shared CC0 library minus the held-out materials of models/default/HELDOUT.csv.
 #   KIMG (default 1000: train until stopped), THREADS (torch threads, default 1)
-# The run folder is training-runs/default/; --resume auto continues after a kill.
+#   PADDING=circular: fine-tune with circular padding (maps that tile, no rim at the edges),
+#     in training-runs/circular/, starting from models/default/model.pt
+#   RUNS (the parent of the run folders), FROM (the checkpoint a new run starts from)
+# The run folder is under training-runs/default/; --resume auto continues after a kill.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 LIB=../shared/data/materials
@@ -25,11 +28,21 @@ for src in sorted({r["source"] for r in keep}):
 print(f"training library: {len(keep)} of {len(rows)} materials ({len(rows) - len(keep)} held out)")
 PY
 export OMP_NUM_THREADS="${THREADS:-1}"
+PADDING_ARGS=()
+if [ "${PADDING:-}" = circular ]; then
+  RUNS=${RUNS:-training-runs/circular}
+  FROM=${FROM:-models/default/model.pt}
+  PADDING_ARGS=(--padding circular)
+fi
+RUNS=${RUNS:-training-runs/default}
 # without a local run, continue from the committed state that has trained longest: the model
 # (a full checkpoint: G, G_ema, D and the optimizer states) or models/default/training-state.pt,
 # the state of a run that went on past the model (committed when a session stops)
-if ls training-runs/default/*/latest.pt >/dev/null 2>&1; then
+if ls "$RUNS"/*/latest.pt >/dev/null 2>&1; then
   RESUME=auto
+  PADDING_ARGS=()                  # a run goes on with its own padding
+elif [ -n "${FROM:-}" ]; then
+  RESUME=$FROM
 else
   RESUME=$(.venv/bin/python - <<'PY'
 import os, torch
@@ -45,5 +58,5 @@ PY
 fi
 echo "resume: $RESUME"
 exec .venv/bin/mgan-train --data "mix:procedural,$OUT" --config small --batch 8 \
-    --kimg "${KIMG:-1000}" --outdir training-runs/default --resume "$RESUME" \
+    --kimg "${KIMG:-1000}" --outdir "$RUNS" --resume "$RESUME" "${PADDING_ARGS[@]}" \
     --snapshot-kimg 2 --sample-kimg 2 --seed 0 --workers 1

@@ -328,6 +328,37 @@ def test_cli_trains_and_dry_run_writes_nothing(tmp_path, capsys):
     assert (out / "00001-tiny-procedural" / "latest.pt").is_file()
 
 
+def test_cli_fine_tunes_a_checkpoint_with_circular_padding_in_a_new_run_only(tmp_path, capsys):
+    out = tmp_path / "runs"
+    base = ["--data", "procedural", "--kimg", "0.02", "--outdir", str(out), "--workers", "0", "-q"]
+    assert train_main(base + ["--config", "tiny"]) == 0
+    first = out / "00000-tiny-procedural" / "latest.pt"
+    ck = ckpt_io.load_checkpoint(first)
+    assert ck["G_config"].padding == "zeros"
+    # continuing that run with another padding is refused, nothing written
+    before = _listing(out)
+    _expect_error(capsys, base + ["--kimg", "0.04", "--resume", str(first), "--padding", "circular"],
+                  "circular", "outside the run folder")
+    assert _listing(out) == before
+    # a copy outside the run folder starts a new run from its weights, with circular padding
+    start = tmp_path / "start.pt"
+    start.write_bytes(first.read_bytes())
+    assert train_main(base + ["--kimg", "0.04", "--resume", str(start), "--padding", "circular",
+                              "--config", "tiny"]) == 0
+    tuned = ckpt_io.load_checkpoint(out / "00001-tiny-procedural" / "latest.pt")
+    assert tuned["G_config"] == dataclasses.replace(ck["G_config"], padding="circular")
+    assert tuned["kimg"] > ck["kimg"]
+    G = ckpt_io.generator_from_checkpoint(tuned)
+    assert G.synthesis.wrap and all(m.wrap for m in G.modules() if hasattr(m, "wrap"))
+    # and --resume auto goes on with the run's own padding
+    assert train_main(base + ["--kimg", "0.06", "--resume", "auto"]) == 0
+    again = ckpt_io.load_checkpoint(out / "00001-tiny-procedural" / "latest.pt")
+    assert again["G_config"].padding == "circular" and again["kimg"] > tuned["kimg"]
+    # a fresh run takes --padding too
+    assert train_main(base + ["--config", "tiny", "--padding", "circular", "--dry-run"]) == 0
+    assert json.loads(capsys.readouterr().out)["G_config"]["padding"] == "circular"
+
+
 def _listing(root: Path) -> dict:
     return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns)
             for p in sorted(root.rglob("*"))} if root.exists() else {}

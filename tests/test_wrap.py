@@ -7,6 +7,7 @@ with ``tileable=True`` records the padding in latent.npz, which a zero-padded bu
 """
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
@@ -147,3 +148,31 @@ def test_a_wrapped_latent_decodes_through_the_tileable_graph_only(tmp_path, monk
     with pytest.raises(ModelError, match="circular padding"):
         model.decode_latent(wrapped)
     np.testing.assert_array_equal(latent_maps(wrapped, model, "l.npz"), maps)
+
+
+def test_a_model_trained_with_circular_padding_builds_wrapped_and_older_configs_read_as_zeros(
+        tmp_path):
+    from mgan_runtime.errors import ModelError
+    from mgan_training.checkpoint import save_checkpoint
+    from mgan_training.networks import Generator, GeneratorConfig
+
+    G = toy_generator(0)
+    cfg = dataclasses.replace(G.config, padding="circular")
+    Gc = Generator(cfg).eval()
+    Gc.load_state_dict(G.state_dict())          # the padding changes no weight
+    g = torch.Generator().manual_seed(3)
+    ws = torch.randn(1, cfg.num_ws, cfg.w_dim, generator=g)
+    noise = G.make_noise(1, "random", generator=g)
+    with torch.no_grad():
+        a = Gc.synthesis(ws, noise)
+        b = set_wrap(copy.deepcopy(G)).synthesis(ws, noise)
+        c = G.synthesis(ws, noise)
+    assert torch.equal(a, b) and not torch.allclose(a, c, atol=1e-3)
+    # a checkpoint keeps its padding; one written before the field existed reads as zeros
+    path = tmp_path / "c.pt"
+    save_checkpoint(path, G=Gc)
+    assert generator_from_checkpoint(load_checkpoint(path)).config.padding == "circular"
+    old = {k: v for k, v in G.config.to_dict().items() if k != "padding"}
+    assert GeneratorConfig.from_dict(old).padding == "zeros"
+    with pytest.raises(ModelError, match="padding"):
+        GeneratorConfig(padding="reflect")

@@ -89,6 +89,9 @@ def _config_to_dict(cfg) -> dict:
 # Configs
 
 
+PADDINGS = ("zeros", "circular")   # GeneratorConfig.padding
+
+
 @dataclass(frozen=True)
 class GeneratorConfig:
     """Sizes of the generator. The defaults are the authors' MaterialGAN network."""
@@ -103,6 +106,8 @@ class GeneratorConfig:
     fmaps_max: int = 512                   # channel cap
     fir_kernel: tuple[int, ...] = (1, 3, 3, 1)  # separable FIR of the up-sampling (even length)
     w_avg_beta: float = 0.995              # EMA decay of w_avg when tracked during training
+    padding: str = "zeros"                 # "zeros" (the paper's) or "circular": every padding
+                                           # wraps, so the maps tile and have no rim (set_wrap)
 
     def __post_init__(self):
         _check_resolution("GeneratorConfig", self.resolution)
@@ -113,6 +118,9 @@ class GeneratorConfig:
         if len(self.fir_kernel) < 2 or len(self.fir_kernel) % 2:
             raise ModelError(f"GeneratorConfig.fir_kernel must have an even length >= 2, "
                              f"got {self.fir_kernel!r}")
+        if self.padding not in PADDINGS:
+            raise ModelError(f"GeneratorConfig.padding must be one of {', '.join(PADDINGS)}, "
+                             f"got {self.padding!r}")
         if self.fmaps_base // self.resolution < 1:
             raise ModelError(f"GeneratorConfig.fmaps_base {self.fmaps_base} gives no channels at "
                              f"resolution {self.resolution}")
@@ -310,6 +318,7 @@ class Generator(nn.Module):
         self.mapping = MappingNetwork(config)
         self.synthesis = SynthesisNetwork(config)
         self.register_buffer("w_avg", torch.zeros(config.w_dim))
+        set_wrap(self, config.padding == "circular")
 
     def make_noise(
         self,

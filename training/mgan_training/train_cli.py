@@ -47,7 +47,7 @@ from mgan_runtime.sysinfo import retain_freed_memory
 
 from .checkpoint import load_checkpoint
 from .device import PRECISIONS
-from .networks import DiscriminatorConfig, GeneratorConfig
+from .networks import PADDINGS, DiscriminatorConfig, GeneratorConfig
 from .train import CONFIGS, TrainConfig, Trainer, dataset_name, init_distributed, open_dataset
 
 PROG = "mgan-train"
@@ -97,6 +97,10 @@ def build_parser() -> ArgParser:
     p.add_argument("--outdir", metavar="DIR", default="training-runs",
                    help="parent folder of the run folders (default %(default)s)")
     p.add_argument("--resume", metavar="PATH|auto", help="continue from a checkpoint, or 'auto'")
+    p.add_argument("--padding", choices=PADDINGS, help="the generator's padding: zeros (the "
+                   "paper's; default) or circular (maps that tile, no rim at the edges). On resume "
+                   "the checkpoint's; another one only when starting a new run from a checkpoint "
+                   "outside a run folder (fine-tuning a model with circular padding)")
     p.add_argument("--batch", type=_positive_int, help="total batch over all processes")
     p.add_argument("--kimg", type=_positive_float, help="train until this many thousand images")
     p.add_argument("--lr", type=_positive_float, help="Adam learning rate of G and D")
@@ -180,9 +184,18 @@ def resolve_setup(args: argparse.Namespace) -> RunSetup:
             raise CheckpointError(f"{ckpt_path}: holds no discriminator (an inference-only or imported "
                                   f"checkpoint cannot be resumed)")
         opts_old = ck.get("training_options") or {}
+        if args.padding is not None and args.padding != G_cfg.padding:
+            if _is_run_dir(ckpt_path.resolve().parent):
+                raise MganError(f"--padding {args.padding}: {ckpt_path} continues a run trained "
+                                f"with {G_cfg.padding} padding; to fine-tune with another padding, "
+                                f"start a new run from a copy of the checkpoint outside the run "
+                                f"folder")
+            log.info("fine-tuning %s (%s padding) with %s padding", ckpt_path, G_cfg.padding,
+                     args.padding)
+            G_cfg = dataclasses.replace(G_cfg, padding=args.padding)
         if args.config is not None:
             want_G, want_D, _ = CONFIGS[args.config]
-            if (want_G, want_D) != (G_cfg, D_cfg):
+            if (dataclasses.replace(want_G, padding=G_cfg.padding), want_D) != (G_cfg, D_cfg):
                 raise CheckpointError(f"{ckpt_path}: a checkpoint of another architecture than "
                                       f"--config {args.config} (generator {_arch(G_cfg)}, expected "
                                       f"{_arch(want_G)})")
@@ -198,6 +211,8 @@ def resolve_setup(args: argparse.Namespace) -> RunSetup:
     else:
         config_name = args.config or "small"
         G_cfg, D_cfg, T = CONFIGS[config_name]
+        if args.padding is not None:
+            G_cfg = dataclasses.replace(G_cfg, padding=args.padding)
         data_spec = args.data
         if not data_spec:
             raise MganError("--data is required: procedural, DIR, deschaintre:DIR or mix:A,B")
@@ -362,7 +377,7 @@ def _f(v) -> str:
 
 def _arch(cfg) -> str:
     return (f"{cfg.resolution}px, w_dim {cfg.w_dim}, fmaps {cfg.fmaps_base}/{cfg.fmaps_max}, "
-            f"{cfg.mapping_layers} mapping layers")
+            f"{cfg.mapping_layers} mapping layers, {cfg.padding} padding")
 
 
 def _torch_version() -> str:

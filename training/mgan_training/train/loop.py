@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -153,7 +154,8 @@ class Trainer:
         Raises:
             CheckpointError: another architecture, no discriminator or optimizer states.
         """
-        if ck["G_config"] != self.G.config:
+        # the padding does not change the weights: a checkpoint fine-tunes with the other one
+        if dataclasses.replace(ck["G_config"], padding=self.G.config.padding) != self.G.config:
             raise CheckpointError(f"{source}: the checkpoint's generator ({_arch(ck['G_config'])}) is of "
                                   f"another architecture than the requested one ({_arch(self.G.config)})")
         if ck.get("D_config") != self.D.config or ck.get("D") is None:
@@ -560,7 +562,7 @@ class Trainer:
 
 def _arch(cfg: GeneratorConfig) -> str:
     return (f"{cfg.resolution}², w_dim {cfg.w_dim}, z_dim {cfg.z_dim}, {cfg.mapping_layers} mapping layers, "
-            f"fmaps {cfg.fmaps_base}/{cfg.fmaps_max}")
+            f"fmaps {cfg.fmaps_base}/{cfg.fmaps_max}, {cfg.padding} padding")
 
 
 def _crossed(prev_nimg: int, cur_nimg: int, every_kimg: float) -> bool:
