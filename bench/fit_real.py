@@ -1,99 +1,281 @@
-"""Held-out error on real flash captures: the default ``mgan-fit`` pipeline against the per-pixel
-baseline, run as a user runs them; prints JSON.
+"""Held-out error on real flash captures: the default ``mgan-fit`` pipeline against per-pixel
+fitting and against the authors' own maps, with the prior's capacity for each; prints JSON and
+writes a Markdown table.
 
-    python bench/fit_real.py [--captures yellow_box,bath_tile] [--out DIR] [--threads N]
-                             [--iters 2000] [--methods gan,none] [-- EXTRA mgan-fit FLAGS]
+    python bench/fit_real.py [--captures all|quick|NAME,...] [--methods gan,none,authors,embed]
+                             [--jobs 2] [--out DIR] [--iters 2000] [--embed-iters 300]
+                             [--model PATH] [--redo] [-- EXTRA mgan-fit FLAGS]
 
-For each real capture in ``../shared/data/captures`` (research use only: nothing of them is
-written into the repository; the outputs, sheets included, go to ``--out``, default
-``out/fit_real``), it runs
+Every real capture under ``../shared/data/captures`` (``real38/<name>``, ``yellow_box``,
+``bath_tile``; research use only: nothing of them is written into the repository, the outputs
+go to ``--out``, default ``out/fit_real``) is run as a user runs it, one thread per process and
+``--jobs`` processes at once:
 
-    mgan-fit CAPTURE --views 0-6 --holdout 7,8 --out OUT/<method>        (the default pipeline)
-    mgan-fit CAPTURE --views 0-6 --holdout 7,8 --prior none --out ...    (the baseline)
+* ``gan``: ``mgan-fit CAPTURE --views 0-6 --holdout 7,8`` (the default pipeline);
+* ``none``: the same with ``--prior none`` (the per-pixel baseline);
+* ``authors``: where the capture has the authors' fitted maps (``authors_maps_1024.jpg``), those
+  maps at 256 px rendered at the same views against the same photos, read as ``mgan-fit`` reads
+  them (no process; the authors fitted all nine views, so they saw the held-out ones);
+* ``embed``: the capacity diagnostic, ``mgan-fit --embed AUTHORS_MAPS`` (W, then W+, then W+
+  and noise), its W+N maps rendered at all nine views: if even the embedding of the authors'
+  maps is far from the photos, the gap is the prior's capacity, not the fit.
 
-with the default model and whatever feature loss the machine has (no VGG weights here: the
-documented fallback), and reads each ``report.json``: held-out RMSE (views 7-8, gamma space,
-the toolkit's renderer), fitted-view RMSE and wall time. ``ratio`` is the default pipeline's
-held-out RMSE over the baseline's (issue target: at most 0.8). Each fit's ``summary.png`` is the
-sheet per capture (photos above renders, maps, held-out views framed). The CPU model and ISA are
-printed with the results.
+Held-out RMSE is the mean over views 7-8 of the gamma-space RMSE of ``report.json`` (the
+toolkit's renderer, which equals the authors' to 4e-5); SSIM is its mean SSIM (same views,
+gamma space, no learned weights). ``cpu_s`` is the user+system CPU time of the process.
+Resumable: a finished (capture, method) keeps its ``result.json`` under OUT and is not run again
+unless ``--redo`` or its command changed. ``quick`` is the representative subset of
+:data:`QUICK` for A/B runs.
+
+The table (``OUT/table.md``): per capture the held-out RMSEs, the ratios gan/authors and
+gan/none, the embedding's and the authors' RMSE at all nine views, and the geometric means
+over the captures that have each value. The CPU model and ISA are printed with the results.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-CAPTURES = REPO.parent / "shared" / "data" / "captures"
+SHARED_CAPTURES = REPO.parent / "shared" / "data" / "captures"
 sys.path.insert(0, str(REPO))
 
+AUTHORS_MAPS = "authors_maps_1024.jpg"
+FIT_VIEWS, HOLDOUT = "0-6", "7,8"
+METHODS = ("gan", "none", "authors", "embed")
+# the quick A/B subset: one capture per kind of material of the 29 (wood grain, shiny stone,
+# matte tile, leather, plastic, plaster, printed card, fabric-like bag) and the two real
+# captures of the project's own phone
+QUICK = ("wood-knotty", "stone-spec-granite", "stone-smalltile", "leather-brown",
+         "plastic-red-carton", "wall-plaster-white", "giftbag1", "yellow_box", "bath_tile")
 
-def run_fit(capture: Path, method: str, out: Path, args, extra) -> dict:
-    cmd = [sys.executable, "-m", "mgan_training.fit_cli", str(capture), "--views", "0-6",
-           "--holdout", "7,8", "--out", str(out), "--iters", str(args.iters), "-q"]
-    if method == "none":
-        cmd += ["--prior", "none"]
-    if args.threads:
-        cmd += ["--threads", str(args.threads)]
-    if out.exists():
-        cmd += ["--force"]          # a fresh fit: never an old report of other settings
-    cmd += list(extra)
+
+def find_captures(root: Path = SHARED_CAPTURES) -> dict[str, Path]:
+    """Every capture folder under ``root`` (one level of grouping folders), by name."""
+    from mgan_training.fit.inputs import is_capture
+    found: dict[str, Path] = {}
+    for p in sorted(root.iterdir()) if root.is_dir() else []:
+        if not p.is_dir():
+            continue
+        if is_capture(p):
+            found[p.name] = p
+        else:
+            found.update({q.name: q for q in sorted(p.iterdir()) if q.is_dir() and is_capture(q)})
+    return found
+
+
+def _run(cmd: list[str], log: Path) -> tuple[int, float, float]:
+    """Run ``cmd`` with its output to ``log``: (exit status, wall s, CPU s of the child)."""
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        return {"error": (proc.stderr or proc.stdout).strip().splitlines()[-1:], "command": cmd}
-    reports = list(out.glob("*/report.json"))
-    if len(reports) != 1:
-        return {"error": f"expected one report.json under {out}, found {len(reports)}"}
-    rep = json.loads(reports[0].read_text())
-    m = rep.get("metrics", {})
-    return {"heldout_rmse": m.get("holdout", {}).get("mean_rmse"),
-            "fitted_rmse": m.get("fitted", {}).get("mean_rmse"),
-            "wall_seconds": round(wall, 1), "iterations": rep.get("iterations"),
-            "features": (rep.get("features") or {}).get("kind"),
-            "stages": [s.get("stage") for s in rep.get("stages", [])],
-            "sheet": str(reports[0].parent / "summary.png"),
-            "command": " ".join(["mgan-fit"] + cmd[3:])}
+    with open(log, "w") as f:
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT,
+                                env={**os.environ, "OMP_NUM_THREADS": "1"})
+        _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return proc.returncode, time.perf_counter() - t0, usage.ru_utime + usage.ru_stime
+
+
+def _evaluate(maps, capture: Path) -> dict:
+    """Held-out, fitted and all-view metrics of maps at a capture's views, as mgan-fit has them."""
+    from mgan_runtime.capture import load_capture
+    from mgan_training.fit import FitOptions
+    from mgan_training.fit.inputs import select_views
+    from mgan_training.fit.outputs import evaluate
+    cap = load_capture(capture, maps.shape[-1])
+    fit, hold = select_views(len(cap.names), FIT_VIEWS, HOLDOUT, str(capture))
+    clamps = FitOptions().clamps
+    _, m = evaluate(maps, cap, fit, hold, clamps)
+    _, every = evaluate(maps, cap, list(range(len(cap.names))), [], clamps)
+    return {"heldout_rmse": m["holdout"]["mean_rmse"], "heldout_ssim": m["holdout"]["mean_ssim"],
+            "fitted_rmse": m["fitted"]["mean_rmse"], "all_rmse": every["fitted"]["mean_rmse"]}
+
+
+def fit_cmd(capture: Path, method: str, out: Path, args, extra) -> list[str]:
+    cmd = [sys.executable, "-m", "mgan_training.fit_cli"]
+    if method == "embed":
+        cmd += ["--embed", str(capture / AUTHORS_MAPS), "--embed-iters", str(args.embed_iters)]
+    else:
+        cmd += [str(capture), "--views", FIT_VIEWS, "--holdout", HOLDOUT,
+                "--iters", str(args.iters)] + (["--prior", "none"] if method == "none" else [])
+    cmd += ["--out", str(out), "--threads", "1", "-q", "--force"]
+    cmd += ["--model", args.model] if args.model else []
+    return cmd + (list(extra) if method != "embed" else [])
+
+
+def run_one(capture: Path, method: str, args, extra) -> dict:
+    """One (capture, method): its result dict, read back from OUT when already done."""
+    folder = Path(args.out) / capture.name / method
+    done = folder / "result.json"
+    has_authors = (capture / AUTHORS_MAPS).is_file()
+    if method in ("authors", "embed") and not has_authors:
+        return {"skipped": f"no {AUTHORS_MAPS}"}
+    cmd = None if method == "authors" else fit_cmd(capture, method, folder / "run", args, extra)
+    key = " ".join(cmd[1:]) if cmd else f"authors {capture}"
+    if done.is_file() and not args.redo:
+        old = json.loads(done.read_text())
+        if old.get("key") == key and "error" not in old:
+            return old
+    folder.mkdir(parents=True, exist_ok=True)
+    from mgan_runtime.latent import load_latent
+    from mgan_runtime.mapio import load_maps
+    if method == "authors":
+        t0 = time.process_time()
+        res = _evaluate(load_maps(capture / AUTHORS_MAPS, 256), capture)
+        res["cpu_s"] = round(time.process_time() - t0, 1)
+    else:
+        code, wall, cpu = _run(cmd, folder / "log.txt")
+        if code != 0:
+            tail = (folder / "log.txt").read_text().strip().splitlines()[-1:]
+            res = {"error": tail, "command": " ".join(cmd)}
+            (done).write_text(json.dumps({"key": key, **res}, indent=1))
+            return res
+        res = {"wall_s": round(wall, 1), "cpu_s": round(cpu, 1)}
+        if method == "embed":
+            rep_path = next((folder / "run").glob("*/embed.json"))
+            rep = json.loads(rep_path.read_text())
+            maps = load_latent(rep_path.parent / "latent.npz").maps   # W+N, not 8-bit PNGs
+            res.update(_evaluate(maps, capture), map_rmse=rep["map_rmse"])
+        else:
+            rep_path = next((folder / "run").glob("*/report.json"))
+            rep = json.loads(rep_path.read_text())
+            m = rep["metrics"]
+            res.update(heldout_rmse=m["holdout"]["mean_rmse"],
+                       heldout_ssim=m["holdout"]["mean_ssim"],
+                       fitted_rmse=m["fitted"]["mean_rmse"],
+                       stages=[s.get("stage") for s in rep.get("stages", [])],
+                       features=(rep.get("features") or {}).get("kind"))
+            lat = rep.get("metrics_latent", {}).get("holdout", {}).get("mean_rmse")
+            if lat is not None:
+                res["latent_heldout_rmse"] = lat
+        res["command"] = "mgan-fit " + " ".join(cmd[3:])
+    done.write_text(json.dumps({"key": key, **res}, indent=1))
+    return {"key": key, **res}
+
+
+def geomean(values) -> float | None:
+    v = [x for x in values if x is not None and x > 0]
+    return math.exp(sum(math.log(x) for x in v) / len(v)) if v else None
+
+
+def summarize(rows: list[dict]) -> dict:
+    """Per-capture ratios and the geometric means (over the captures with each value)."""
+    def val(r, method, key="heldout_rmse"):
+        return (r.get(method) or {}).get(key)
+
+    for r in rows:
+        g, n, a = val(r, "gan"), val(r, "none"), val(r, "authors")
+        r["gan_over_authors"] = g / a if g and a else None
+        r["gan_over_none"] = g / n if g and n else None
+        e, a9 = val(r, "embed", "all_rmse"), val(r, "authors", "all_rmse")
+        r["embed_over_authors_all_views"] = e / a9 if e and a9 else None
+    with_authors = [r for r in rows if val(r, "authors") is not None]
+    return {
+        "captures": len(rows),
+        "with_authors_maps": len(with_authors),
+        "geomean_gan_over_authors": geomean(r["gan_over_authors"] for r in with_authors),
+        "geomean_gan_over_none": geomean(r["gan_over_none"] for r in with_authors),
+        "geomean_gan_over_none_all": geomean(r["gan_over_none"] for r in rows),
+        "geomean_embed_over_authors_all_views": geomean(
+            r["embed_over_authors_all_views"] for r in with_authors),
+        "geomean_heldout": {m: geomean(val(r, m) for r in with_authors) for m in METHODS[:3]},
+        "complete": {m: sum(val(r, m) is not None for r in rows) for m in METHODS},
+        "max_gan_cpu_s": max((val(r, "gan", "cpu_s") or 0 for r in rows), default=0),
+    }
+
+
+def table(rows: list[dict], summary: dict) -> str:
+    def f(x, d=4):
+        return "-" if x is None else f"{x:.{d}f}"
+
+    def v(r, m, k="heldout_rmse"):
+        return (r.get(m) or {}).get(k)
+
+    head = ("| capture | authors' maps | gan | none | gan / authors | gan / none | "
+            "embedding, 9 views | authors', 9 views | gan SSIM | gan CPU s |\n"
+            "|---|---|---|---|---|---|---|---|---|---|\n")
+    lines = [f"| {r['capture']} | {f(v(r, 'authors'))} | {f(v(r, 'gan'))} | {f(v(r, 'none'))} | "
+             f"{f(r['gan_over_authors'], 2)} | {f(r['gan_over_none'], 2)} | "
+             f"{f(v(r, 'embed', 'all_rmse'))} | {f(v(r, 'authors', 'all_rmse'))} | "
+             f"{f(v(r, 'gan', 'heldout_ssim'), 3)} | {f(v(r, 'gan', 'cpu_s'), 0)} |" for r in rows]
+    s = summary
+    g = s["geomean_heldout"]
+    lines.append(f"| **geometric mean** ({s['with_authors_maps']} with the authors' maps) | "
+                 f"{f(g['authors'])} | {f(g['gan'])} | {f(g['none'])} | "
+                 f"**{f(s['geomean_gan_over_authors'], 2)}** | "
+                 f"**{f(s['geomean_gan_over_none'], 2)}** | "
+                 f"embedding / authors' {f(s['geomean_embed_over_authors_all_views'], 2)} | | | |")
+    return head + "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    extra = []
+    extra: list[str] = []
     if "--" in argv:
         k = argv.index("--")
         argv, extra = argv[:k], argv[k + 1:]
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--captures", default="yellow_box,bath_tile")
-    p.add_argument("--methods", default="gan,none")
+    p.add_argument("--captures", default="all", help="all, quick, or names (comma-separated)")
+    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 1)))
     p.add_argument("--out", default=str(REPO / "out" / "fit_real"))
     p.add_argument("--iters", type=int, default=2000)
-    p.add_argument("--threads", type=int, default=0, help="mgan-fit --threads (0: auto)")
+    p.add_argument("--embed-iters", type=int, default=300)
+    p.add_argument("--model", help="mgan-fit --model (default: the default model)")
+    p.add_argument("--redo", action="store_true", help="run again what OUT already has")
     args = p.parse_args(argv)
     from mgan_runtime.sysinfo import cpu_info
-    rows = []
-    for name in args.captures.split(","):
-        cap = CAPTURES / name
-        if not cap.is_dir():
-            print(f"fit_real: {cap} not found, skipped", file=sys.stderr)
-            continue
-        row = {"capture": name}
-        for method in args.methods.split(","):
-            row[method] = run_fit(cap, method, Path(args.out) / name / method, args, extra)
-            print(json.dumps({"capture": name, method: row[method]}), file=sys.stderr, flush=True)
-        g, n = row.get("gan", {}).get("heldout_rmse"), row.get("none", {}).get("heldout_rmse")
-        if g is not None and n:
-            row["ratio"] = g / n
-        rows.append(row)
-    print(json.dumps({"benchmark": "fit_real", "cpu": cpu_info(), "threads": args.threads or "auto",
-                      "iters": args.iters, "extra_flags": extra, "loadavg": os.getloadavg(),
-                      "results": rows}, indent=2))
+
+    found = find_captures()
+    if not found:
+        print(f"fit_real: no captures under {SHARED_CAPTURES}", file=sys.stderr)
+        return 1
+    names = (list(found) if args.captures == "all" else list(QUICK) if args.captures == "quick"
+             else args.captures.split(","))
+    missing = [n for n in names if n not in found]
+    if missing:
+        print(f"fit_real: not found under {SHARED_CAPTURES}: {', '.join(missing)}", file=sys.stderr)
+        return 1
+    methods = [m for m in args.methods.split(",") if m]
+    bad = sorted(set(methods) - set(METHODS))
+    if bad:
+        print(f"fit_real: unknown method(s) {', '.join(bad)}", file=sys.stderr)
+        return 1
+    t0 = time.perf_counter()
+    rows = {n: {"capture": n} for n in names}
+    # the slow fits first, so that the parallel processes end together
+    order = sorted(((n, m) for n in names for m in methods),
+                   key=lambda nm: ("gan", "none", "embed", "authors").index(nm[1]))
+
+    def one(nm):
+        n, m = nm
+        res = run_one(found[n], m, args, extra)
+        print(json.dumps({"capture": n, m: {k: res.get(k) for k in (
+            "heldout_rmse", "all_rmse", "cpu_s", "error", "skipped") if k in res}}),
+            file=sys.stderr, flush=True)
+        return n, m, res
+
+    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        for n, m, res in pool.map(one, order):
+            rows[n][m] = res
+    rows_list = [rows[n] for n in names]
+    summary = summarize(rows_list)
+    md = table(rows_list, summary)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "table.md").write_text(md)
+    print(md, file=sys.stderr)
+    print(json.dumps({"benchmark": "fit_real", "cpu": cpu_info(), "jobs": args.jobs,
+                      "threads_per_job": 1, "iters": args.iters, "extra_flags": extra,
+                      "model": args.model or "default", "wall_s": round(time.perf_counter() - t0),
+                      "loadavg": os.getloadavg(), "summary": summary, "results": rows_list},
+                     indent=2))
     return 0
 
 

@@ -10,7 +10,11 @@ own) and the frame (the largest difference of an edge row's or column's mean fro
 inside's mean, over the channels). Prints JSON with the CPU.
 
     python bench/fit_tileable.py [--captures examples/metalplates006,yellow_box,bath_tile]
-                                 [--iters 500] [--threads 1] [--vgg none]
+                                 [--iters 500] [--threads 1] [--vgg none] [--model CKPT]
+                                 [--tileable-model CKPT]
+
+``--tileable-model`` fits the tileable row with another checkpoint (a fine-tune of the model
+with circular padding, ``mgan-train --padding circular``) against the plain fit of ``--model``.
 
 A capture named without a folder is looked up in ``../shared/data/captures`` (research use
 only: nothing of it is written anywhere).
@@ -63,6 +67,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--vgg", default="none", help="VGG-19 file, or none (default)")
     p.add_argument("--model", default=None, help="checkpoint (default: the default model)")
+    p.add_argument("--tileable-model", default=None,
+                   help="checkpoint of the tileable fit (default: --model)")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     options = FitOptions(views=range(7), holdout=(7, 8), iterations=args.iters, vgg=args.vgg)
@@ -78,7 +84,8 @@ def main(argv=None) -> int:
         blended = clamp(make_tileable(rec.maps), options.clamps)
         _, metrics = evaluate(blended, rec.capture, rec.fitted, rec.holdout, options.clamps)
         t0 = time.perf_counter()
-        wrapped = fit_capture(path, args.model, dataclasses.replace(options, tileable=True))
+        wrapped = fit_capture(path, args.tileable_model or args.model,
+                              dataclasses.replace(options, tileable=True))
         plain = rec.metrics["holdout"]["mean_rmse"]
         rows.append({
             "capture": name,
@@ -98,6 +105,7 @@ def main(argv=None) -> int:
         })
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"iters": args.iters, "threads": args.threads, "vgg": args.vgg,
+                      "model": args.model, "tileable_model": args.tileable_model or args.model,
                       "cpu": cpu_info(), "captures": rows}, indent=1))
     return 0
 

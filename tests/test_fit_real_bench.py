@@ -1,0 +1,82 @@
+"""The real-capture benchmark (bench/fit_real.py): it finds every real capture of ../shared, reads
+the authors' maps and the recovered geometry so that they explain the photos, sums up by
+geometric means, and does not redo a finished (capture, method)."""
+
+import importlib.util
+import json
+import math
+
+import numpy as np
+import pytest
+
+from mgan_runtime.mapio import load_maps
+
+from helpers import REPO, SHARED, needs_shared
+
+REAL38 = SHARED / "captures" / "real38"
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("fit_real", REPO / "bench" / "fit_real.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@needs_shared(REAL38)
+def test_finds_the_29_captures_with_authors_maps_and_the_two_others(bench):
+    found = bench.find_captures()
+    with_maps = [n for n, p in found.items() if (p / bench.AUTHORS_MAPS).is_file()]
+    assert len(with_maps) == 29 and {"yellow_box", "bath_tile"} <= set(found)
+    assert set(bench.QUICK) <= set(found)
+
+
+@needs_shared(REAL38)
+@pytest.mark.parametrize("name", ["cards-red", "wood-knotty", "wall-plaster-white"])
+def test_the_authors_maps_explain_the_photos_at_the_recovered_views(bench, name, tmp_path):
+    cap = REAL38 / name
+    maps = load_maps(cap / bench.AUTHORS_MAPS, 256)
+    got = bench._evaluate(maps, cap)
+    # the same maps with their structure taken away (flat at the mean) or turned a quarter
+    flat = np.broadcast_to(maps.mean(axis=(1, 2), keepdims=True), maps.shape).copy()
+    turned = np.rot90(maps, 1, axes=(1, 2)).copy()
+    assert got["all_rmse"] < 0.8 * bench._evaluate(flat, cap)["all_rmse"]
+    assert got["all_rmse"] < 0.8 * bench._evaluate(turned, cap)["all_rmse"]
+    assert 0 < got["heldout_rmse"] < 0.08 and 0 < got["heldout_ssim"] <= 1
+
+
+def test_ratios_and_geometric_means(bench):
+    rows = [{"capture": "a", "gan": {"heldout_rmse": 0.08}, "none": {"heldout_rmse": 0.16},
+             "authors": {"heldout_rmse": 0.04, "all_rmse": 0.04},
+             "embed": {"all_rmse": 0.06}},
+            {"capture": "b", "gan": {"heldout_rmse": 0.05}, "none": {"heldout_rmse": 0.05},
+             "authors": {"heldout_rmse": 0.05, "all_rmse": 0.05}, "embed": {"all_rmse": 0.05}},
+            {"capture": "c", "gan": {"heldout_rmse": 0.1}, "none": {"heldout_rmse": 0.4},
+             "authors": {"skipped": "no maps"}, "embed": {"skipped": "no maps"}}]
+    s = bench.summarize(rows)
+    assert rows[0]["gan_over_authors"] == pytest.approx(2.0)
+    assert s["geomean_gan_over_authors"] == pytest.approx(math.sqrt(2.0))
+    assert s["geomean_gan_over_none"] == pytest.approx(math.sqrt(0.5))   # with authors' maps
+    assert s["geomean_gan_over_none_all"] == pytest.approx((0.5 * 1 * 0.25) ** (1 / 3))
+    assert s["geomean_embed_over_authors_all_views"] == pytest.approx(math.sqrt(1.5))
+    assert s["with_authors_maps"] == 2 and s["complete"]["authors"] == 2
+    md = bench.table(rows, s)
+    assert md.count("\n") == 2 + 3 + 1 and "**1.41**" in md
+
+
+@needs_shared(REAL38)
+def test_a_finished_capture_is_not_run_again(bench, tmp_path):
+    class Args:
+        out, redo, iters, embed_iters, model = str(tmp_path), False, 1, 1, None
+    cap = REAL38 / "cards-red"
+    first = bench.run_one(cap, "authors", Args, [])
+    done = tmp_path / "cards-red" / "authors" / "result.json"
+    stamp = done.stat().st_mtime_ns
+    assert bench.run_one(cap, "authors", Args, []) == first and done.stat().st_mtime_ns == stamp
+    Args.redo = True
+    again = bench.run_one(cap, "authors", Args, [])
+    assert again["heldout_rmse"] == first["heldout_rmse"] and done.stat().st_mtime_ns != stamp
+    assert json.loads(done.read_text())["heldout_rmse"] == first["heldout_rmse"]
+    # a capture without the authors' maps has no authors' row
+    assert "skipped" in bench.run_one(SHARED / "captures" / "yellow_box", "authors", Args, [])
