@@ -44,6 +44,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_CAPTURES = REPO.parent / "shared" / "data" / "captures"
 sys.path.insert(0, str(REPO))
@@ -98,6 +100,24 @@ def _evaluate(maps, capture: Path) -> dict:
             "fitted_rmse": m["fitted"]["mean_rmse"], "all_rmse": every["fitted"]["mean_rmse"]}
 
 
+def swap_diagnostic(capture: Path, folder: Path) -> dict:
+    """Which map the prior cannot reproduce: the all-view RMSE of the W+N embedding with one
+    map (albedo, normal, roughness, specular) replaced by the authors' own."""
+    from mgan_runtime import maps as m
+    from mgan_runtime.latent import load_latent
+    from mgan_runtime.mapio import load_maps
+    lat = next((folder / "run").glob("*/latent.npz"))
+    emb = np.asarray(load_latent(lat).maps, np.float32).reshape(9, 256, 256)
+    authors = load_maps(capture / AUTHORS_MAPS, 256)
+    out = {}
+    for name, sl in (("albedo", m.ALBEDO), ("normal", m.NORMAL), ("roughness", m.ROUGHNESS),
+                     ("specular", m.SPECULAR)):
+        mixed = emb.copy()
+        mixed[sl] = authors[sl]
+        out[name] = _evaluate(mixed, capture)["all_rmse"]
+    return out
+
+
 def fit_cmd(capture: Path, method: str, out: Path, args, extra) -> list[str]:
     cmd = [sys.executable, "-m", "mgan_training.fit_cli"]
     if method == "embed":
@@ -122,6 +142,9 @@ def run_one(capture: Path, method: str, args, extra) -> dict:
     if done.is_file() and not args.redo:
         old = json.loads(done.read_text())
         if old.get("key") == key and "error" not in old:
+            if method == "embed" and "with_authors_map" not in old:   # added later: no refit
+                old["with_authors_map"] = swap_diagnostic(capture, folder)
+                done.write_text(json.dumps(old, indent=1))
             return old
     folder.mkdir(parents=True, exist_ok=True)
     from mgan_runtime.latent import load_latent
@@ -141,8 +164,9 @@ def run_one(capture: Path, method: str, args, extra) -> dict:
         if method == "embed":
             rep_path = next((folder / "run").glob("*/embed.json"))
             rep = json.loads(rep_path.read_text())
-            maps = load_latent(rep_path.parent / "latent.npz").maps   # W+N, not 8-bit PNGs
-            res.update(_evaluate(maps, capture), map_rmse=rep["map_rmse"])
+            maps = load_latent(rep_path.parent / "latent.npz").maps[0]   # W+N, not 8-bit PNGs
+            res.update(_evaluate(maps, capture), map_rmse=rep["map_rmse"],
+                       with_authors_map=swap_diagnostic(capture, folder))
         else:
             rep_path = next((folder / "run").glob("*/report.json"))
             rep = json.loads(rep_path.read_text())
@@ -176,6 +200,9 @@ def summarize(rows: list[dict]) -> dict:
         r["gan_over_none"] = g / n if g and n else None
         e, a9 = val(r, "embed", "all_rmse"), val(r, "authors", "all_rmse")
         r["embed_over_authors_all_views"] = e / a9 if e and a9 else None
+        swap = (r.get("embed") or {}).get("with_authors_map") or {}
+        r["embed_with_authors_map_over_authors"] = {k: v / a9 for k, v in swap.items()} \
+            if a9 else {}
     with_authors = [r for r in rows if val(r, "authors") is not None]
     return {
         "captures": len(rows),
@@ -185,6 +212,10 @@ def summarize(rows: list[dict]) -> dict:
         "geomean_gan_over_none_all": geomean(r["gan_over_none"] for r in rows),
         "geomean_embed_over_authors_all_views": geomean(
             r["embed_over_authors_all_views"] for r in with_authors),
+        # the same with one map of the embedding replaced by the authors' (which map it lacks)
+        "geomean_embed_with_authors_map_over_authors": {
+            k: geomean(r["embed_with_authors_map_over_authors"].get(k) for r in with_authors)
+            for k in ("albedo", "normal", "roughness", "specular")},
         "geomean_heldout": {m: geomean(val(r, m) for r in with_authors) for m in METHODS[:3]},
         "complete": {m: sum(val(r, m) is not None for r in rows) for m in METHODS},
         "max_gan_cpu_s": max((val(r, "gan", "cpu_s") or 0 for r in rows), default=0),
@@ -199,11 +230,14 @@ def table(rows: list[dict], summary: dict) -> str:
         return (r.get(m) or {}).get(k)
 
     head = ("| capture | authors' maps | gan | none | gan / authors | gan / none | "
-            "embedding, 9 views | authors', 9 views | gan SSIM | gan CPU s |\n"
-            "|---|---|---|---|---|---|---|---|---|---|\n")
+            "embedding, 9 views | the same, authors' normal | authors', 9 views | gan SSIM | "
+            "gan CPU s |\n"
+            "|---|---|---|---|---|---|---|---|---|---|---|\n")
     lines = [f"| {r['capture']} | {f(v(r, 'authors'))} | {f(v(r, 'gan'))} | {f(v(r, 'none'))} | "
              f"{f(r['gan_over_authors'], 2)} | {f(r['gan_over_none'], 2)} | "
-             f"{f(v(r, 'embed', 'all_rmse'))} | {f(v(r, 'authors', 'all_rmse'))} | "
+             f"{f(v(r, 'embed', 'all_rmse'))} | "
+             f"{f(((r.get('embed') or {}).get('with_authors_map') or {}).get('normal'))} | "
+             f"{f(v(r, 'authors', 'all_rmse'))} | "
              f"{f(v(r, 'gan', 'heldout_ssim'), 3)} | {f(v(r, 'gan', 'cpu_s'), 0)} |" for r in rows]
     s = summary
     g = s["geomean_heldout"]
@@ -211,7 +245,8 @@ def table(rows: list[dict], summary: dict) -> str:
                  f"{f(g['authors'])} | {f(g['gan'])} | {f(g['none'])} | "
                  f"**{f(s['geomean_gan_over_authors'], 2)}** | "
                  f"**{f(s['geomean_gan_over_none'], 2)}** | "
-                 f"embedding / authors' {f(s['geomean_embed_over_authors_all_views'], 2)} | | | |")
+                 f"embedding / authors' {f(s['geomean_embed_over_authors_all_views'], 2)} | "
+                 f"{f(s['geomean_embed_with_authors_map_over_authors']['normal'], 2)} | | | |")
     return head + "\n".join(lines) + "\n"
 
 

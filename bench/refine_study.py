@@ -1,11 +1,11 @@
 """Which per-pixel refinement after the latent fit generalizes to views it was not fitted to;
 prints JSON.
 
-    python bench/refine_study.py --fits out/fit_real [--captures yellow_box,bath_tile]
+    python bench/refine_study.py --fits out/fit_real [--captures yellow_box,bath_tile|quick|all]
                                  [--iters 500] [--configs NAME,...] [--threads 1]
 
 Starts from the latent's maps of finished default-pipeline fits (``bench/fit_real.py --methods
-gan`` writes them to ``FITS/<capture>/gan/<capture>/maps_latent``, or ``maps`` with
+gan`` writes them to ``FITS/<capture>/gan/run/<capture>/maps_latent``, or ``maps`` with
 ``--refine 0``), refines them on views 0-6 of the shared real capture with each configuration
 below, and measures the held-out RMSE of views 7-8 (gamma space, the toolkit's numpy renderer,
 as ``mgan-fit``'s report). Nothing here looks at views 7-8 to choose anything: the ``val-*``
@@ -26,8 +26,8 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-CAPTURES = REPO.parent / "shared" / "data" / "captures"
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "bench"))
 
 FIT, HOLD = list(range(7)), [7, 8]
 
@@ -97,6 +97,7 @@ def main(argv=None) -> int:
 
     import numpy as np
     import torch
+    from fit_real import QUICK, find_captures
 
     from mgan_runtime import maps as svbrdf_maps
     from mgan_runtime.capture import load_capture
@@ -108,9 +109,12 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     clamps = svbrdf_maps.PAPER_CLAMPS
     rows = []
-    for name in args.captures.split(","):
-        cap_dir = CAPTURES / name
-        fit_dir = Path(args.fits) / name / "gan" / name
+    found = find_captures()
+    names = (list(found) if args.captures == "all" else list(QUICK) if args.captures == "quick"
+             else args.captures.split(","))
+    for name in names:
+        cap_dir = found.get(name, Path(name))
+        fit_dir = Path(args.fits) / name / "gan" / "run" / name
         # the latent's own maps: maps_latent/ when the fit was refined (mgan-fit's default)
         maps_dir = fit_dir / "maps_latent" if (fit_dir / "maps_latent").is_dir() else fit_dir / "maps"
         if not cap_dir.is_dir() or not maps_dir.is_dir():

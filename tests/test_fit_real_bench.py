@@ -49,9 +49,10 @@ def test_the_authors_maps_explain_the_photos_at_the_recovered_views(bench, name,
 def test_ratios_and_geometric_means(bench):
     rows = [{"capture": "a", "gan": {"heldout_rmse": 0.08}, "none": {"heldout_rmse": 0.16},
              "authors": {"heldout_rmse": 0.04, "all_rmse": 0.04},
-             "embed": {"all_rmse": 0.06}},
+             "embed": {"all_rmse": 0.06, "with_authors_map": {"normal": 0.045}}},
             {"capture": "b", "gan": {"heldout_rmse": 0.05}, "none": {"heldout_rmse": 0.05},
-             "authors": {"heldout_rmse": 0.05, "all_rmse": 0.05}, "embed": {"all_rmse": 0.05}},
+             "authors": {"heldout_rmse": 0.05, "all_rmse": 0.05},
+             "embed": {"all_rmse": 0.05, "with_authors_map": {"normal": 0.05}}},
             {"capture": "c", "gan": {"heldout_rmse": 0.1}, "none": {"heldout_rmse": 0.4},
              "authors": {"skipped": "no maps"}, "embed": {"skipped": "no maps"}}]
     s = bench.summarize(rows)
@@ -60,6 +61,9 @@ def test_ratios_and_geometric_means(bench):
     assert s["geomean_gan_over_none"] == pytest.approx(math.sqrt(0.5))   # with authors' maps
     assert s["geomean_gan_over_none_all"] == pytest.approx((0.5 * 1 * 0.25) ** (1 / 3))
     assert s["geomean_embed_over_authors_all_views"] == pytest.approx(math.sqrt(1.5))
+    assert s["geomean_embed_with_authors_map_over_authors"]["normal"] == pytest.approx(
+        math.sqrt(1.125))
+    assert s["geomean_embed_with_authors_map_over_authors"]["albedo"] is None
     assert s["with_authors_maps"] == 2 and s["complete"]["authors"] == 2
     md = bench.table(rows, s)
     assert md.count("\n") == 2 + 3 + 1 and "**1.41**" in md
