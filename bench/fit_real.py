@@ -103,15 +103,15 @@ def _evaluate(maps, capture: Path) -> dict:
 def swap_diagnostic(capture: Path, folder: Path) -> dict:
     """Which map the prior cannot reproduce: the all-view RMSE of the W+N embedding with one
     map (albedo, normal, roughness, specular) replaced by the authors' own."""
-    from mgan_runtime import maps as m
+    from mgan_runtime.maps import ALBEDO, NORMAL, ROUGHNESS, SPECULAR
     from mgan_runtime.latent import load_latent
     from mgan_runtime.mapio import load_maps
     lat = next((folder / "run").glob("*/latent.npz"))
     emb = np.asarray(load_latent(lat).maps, np.float32).reshape(9, 256, 256)
     authors = load_maps(capture / AUTHORS_MAPS, 256)
     out = {}
-    for name, sl in (("albedo", m.ALBEDO), ("normal", m.NORMAL), ("roughness", m.ROUGHNESS),
-                     ("specular", m.SPECULAR)):
+    for name, sl in (("albedo", ALBEDO), ("normal", NORMAL), ("roughness", ROUGHNESS),
+                     ("specular", SPECULAR)):
         mixed = emb.copy()
         mixed[sl] = authors[sl]
         out[name] = _evaluate(mixed, capture)["all_rmse"]

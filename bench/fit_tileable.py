@@ -14,7 +14,9 @@ inside's mean, over the channels). Prints JSON with the CPU.
                                  [--tileable-model CKPT]
 
 ``--tileable-model`` fits the tileable row with another checkpoint (a fine-tune of the model
-with circular padding, ``mgan-train --padding circular``) against the plain fit of ``--model``.
+with circular padding, ``mgan-train --padding circular``) against the plain fit of ``--model``,
+and adds the plain fit of that checkpoint (``plain_tileable_model``: no tile stage, the maps
+of a generator trained with circular padding).
 
 A capture named without a folder is looked up in ``../shared/data/captures`` (research use
 only: nothing of it is written anywhere).
@@ -87,6 +89,16 @@ def main(argv=None) -> int:
         wrapped = fit_capture(path, args.tileable_model or args.model,
                               dataclasses.replace(options, tileable=True))
         plain = rec.metrics["holdout"]["mean_rmse"]
+        tileable_seconds = time.perf_counter() - t0
+        other = None
+        if args.tileable_model and args.tileable_model != args.model:
+            t1 = time.perf_counter()
+            r2 = fit_capture(path, args.tileable_model, options)
+            other = {"heldout_rmse": r2.metrics["holdout"]["mean_rmse"],
+                     "ratio": r2.metrics["holdout"]["mean_rmse"] / plain,
+                     "seconds": time.perf_counter() - t1, "seam": r2.seams["max"],
+                     "seam_latent": (r2.seams_latent or {}).get("max"),
+                     "frame": frame(r2.maps), "frame_latent": frame(r2.latent_maps)}
         rows.append({
             "capture": name,
             "plain": {"heldout_rmse": plain, "seconds": plain_seconds,
@@ -98,10 +110,11 @@ def main(argv=None) -> int:
                            "change_rmse": float(np.sqrt(np.mean((blended - rec.maps) ** 2)))},
             "tileable": {"heldout_rmse": wrapped.metrics["holdout"]["mean_rmse"],
                          "ratio": wrapped.metrics["holdout"]["mean_rmse"] / plain,
-                         "seconds": time.perf_counter() - t0, "status": wrapped.status,
+                         "seconds": tileable_seconds, "status": wrapped.status,
                          "seam": wrapped.seams["max"],
                          "seam_latent": (wrapped.seams_latent or {}).get("max"),
                          "frame": frame(wrapped.maps), "frame_latent": frame(wrapped.latent_maps)},
+            **({"plain_tileable_model": other} if other else {}),
         })
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     print(json.dumps({"iters": args.iters, "threads": args.threads, "vgg": args.vgg,

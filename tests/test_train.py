@@ -359,6 +359,32 @@ def test_cli_fine_tunes_a_checkpoint_with_circular_padding_in_a_new_run_only(tmp
     assert json.loads(capsys.readouterr().out)["G_config"]["padding"] == "circular"
 
 
+def test_a_snapshot_without_initial_latents_is_finished_into_a_model(tmp_path, capsys):
+    from mgan_training.finish_cli import main as finish_main
+    tr = train.Trainer(TINY_G, TINY_D, TINY_T)
+    snap = tmp_path / "snap.pt"
+    ckpt_io.write_checkpoint(snap, tr.checkpoint({"config": "tiny", "data": "procedural",
+                                                  "train_config": TINY_T.to_dict()}))
+    assert "low_roughness" not in (ckpt_io.load_checkpoint(snap).get("latents") or {})
+    out = tmp_path / "model.pt"
+    assert finish_main([str(snap), "--out", str(out), "--steps", "5", "-q"]) == 0
+    ck, before = ckpt_io.load_checkpoint(out), ckpt_io.load_checkpoint(snap)
+    assert sorted(ck["latents"]) == ["low_roughness", "mean"]
+    validate_latents(ck["latents"], ck["G_config"], str(out))
+    assert all(torch.equal(ck["G_ema"][k], before["G_ema"][k]) for k in before["G_ema"])
+    assert ck["G_opt"] is not None and ck["kimg"] == before["kimg"]   # still resumes
+    # the same latents again (seeded); an existing --out is kept without --force
+    again = tmp_path / "again.pt"
+    assert finish_main([str(snap), "--out", str(again), "--steps", "5", "-q"]) == 0
+    assert torch.equal(ckpt_io.load_checkpoint(again)["latents"]["low_roughness"]["w_plus"],
+                       ck["latents"]["low_roughness"]["w_plus"])
+    assert finish_main([str(snap), "--out", str(out), "--steps", "5"]) == 2
+    assert "exists" in capsys.readouterr().err
+    assert finish_main([str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x.pt")]) == 2
+    assert capsys.readouterr().err.strip().startswith("python -m mgan_training.finish_cli: error:")
+    assert not (tmp_path / "x.pt").exists()
+
+
 def _listing(root: Path) -> dict:
     return {str(p.relative_to(root)): (p.stat().st_size, p.stat().st_mtime_ns)
             for p in sorted(root.rglob("*"))} if root.exists() else {}

@@ -108,6 +108,10 @@ class TrainConfig:
 # "small-wide": "small" with twice the channels at 16² and below (fmaps_max 128): more capacity
 #   where the structure of a material is decided, at little extra cost per image (the 256²-32²
 #   layers are unchanged); the wider config of the equal-CPU-time comparison in the model card.
+# "small-hires": "small" with twice the channels from 64² up (min(4096 / r, 64): 16 at 256²,
+#   32 at 128², 64 at 64² and below): the capacity of the fine detail, where the real-capture
+#   benchmark finds the default model lacking (the normal map of its embeddings of the authors'
+#   maps accounts for most of their error at the photos).
 # "tiny": 32², for tests and smoke runs (seconds per kimg).
 _SMALL_TRAIN = TrainConfig(batch=8, kimg=1000.0, lr_g=0.0025, lr_d=0.0025, ema_kimg=2.5,
                            ema_rampup=0.05, tick_kimg=0.5, snapshot_kimg=2.0, sample_kimg=2.0,
@@ -126,6 +130,11 @@ CONFIGS: dict[str, tuple[GeneratorConfig, DiscriminatorConfig, TrainConfig]] = {
     "small-wide": (
         GeneratorConfig(z_dim=128, w_dim=128, mapping_layers=4, fmaps_base=2048, fmaps_max=128),
         DiscriminatorConfig(fmaps_base=2048, fmaps_max=128),
+        _SMALL_TRAIN,
+    ),
+    "small-hires": (
+        GeneratorConfig(z_dim=128, w_dim=128, mapping_layers=4, fmaps_base=4096, fmaps_max=64),
+        DiscriminatorConfig(fmaps_base=4096, fmaps_max=64),
         _SMALL_TRAIN,
     ),
     "tiny": (

@@ -1,0 +1,81 @@
+"""``python -m mgan_training.finish_cli SNAPSHOT --out MODEL.pt``: a snapshot as a model.
+
+Training stores the paper's two initial latents (``mean``, ``low_roughness``) in its checkpoint
+only when a run finishes; the snapshots of a run that goes on, or was stopped, have only the
+mean, and a fit through one would embed the low-roughness start itself each time (with fewer
+steps). This
+computes them from the snapshot's G_ema exactly as a finished run does
+(:func:`mgan_training.latents.compute_initial_latents`, the run's ``latent_steps``) and writes
+the checkpoint again with them, everything else unchanged (it still resumes training).
+
+Bad input prints one line ``PROG: error: ...`` and exits 2; nothing is written then.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from mgan_runtime.cliutil import ArgParser, parse_cli, run_cli, setup_logging
+from mgan_runtime.errors import MganError
+
+from .checkpoint import generator_from_checkpoint, load_checkpoint, write_checkpoint
+from .latents import compute_initial_latents
+
+PROG = "python -m mgan_training.finish_cli"
+DEFAULT_STEPS = 200        # TrainConfig.latent_steps of the presets
+
+
+def finish(snapshot: Path, out: Path, steps: int | None = None, force: bool = False) -> dict:
+    """Compute the initial latents of ``snapshot`` and write it with them to ``out``; returns
+    ``{"steps", "latents"}``."""
+    if out.exists() and not force and out.resolve() != snapshot.resolve():
+        raise MganError(f"{out} exists (--force to replace it)")
+    ck = load_checkpoint(snapshot)             # validates: format, configs, tensors
+    G = generator_from_checkpoint(ck, "G_ema", str(snapshot)).eval()
+    if steps is None:
+        train_config = (ck.get("training_options") or {}).get("train_config") or {}
+        steps = int(train_config.get("latent_steps", DEFAULT_STEPS))
+    if steps < 0:
+        raise MganError(f"--steps must be >= 0, found {steps}")
+    torch.manual_seed(0)                       # the same latents every time
+    latents = compute_initial_latents(G, steps=steps)
+    raw = torch.load(snapshot, map_location="cpu", weights_only=True)   # plain dicts as stored
+    raw["latents"] = latents
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_checkpoint(out, raw)
+    return {"steps": steps, "latents": sorted(latents)}
+
+
+def build_parser() -> ArgParser:
+    p = ArgParser(prog=PROG, description="Store the paper's two initial latents in a training "
+                  "snapshot, as a finished run does, so that it serves as a model.")
+    p.add_argument("snapshot", metavar="SNAPSHOT", help="a checkpoint of mgan-train")
+    p.add_argument("--out", required=True, help="the checkpoint to write (may be SNAPSHOT)")
+    p.add_argument("--steps", type=int, help="embedding steps of the low-roughness latent "
+                   "(default: the run's latent_steps)")
+    p.add_argument("--force", action="store_true", help="replace --out if it exists")
+    p.add_argument("-q", "--quiet", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_cli(build_parser(), argv)
+    if isinstance(args, int):
+        return args
+
+    def body() -> int:
+        setup_logging(0, args.quiet)
+        res = finish(Path(args.snapshot), Path(args.out), args.steps, args.force)
+        if not args.quiet:
+            print(f"{PROG}: {args.out}: initial latents {', '.join(res['latents'])} "
+                  f"({res['steps']} steps)")
+        return 0
+    return run_cli(PROG, body)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
