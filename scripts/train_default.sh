@@ -3,7 +3,8 @@
 # shared CC0 library minus the held-out materials of models/default/HELDOUT.csv.
 #   KIMG (default 1000: train until stopped), THREADS (torch threads, default 1)
 #   PADDING=circular: fine-tune with circular padding (maps that tile, no rim at the edges),
-#     in training-runs/circular/, starting from models/default/model.pt
+#     in training-runs/circular/, starting from models/default/training-state-circular.pt (the
+#     committed state of that fine-tune) if there is one, else from models/default/model.pt
 #   RUNS (the parent of the run folders), FROM (the checkpoint a new run starts from)
 # The run folder is under training-runs/default/; --resume auto continues after a kill.
 set -euo pipefail
@@ -31,7 +32,11 @@ export OMP_NUM_THREADS="${THREADS:-1}"
 PADDING_ARGS=()
 if [ "${PADDING:-}" = circular ]; then
   RUNS=${RUNS:-training-runs/circular}
-  FROM=${FROM:-models/default/model.pt}
+  if [ -f models/default/training-state-circular.pt ]; then
+    FROM=${FROM:-models/default/training-state-circular.pt}
+  else
+    FROM=${FROM:-models/default/model.pt}
+  fi
   PADDING_ARGS=(--padding circular)
 fi
 RUNS=${RUNS:-training-runs/default}
