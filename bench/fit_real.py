@@ -103,9 +103,9 @@ def _evaluate(maps, capture: Path) -> dict:
 def swap_diagnostic(capture: Path, folder: Path) -> dict:
     """Which map the prior cannot reproduce: the all-view RMSE of the W+N embedding with one
     map (albedo, normal, roughness, specular) replaced by the authors' own."""
-    from mgan_runtime.maps import ALBEDO, NORMAL, ROUGHNESS, SPECULAR
     from mgan_runtime.latent import load_latent
     from mgan_runtime.mapio import load_maps
+    from mgan_runtime.maps import ALBEDO, NORMAL, ROUGHNESS, SPECULAR
     lat = next((folder / "run").glob("*/latent.npz"))
     emb = np.asarray(load_latent(lat).maps, np.float32).reshape(9, 256, 256)
     authors = load_maps(capture / AUTHORS_MAPS, 256)
