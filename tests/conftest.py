@@ -1,5 +1,7 @@
 """Pytest configuration: the gpu marker skips without CUDA, the needs_shared marker without
-../shared; a seeded rng fixture."""
+../shared; a seeded rng fixture; the root logger as it was after every test."""
+
+import logging
 
 import numpy as np
 import pytest
@@ -27,3 +29,14 @@ def pytest_runtest_setup(item):
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(autouse=True)
+def root_logger_restored():
+    """A CLI's ``main`` points the root logger at the stderr of its test (``setup_logging``);
+    put the handlers back after the test, so that later tests never log to a closed stream."""
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    yield
+    root.handlers[:] = handlers
+    root.setLevel(level)
