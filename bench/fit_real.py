@@ -145,6 +145,10 @@ def run_one(capture: Path, method: str, args, extra) -> dict:
             if method == "embed" and "with_authors_map" not in old:   # added later: no refit
                 old["with_authors_map"] = swap_diagnostic(capture, folder)
                 done.write_text(json.dumps(old, indent=1))
+            if method in ("gan", "none") and "seam" not in old:        # the same
+                rep = json.loads(next((folder / "run").glob("*/report.json")).read_text())
+                old["seam"] = (rep.get("seams") or {}).get("max")
+                done.write_text(json.dumps(old, indent=1))
             return old
     folder.mkdir(parents=True, exist_ok=True)
     from mgan_runtime.latent import load_latent
@@ -174,6 +178,7 @@ def run_one(capture: Path, method: str, args, extra) -> dict:
             res.update(heldout_rmse=m["holdout"]["mean_rmse"],
                        heldout_ssim=m["holdout"]["mean_ssim"],
                        fitted_rmse=m["fitted"]["mean_rmse"],
+                       seam=(rep.get("seams") or {}).get("max"),
                        stages=[s.get("stage") for s in rep.get("stages", [])],
                        features=(rep.get("features") or {}).get("kind"))
             lat = rep.get("metrics_latent", {}).get("holdout", {}).get("mean_rmse")
