@@ -157,6 +157,17 @@ class GeneratorConfig:
         """Shape of each noise input at batch 1, ``(1, 1, r, r)``, in layer order."""
         return tuple((1, 1, r, r) for r in self.layer_resolutions)
 
+    def summary(self) -> str:
+        """One line naming the sizes, for messages."""
+        return (f"{self.resolution}², z_dim {self.z_dim}, w_dim {self.w_dim}, "
+                f"{self.mapping_layers} mapping layers, fmaps {self.fmaps_base}/{self.fmaps_max}, "
+                f"{self.padding} padding")
+
+    def same_weights(self, other: GeneratorConfig) -> bool:
+        """Whether ``other`` builds the same weights: equal but perhaps for the padding, which
+        changes no parameter (so a checkpoint fine-tunes with the other one)."""
+        return dataclasses.replace(other, padding=self.padding) == self
+
     def to_dict(self) -> dict:
         """Plain-types dict (lists for tuples) for checkpoints and manifests."""
         return _config_to_dict(self)

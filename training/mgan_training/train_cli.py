@@ -195,10 +195,10 @@ def resolve_setup(args: argparse.Namespace) -> RunSetup:
             G_cfg = dataclasses.replace(G_cfg, padding=args.padding)
         if args.config is not None:
             want_G, want_D, _ = CONFIGS[args.config]
-            if (dataclasses.replace(want_G, padding=G_cfg.padding), want_D) != (G_cfg, D_cfg):
+            if not (want_G.same_weights(G_cfg) and want_D == D_cfg):
                 raise CheckpointError(f"{ckpt_path}: a checkpoint of another architecture than "
-                                      f"--config {args.config} (generator {_arch(G_cfg)}, expected "
-                                      f"{_arch(want_G)})")
+                                      f"--config {args.config} (generator {G_cfg.summary()}, "
+                                      f"expected {want_G.summary()})")
         config_name = args.config or opts_old.get("config") or "custom"
         try:
             T = TrainConfig.from_dict(opts_old["train_config"]) if "train_config" in opts_old \
@@ -373,11 +373,6 @@ def _default_workers(device) -> int:
 
 def _f(v) -> str:
     return "-" if v is None else f"{v:.3f}"
-
-
-def _arch(cfg) -> str:
-    return (f"{cfg.resolution}px, w_dim {cfg.w_dim}, fmaps {cfg.fmaps_base}/{cfg.fmaps_max}, "
-            f"{cfg.mapping_layers} mapping layers, {cfg.padding} padding")
 
 
 def _torch_version() -> str:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import os
@@ -154,10 +153,10 @@ class Trainer:
         Raises:
             CheckpointError: another architecture, no discriminator or optimizer states.
         """
-        # the padding does not change the weights: a checkpoint fine-tunes with the other one
-        if dataclasses.replace(ck["G_config"], padding=self.G.config.padding) != self.G.config:
-            raise CheckpointError(f"{source}: the checkpoint's generator ({_arch(ck['G_config'])}) is of "
-                                  f"another architecture than the requested one ({_arch(self.G.config)})")
+        if not self.G.config.same_weights(ck["G_config"]):
+            raise CheckpointError(f"{source}: the checkpoint's generator ({ck['G_config'].summary()}) "
+                                  f"is of another architecture than the requested one "
+                                  f"({self.G.config.summary()})")
         if ck.get("D_config") != self.D.config or ck.get("D") is None:
             raise CheckpointError(f"{source}: holds no discriminator of the requested architecture "
                                   f"(an inference-only or foreign checkpoint cannot be resumed)")
@@ -558,11 +557,6 @@ class Trainer:
                 tmp.unlink()
             ckpt_io.write_checkpoint(latest, ck)
         return path
-
-
-def _arch(cfg: GeneratorConfig) -> str:
-    return (f"{cfg.resolution}², w_dim {cfg.w_dim}, z_dim {cfg.z_dim}, {cfg.mapping_layers} mapping layers, "
-            f"fmaps {cfg.fmaps_base}/{cfg.fmaps_max}, {cfg.padding} padding")
 
 
 def _crossed(prev_nimg: int, cur_nimg: int, every_kimg: float) -> bool:
