@@ -3,8 +3,7 @@
 Training stores the paper's two initial latents (``mean``, ``low_roughness``) in its checkpoint
 only when a run finishes; the snapshots of a run that goes on, or was stopped, have only the
 mean, and a fit through one would embed the low-roughness start itself each time (with fewer
-steps). This
-computes them from the snapshot's G_ema exactly as a finished run does
+steps). This computes them from the snapshot's G_ema exactly as a finished run does
 (:func:`mgan_training.latents.compute_initial_latents`, the run's ``latent_steps``) and writes
 the checkpoint again with them, everything else unchanged (it still resumes training).
 
@@ -43,10 +42,11 @@ def finish(snapshot: Path, out: Path, steps: int | None = None, force: bool = Fa
         raise MganError(f"--steps must be >= 0, found {steps}")
     torch.manual_seed(0)                       # the same latents every time
     latents = compute_initial_latents(G, steps=steps)
-    raw = torch.load(snapshot, map_location="cpu", weights_only=True)   # plain dicts as stored
-    raw["latents"] = latents
+    d_config = ck["D_config"]
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_checkpoint(out, raw)
+    write_checkpoint(out, {**ck, "G_config": ck["G_config"].to_dict(),   # plain dicts again
+                           "D_config": None if d_config is None else d_config.to_dict(),
+                           "latents": latents})
     return {"steps": steps, "latents": sorted(latents)}
 
 
