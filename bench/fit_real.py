@@ -85,27 +85,33 @@ def _run(cmd: list[str], log: Path) -> tuple[int, float, float]:
     return proc.returncode, time.perf_counter() - t0, usage.ru_utime + usage.ru_stime
 
 
-def _evaluate(maps, capture: Path) -> dict:
-    """Held-out, fitted and all-view metrics of maps at a capture's views, as mgan-fit has them."""
+def _capture(capture: Path):
+    """The photos as mgan-fit reads them at the working resolution."""
     from mgan_runtime.capture import load_capture
+    return load_capture(capture, 256)
+
+
+def _evaluate(maps, cap) -> dict:
+    """Held-out, fitted and all-view metrics of maps at a capture's views (a ``Capture`` of
+    :func:`_capture`), as mgan-fit has them; every view rendered once."""
+    from mgan_runtime.preview import view_metrics
     from mgan_training.fit import FitOptions
     from mgan_training.fit.inputs import select_views
     from mgan_training.fit.outputs import evaluate
-    cap = load_capture(capture, maps.shape[-1])
-    fit, hold = select_views(len(cap.names), FIT_VIEWS, HOLDOUT, str(capture))
-    clamps = FitOptions().clamps
-    _, m = evaluate(maps, cap, fit, hold, clamps)
-    _, every = evaluate(maps, cap, list(range(len(cap.names))), [], clamps)
+    fit, hold = select_views(len(cap.names), FIT_VIEWS, HOLDOUT, "capture")
+    renders, m = evaluate(maps, cap, fit, hold, FitOptions().clamps)
+    every = view_metrics(cap.images, renders, list(cap.names))
     return {"heldout_rmse": m["holdout"]["mean_rmse"], "heldout_ssim": m["holdout"]["mean_ssim"],
-            "fitted_rmse": m["fitted"]["mean_rmse"], "all_rmse": every["fitted"]["mean_rmse"]}
+            "fitted_rmse": m["fitted"]["mean_rmse"], "all_rmse": every["mean_rmse"]}
 
 
-def swap_diagnostic(capture: Path, folder: Path) -> dict:
+def swap_diagnostic(capture: Path, folder: Path, cap=None) -> dict:
     """Which map the prior cannot reproduce: the all-view RMSE of the W+N embedding with one
     map (albedo, normal, roughness, specular) replaced by the authors' own."""
     from mgan_runtime.latent import load_latent
     from mgan_runtime.mapio import load_maps
     from mgan_runtime.maps import ALBEDO, NORMAL, ROUGHNESS, SPECULAR
+    cap = _capture(capture) if cap is None else cap
     lat = next((folder / "run").glob("*/latent.npz"))
     emb = np.asarray(load_latent(lat).maps, np.float32).reshape(9, 256, 256)
     authors = load_maps(capture / AUTHORS_MAPS, 256)
@@ -114,7 +120,7 @@ def swap_diagnostic(capture: Path, folder: Path) -> dict:
                      ("specular", SPECULAR)):
         mixed = emb.copy()
         mixed[sl] = authors[sl]
-        out[name] = _evaluate(mixed, capture)["all_rmse"]
+        out[name] = _evaluate(mixed, cap)["all_rmse"]
     return out
 
 
@@ -155,7 +161,7 @@ def run_one(capture: Path, method: str, args, extra) -> dict:
     from mgan_runtime.mapio import load_maps
     if method == "authors":
         t0 = time.process_time()
-        res = _evaluate(load_maps(capture / AUTHORS_MAPS, 256), capture)
+        res = _evaluate(load_maps(capture / AUTHORS_MAPS, 256), _capture(capture))
         res["cpu_s"] = round(time.process_time() - t0, 1)
     else:
         code, wall, cpu = _run(cmd, folder / "log.txt")
@@ -169,8 +175,9 @@ def run_one(capture: Path, method: str, args, extra) -> dict:
             rep_path = next((folder / "run").glob("*/embed.json"))
             rep = json.loads(rep_path.read_text())
             maps = load_latent(rep_path.parent / "latent.npz").maps[0]   # W+N, not 8-bit PNGs
-            res.update(_evaluate(maps, capture), map_rmse=rep["map_rmse"],
-                       with_authors_map=swap_diagnostic(capture, folder))
+            cap = _capture(capture)
+            res.update(_evaluate(maps, cap), map_rmse=rep["map_rmse"],
+                       with_authors_map=swap_diagnostic(capture, folder, cap))
         else:
             rep_path = next((folder / "run").glob("*/report.json"))
             rep = json.loads(rep_path.read_text())

@@ -37,12 +37,13 @@ def test_finds_the_29_captures_with_authors_maps_and_the_two_others(bench):
 def test_the_authors_maps_explain_the_photos_at_the_recovered_views(bench, name, tmp_path):
     cap = REAL38 / name
     maps = load_maps(cap / bench.AUTHORS_MAPS, 256)
-    got = bench._evaluate(maps, cap)
+    photos = bench._capture(cap)
+    got = bench._evaluate(maps, photos)
     # the same maps with their structure taken away (flat at the mean) or turned a quarter
     flat = np.broadcast_to(maps.mean(axis=(1, 2), keepdims=True), maps.shape).copy()
     turned = np.rot90(maps, 1, axes=(1, 2)).copy()
-    assert got["all_rmse"] < 0.8 * bench._evaluate(flat, cap)["all_rmse"]
-    assert got["all_rmse"] < 0.8 * bench._evaluate(turned, cap)["all_rmse"]
+    assert got["all_rmse"] < 0.8 * bench._evaluate(flat, photos)["all_rmse"]
+    assert got["all_rmse"] < 0.8 * bench._evaluate(turned, photos)["all_rmse"]
     assert 0 < got["heldout_rmse"] < 0.08 and 0 < got["heldout_ssim"] <= 1
 
 
