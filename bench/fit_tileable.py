@@ -62,6 +62,18 @@ def frame(maps) -> float | None:
     return float(max(np.abs(e - inside).max() for e in edges))
 
 
+def _fit_row(path: Path, model, options: FitOptions, plain: float | None = None):
+    """``(report, row)`` of one timed fit: held-out RMSE (and its ratio to ``plain``), seconds,
+    status, seam scores and frames of the final maps and of the latent's."""
+    t0 = time.perf_counter()
+    rec = fit_capture(path, model, options)
+    heldout = rec.metrics["holdout"]["mean_rmse"]
+    return rec, {"heldout_rmse": heldout, **({"ratio": heldout / plain} if plain else {}),
+                 "seconds": time.perf_counter() - t0, "status": rec.status,
+                 "seam": rec.seams["max"], "seam_latent": (rec.seams_latent or {}).get("max"),
+                 "frame": frame(rec.maps), "frame_latent": frame(rec.latent_maps)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--captures", default="examples/metalplates006,yellow_box,bath_tile")
@@ -80,40 +92,23 @@ def main(argv=None) -> int:
         if not path.exists():
             rows.append({"capture": name, "error": f"not found: {path}"})
             continue
-        t0 = time.perf_counter()
-        rec = fit_capture(path, args.model, options)
-        plain_seconds = time.perf_counter() - t0
+        rec, plain_row = _fit_row(path, args.model, options)
+        plain = plain_row["heldout_rmse"]
         blended = clamp(make_tileable(rec.maps), options.clamps)
         _, metrics = evaluate(blended, rec.capture, rec.fitted, rec.holdout, options.clamps)
-        t0 = time.perf_counter()
-        wrapped = fit_capture(path, args.tileable_model or args.model,
-                              dataclasses.replace(options, tileable=True))
-        plain = rec.metrics["holdout"]["mean_rmse"]
-        tileable_seconds = time.perf_counter() - t0
+        _, tileable_row = _fit_row(path, args.tileable_model or args.model,
+                                   dataclasses.replace(options, tileable=True), plain)
         other = None
         if args.tileable_model and args.tileable_model != args.model:
-            t1 = time.perf_counter()
-            r2 = fit_capture(path, args.tileable_model, options)
-            other = {"heldout_rmse": r2.metrics["holdout"]["mean_rmse"],
-                     "ratio": r2.metrics["holdout"]["mean_rmse"] / plain,
-                     "seconds": time.perf_counter() - t1, "seam": r2.seams["max"],
-                     "seam_latent": (r2.seams_latent or {}).get("max"),
-                     "frame": frame(r2.maps), "frame_latent": frame(r2.latent_maps)}
+            _, other = _fit_row(path, args.tileable_model, options, plain)
         rows.append({
             "capture": name,
-            "plain": {"heldout_rmse": plain, "seconds": plain_seconds,
-                      "seam": rec.seams["max"], "seam_latent": (rec.seams_latent or {}).get("max"),
-                      "frame": frame(rec.maps), "frame_latent": frame(rec.latent_maps)},
+            "plain": plain_row,
             "blend_only": {"heldout_rmse": metrics["holdout"]["mean_rmse"],
                            "ratio": metrics["holdout"]["mean_rmse"] / plain,
                            "seam": seam_scores(blended, render=False)["max"],
                            "change_rmse": float(np.sqrt(np.mean((blended - rec.maps) ** 2)))},
-            "tileable": {"heldout_rmse": wrapped.metrics["holdout"]["mean_rmse"],
-                         "ratio": wrapped.metrics["holdout"]["mean_rmse"] / plain,
-                         "seconds": tileable_seconds, "status": wrapped.status,
-                         "seam": wrapped.seams["max"],
-                         "seam_latent": (wrapped.seams_latent or {}).get("max"),
-                         "frame": frame(wrapped.maps), "frame_latent": frame(wrapped.latent_maps)},
+            "tileable": tileable_row,
             **({"plain_tileable_model": other} if other else {}),
         })
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
