@@ -3,8 +3,8 @@ fitting and against the authors' own maps, with the prior's capacity for each; p
 writes a Markdown table.
 
     python bench/fit_real.py [--captures all|quick|NAME,...] [--methods gan,none,authors,embed]
-                             [--jobs 2] [--out DIR] [--iters 2000] [--embed-iters 300]
-                             [--model PATH] [--redo] [-- EXTRA mgan-fit FLAGS]
+                             [--jobs 2] [--out DIR] [--results DIR] [--iters 2000]
+                             [--embed-iters 300] [--model PATH] [--redo] [-- EXTRA mgan-fit FLAGS]
 
 Every real capture under ``../shared/data/captures`` (``real38/<name>``, ``yellow_box``,
 ``bath_tile``; research use only: nothing of them is written into the repository, the outputs
@@ -23,18 +23,24 @@ go to ``--out``, default ``out/fit_real``) is run as a user runs it, one thread 
 Held-out RMSE is the mean over views 7-8 of the gamma-space RMSE of ``report.json`` (the
 toolkit's renderer, which equals the authors' to 4e-5); SSIM is its mean SSIM (same views,
 gamma space, no learned weights). ``cpu_s`` is the user+system CPU time of the process.
-Resumable: a finished (capture, method) keeps its ``result.json`` under OUT and is not run again
-unless ``--redo`` or its command changed. ``quick`` is the representative subset of
-:data:`QUICK` for A/B runs.
+Resumable: a finished (capture, method) keeps its figures in ``RESULTS/<capture>/<method>.json``
+(``--results``, default ``bench/results/fit_real``: numbers only, small, kept in the repository so
+that the table grows across machines) and is not run again unless ``--redo`` or its key changed:
+the command without its output folder, the capture named relative to the captures folder, and the
+SHA-256 of the model file (so a new default model is measured afresh). The fits themselves (maps,
+renders, logs) stay under ``--out``. ``quick`` is the representative subset of :data:`QUICK` for
+A/B runs.
 
-The table (``OUT/table.md``): per capture the held-out RMSEs, the ratios gan/authors and
-gan/none, the embedding's and the authors' RMSE at all nine views, and the geometric means
-over the captures that have each value. The CPU model and ISA are printed with the results.
+The table (``RESULTS/table.md``, for the captures of the run): per capture the held-out RMSEs,
+the ratios gan/authors and gan/none, the embedding's and the authors' RMSE at all nine views,
+and the geometric means over the captures that have each value. The CPU model and ISA are
+printed with the results.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -136,26 +142,51 @@ def fit_cmd(capture: Path, method: str, out: Path, args, extra) -> list[str]:
     return cmd + (list(extra) if method != "embed" else [])
 
 
-def run_one(capture: Path, method: str, args, extra) -> dict:
-    """One (capture, method): its result dict, read back from OUT when already done."""
+def model_sha256(model: str | None) -> str:
+    """SHA-256 of the model file that mgan-fit resolves ``--model`` to (the default model when
+    None)."""
+    from mgan_training.fit.inputs import resolve_model_path
+    h = hashlib.sha256()
+    with open(resolve_model_path(model), "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def portable_command(capture: Path, cmd: list[str]) -> list[str]:
+    """``cmd`` less its interpreter and output folder, with the capture named relative to the
+    captures folder: the same words on every machine."""
+    rel = capture.relative_to(SHARED_CAPTURES) if capture.is_relative_to(SHARED_CAPTURES) \
+        else capture
+    k = cmd.index("--out")
+    return [f"captures/{rel}" if w == str(capture) else
+            f"captures/{rel}/{AUTHORS_MAPS}" if w == str(capture / AUTHORS_MAPS) else w
+            for w in cmd[1:k] + cmd[k + 2:]]
+
+
+def result_key(capture: Path, cmd: list[str] | None, model_digest: str) -> str:
+    """What a stored result was measured with: the portable command and the model's SHA-256
+    (the authors' maps: the capture only)."""
+    if cmd is None:
+        return "authors " + portable_command(capture, ["", str(capture), "--out", ""])[0]
+    return " ".join(portable_command(capture, cmd)) + f" model-sha256={model_digest}"
+
+
+def run_one(capture: Path, method: str, args, extra, model_digest: str = "") -> dict:
+    """One (capture, method): its result dict, read back from RESULTS when already done."""
     folder = Path(args.out) / capture.name / method
-    done = folder / "result.json"
+    done = Path(args.results) / capture.name / f"{method}.json"
     has_authors = (capture / AUTHORS_MAPS).is_file()
     if method in ("authors", "embed") and not has_authors:
         return {"skipped": f"no {AUTHORS_MAPS}"}
     cmd = None if method == "authors" else fit_cmd(capture, method, folder / "run", args, extra)
-    key = " ".join(cmd[1:]) if cmd else f"authors {capture}"
+    key = result_key(capture, cmd, model_digest)
     if done.is_file() and not args.redo:
         old = json.loads(done.read_text())
         if old.get("key") == key and "error" not in old:
-            if method == "embed" and "with_authors_map" not in old:   # added later: no refit
-                old["with_authors_map"] = swap_diagnostic(capture, folder)
-                done.write_text(json.dumps(old, indent=1))
-            if method in ("gan", "none") and "seam" not in old:        # the same
-                rep = json.loads(next((folder / "run").glob("*/report.json")).read_text())
-                old["seam"] = (rep.get("seams") or {}).get("max")
-                done.write_text(json.dumps(old, indent=1))
             return old
+    folder.mkdir(parents=True, exist_ok=True)
+    done.parent.mkdir(parents=True, exist_ok=True)
     folder.mkdir(parents=True, exist_ok=True)
     from mgan_runtime.latent import load_latent
     from mgan_runtime.mapio import load_maps
@@ -170,7 +201,11 @@ def run_one(capture: Path, method: str, args, extra) -> dict:
             res = {"error": tail, "command": " ".join(cmd)}
             (done).write_text(json.dumps({"key": key, **res}, indent=1))
             return res
-        res = {"wall_s": round(wall, 1), "cpu_s": round(cpu, 1)}
+        from mgan_runtime.sysinfo import cpu_info
+        c = cpu_info()
+        res = {"wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "date": time.strftime("%Y-%m-%d"),
+               "cpu": " ".join(str(c.get(k, "")) for k in ("model", "family_model")).strip()
+               + " (" + ", ".join(c["isa"]) + ")"}
         if method == "embed":
             rep_path = next((folder / "run").glob("*/embed.json"))
             rep = json.loads(rep_path.read_text())
@@ -191,7 +226,7 @@ def run_one(capture: Path, method: str, args, extra) -> dict:
             lat = rep.get("metrics_latent", {}).get("holdout", {}).get("mean_rmse")
             if lat is not None:
                 res["latent_heldout_rmse"] = lat
-        res["command"] = "mgan-fit " + " ".join(cmd[3:])
+        res["command"] = "mgan-fit " + " ".join(portable_command(capture, cmd)[2:])
     done.write_text(json.dumps({"key": key, **res}, indent=1))
     return {"key": key, **res}
 
@@ -272,7 +307,10 @@ def main(argv=None) -> int:
     p.add_argument("--captures", default="all", help="all, quick, or names (comma-separated)")
     p.add_argument("--methods", default=",".join(METHODS))
     p.add_argument("--jobs", type=int, default=max(1, (os.cpu_count() or 1)))
-    p.add_argument("--out", default=str(REPO / "out" / "fit_real"))
+    p.add_argument("--out", default=str(REPO / "out" / "fit_real"),
+                   help="the fits' folders (maps, renders, logs)")
+    p.add_argument("--results", default=str(REPO / "bench" / "results" / "fit_real"),
+                   help="the figures of each (capture, method) and table.md")
     p.add_argument("--iters", type=int, default=2000)
     p.add_argument("--embed-iters", type=int, default=300)
     p.add_argument("--model", help="mgan-fit --model (default: the default model)")
@@ -296,6 +334,7 @@ def main(argv=None) -> int:
         print(f"fit_real: unknown method(s) {', '.join(bad)}", file=sys.stderr)
         return 1
     t0 = time.perf_counter()
+    digest = model_sha256(args.model) if {"gan", "none", "embed"} & set(methods) else ""
     rows = {n: {"capture": n} for n in names}
     # the slow fits first, so that the parallel processes end together
     order = sorted(((n, m) for n in names for m in methods),
@@ -303,7 +342,7 @@ def main(argv=None) -> int:
 
     def one(nm):
         n, m = nm
-        res = run_one(found[n], m, args, extra)
+        res = run_one(found[n], m, args, extra, digest)
         print(json.dumps({"capture": n, m: {k: res.get(k) for k in (
             "heldout_rmse", "all_rmse", "cpu_s", "error", "skipped") if k in res}}),
             file=sys.stderr, flush=True)
@@ -315,12 +354,13 @@ def main(argv=None) -> int:
     rows_list = [rows[n] for n in names]
     summary = summarize(rows_list)
     md = table(rows_list, summary)
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    (Path(args.out) / "table.md").write_text(md)
+    Path(args.results).mkdir(parents=True, exist_ok=True)
+    (Path(args.results) / "table.md").write_text(md)
     print(md, file=sys.stderr)
     print(json.dumps({"benchmark": "fit_real", "cpu": cpu_info(), "jobs": args.jobs,
                       "threads_per_job": 1, "iters": args.iters, "extra_flags": extra,
-                      "model": args.model or "default", "wall_s": round(time.perf_counter() - t0),
+                      "model": args.model or "default", "model_sha256": digest or None,
+                      "wall_s": round(time.perf_counter() - t0),
                       "loadavg": os.getloadavg(), "summary": summary, "results": rows_list},
                      indent=2))
     return 0

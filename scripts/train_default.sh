@@ -5,6 +5,10 @@
 #   PADDING=circular: fine-tune with circular padding (maps that tile, no rim at the edges),
 #     in training-runs/circular/, starting from models/default/training-state-circular.pt (the
 #     committed state of that fine-tune) if there is one, else from models/default/model.pt
+#   CONFIG=small-hires: the next candidate, twice the channels from 64 px up, in
+#     training-runs/hires/, starting from models/default/training-state-hires.pt (the committed
+#     state of that run) if there is one, else from the circular fine-tune grown into the wider
+#     network with the same outputs (python -m mgan_training.widen_cli)
 #   RUNS (the parent of the run folders), FROM (the checkpoint a new run starts from)
 # The run folder is under training-runs/default/; --resume auto continues after a kill.
 set -euo pipefail
@@ -39,6 +43,17 @@ if [ "${PADDING:-}" = circular ]; then
   fi
   PADDING_ARGS=(--padding circular)
 fi
+CONFIG=${CONFIG:-small}
+if [ "$CONFIG" = small-hires ]; then
+  RUNS=${RUNS:-training-runs/hires}
+  if [ -f models/default/training-state-hires.pt ]; then
+    FROM=${FROM:-models/default/training-state-hires.pt}
+  elif [ -z "${FROM:-}" ]; then
+    FROM=training-data/hires-start.pt
+    [ -f "$FROM" ] || .venv/bin/python -m mgan_training.widen_cli \
+        models/default/training-state-circular.pt --config small-hires --out "$FROM"
+  fi
+fi
 RUNS=${RUNS:-training-runs/default}
 # without a local run, continue from the committed state that has trained longest: the model
 # (a full checkpoint: G, G_ema, D and the optimizer states) or models/default/training-state.pt,
@@ -62,6 +77,6 @@ PY
 )
 fi
 echo "resume: $RESUME"
-exec .venv/bin/mgan-train --data "mix:procedural,$OUT" --config small --batch 8 \
+exec .venv/bin/mgan-train --data "mix:procedural,$OUT" --config "$CONFIG" --batch 8 \
     --kimg "${KIMG:-1000}" --outdir "$RUNS" --resume "$RESUME" "${PADDING_ARGS[@]}" \
     --snapshot-kimg 2 --sample-kimg 2 --seed 0 --workers 1

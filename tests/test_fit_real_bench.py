@@ -73,10 +73,11 @@ def test_ratios_and_geometric_means(bench):
 @needs_shared(REAL38)
 def test_a_finished_capture_is_not_run_again(bench, tmp_path):
     class Args:
-        out, redo, iters, embed_iters, model = str(tmp_path), False, 1, 1, None
+        out, redo, iters, embed_iters, model = str(tmp_path / "fits"), False, 1, 1, None
+        results = str(tmp_path / "results")
     cap = REAL38 / "cards-red"
     first = bench.run_one(cap, "authors", Args, [])
-    done = tmp_path / "cards-red" / "authors" / "result.json"
+    done = tmp_path / "results" / "cards-red" / "authors.json"
     stamp = done.stat().st_mtime_ns
     assert bench.run_one(cap, "authors", Args, []) == first and done.stat().st_mtime_ns == stamp
     Args.redo = True
@@ -85,3 +86,27 @@ def test_a_finished_capture_is_not_run_again(bench, tmp_path):
     assert json.loads(done.read_text())["heldout_rmse"] == first["heldout_rmse"]
     # a capture without the authors' maps has no authors' row
     assert "skipped" in bench.run_one(SHARED / "captures" / "yellow_box", "authors", Args, [])
+
+
+def test_the_result_key_is_the_same_on_every_machine_and_changes_with_the_model(bench, tmp_path):
+    class Args:
+        iters, embed_iters, model = 2000, 300, None
+    cap = bench.SHARED_CAPTURES / "real38" / "cards-red"
+    cmd = bench.fit_cmd(cap, "gan", tmp_path / "elsewhere", Args, ["--tileable"])
+    key = bench.result_key(cap, cmd, "ab12")
+    assert key == ("-m mgan_training.fit_cli captures/real38/cards-red --views 0-6 --holdout 7,8 "
+                   "--iters 2000 --threads 1 -q --force --tileable model-sha256=ab12")
+    other = bench.fit_cmd(cap, "gan", tmp_path / "another", Args, ["--tileable"])
+    assert bench.result_key(cap, other, "ab12") == key           # the output folder is not in it
+    assert bench.result_key(cap, other, "cd34") != key           # the model is
+    emb = bench.fit_cmd(cap, "embed", tmp_path / "e", Args, [])
+    assert "--embed captures/real38/cards-red/authors_maps_1024.jpg" in bench.result_key(cap, emb, "x")
+    assert bench.result_key(cap, None, "x") == "authors captures/real38/cards-red"
+
+
+def test_the_model_digest_is_that_of_the_resolved_file(bench, tmp_path):
+    import hashlib
+    f = tmp_path / "m.pt"
+    f.write_bytes(b"weights")
+    assert bench.model_sha256(str(f)) == hashlib.sha256(b"weights").hexdigest()
+    assert bench.model_sha256(str(tmp_path)) == bench.model_sha256(str(f))   # a folder: its .pt

@@ -490,3 +490,78 @@ def test_torchrun_cli_two_processes(tmp_path):
     ck = ckpt_io.load_checkpoint(runs[0] / "latest.pt")
     assert ck["training_state"]["world_size"] == 2 and ck["training_state"]["cur_nimg"] == 40
     assert json.loads((runs[0] / "training_options.json").read_text())["batch_per_process"] == 2
+
+
+# ---------------------------------------------------------------------------------------------
+# Growing a trained checkpoint into a wider config (widen_cli)
+
+
+def _wide(cfg):
+    return dataclasses.replace(cfg, fmaps_base=2 * cfg.fmaps_base)   # tiny: 16 -> 32 at 32²
+
+
+def test_a_checkpoint_grown_wider_computes_the_same_maps_and_scores_and_trains_on(tmp_path):
+    from mgan_training.widen_cli import widen
+    tr = train.Trainer(TINY_G, TINY_D, QUICK)
+    real = _real_batch()
+    for _ in range(3):
+        tr.step(real)                      # Adam moments that the growing must carry
+    src = tmp_path / "narrow.pt"
+    ckpt_io.write_checkpoint(src, tr.checkpoint({"config": "tiny", "data": "procedural",
+                                                 "train_config": QUICK.to_dict()}))
+    ck = ckpt_io.load_checkpoint(src)
+    wide, diff = widen(ck, _wide(TINY_G), _wide(TINY_D), seed=1)
+    assert diff < 1e-5
+    out = tmp_path / "wide.pt"
+    ckpt_io.write_checkpoint(out, wide)
+    w = ckpt_io.load_checkpoint(out)
+    grown = [k for k in w["G"] if w["G"][k].shape != ck["G"][k].shape]
+    assert grown and w["G_config"].fmaps_base == 2 * TINY_G.fmaps_base
+    # independently of widen's own check: the same maps for the same latents and noise, and
+    # the same discriminator scores, from the written file
+    g_old = ckpt_io.generator_from_checkpoint(ck, "G").eval()
+    g_new = ckpt_io.generator_from_checkpoint(w, "G").eval()
+    gen = torch.Generator().manual_seed(5)
+    z = torch.randn(3, TINY_G.z_dim, generator=gen)
+    noise = g_old.make_noise(3, "random", generator=gen)
+    with torch.no_grad():
+        a, b = g_old(z, noise), g_new(z, noise)
+    torch.testing.assert_close(b, a, atol=1e-5, rtol=0)
+    tw = train.Trainer(w["G_config"], w["D_config"], QUICK)
+    tw.load_checkpoint(w)
+    with torch.no_grad():
+        torch.testing.assert_close(tw.D(a), tr.D(a), atol=1e-5, rtol=0)
+    assert tw.cur_nimg == tr.cur_nimg
+    # the old part of an Adam moment is kept (rescaled with its weight), the new part is zero
+    opt = tw.G_opt.state_dict()["state"]
+    names = [n for n, _ in tw.G.named_parameters()]
+    k = names.index(grown[0])
+    old_m = tr.G_opt.state_dict()["state"][k]["exp_avg"]
+    region = tuple(slice(0, n) for n in old_m.shape)
+    assert torch.count_nonzero(opt[k]["exp_avg"][region]) == torch.count_nonzero(old_m)
+    assert torch.count_nonzero(opt[k]["exp_avg"]) == torch.count_nonzero(old_m)
+    # training goes on, and the zero weights from the new channels start to move
+    key = next(k for k in grown if w["G"][k].ndim == 4 and w["G"][k].shape[1] > ck["G"][k].shape[1])
+    o_old, i_old = ck["G"][key].shape[:2]
+    assert torch.count_nonzero(w["G"][key][:o_old, i_old:]) == 0
+    stats = tw.step(real)
+    assert all(math.isfinite(v) for v in stats.values() if isinstance(v, float))
+    assert torch.count_nonzero(tw.G.state_dict()[key][:o_old, i_old:]) > 0
+
+
+def test_growing_refuses_a_narrower_or_another_network_and_writes_nothing(tmp_path, capsys):
+    from mgan_training.widen_cli import main as widen_main
+    from mgan_training.widen_cli import widen
+    tr = train.Trainer(_wide(TINY_G), _wide(TINY_D), QUICK)
+    src = tmp_path / "wide.pt"
+    ckpt_io.write_checkpoint(src, tr.checkpoint({"config": "custom", "train_config": QUICK.to_dict()}))
+    ck = ckpt_io.load_checkpoint(src)
+    with pytest.raises(Exception, match="cannot grow"):
+        widen(ck, TINY_G, TINY_D)
+    with pytest.raises(Exception, match="cannot grow|differ"):
+        widen(ck, dataclasses.replace(_wide(TINY_G), w_dim=16), _wide(TINY_D))
+    # the CLI: a preset of another resolution; one error line, nothing written
+    assert widen_main([str(src), "--config", "small-hires", "--out", str(tmp_path / "x.pt")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("python -m mgan_training.widen_cli: error:") and "\n" not in err
+    assert not (tmp_path / "x.pt").exists()

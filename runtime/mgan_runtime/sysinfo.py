@@ -41,7 +41,8 @@ def _cpuinfo() -> dict:
             for line in f:
                 key, _, value = line.partition(":")
                 key = key.strip()
-                if key in ("model name", "flags", "Features") and key not in info:
+                if key in ("model name", "cpu family", "model", "flags", "Features") \
+                        and key not in info:
                     info[key] = value.strip()
                 if "model name" in info and ("flags" in info or "Features" in info):
                     break
@@ -103,7 +104,8 @@ def onednn_isa_cap() -> str | None:
 
 def cpu_info() -> dict:
     """``{"model", "machine", "cores", "usable_cores", "isa"}``: the CPU model name,
-    architecture, logical cores, the cores this process may use (:func:`usable_cores`) and
+    architecture (with ``"family_model"``, e.g. ``"25/17"``, on x86: the model name alone may not
+    tell two CPU generations apart), logical cores, the cores this process may use (:func:`usable_cores`) and
     which of :data:`ISA_FLAGS` it has (for benchmark output and reports); with ``"isa_caps"``
     added where the environment caps the libraries' kernels below the CPU's own instruction set
     (:data:`ISA_CAP_ENV` that are set, with their values), which then decides their speed."""
@@ -112,6 +114,8 @@ def cpu_info() -> dict:
     flags = _flags(info)
     out = {"model": model, "machine": platform.machine(), "cores": os.cpu_count() or 1,
            "usable_cores": usable_cores(), "isa": [f for f in ISA_FLAGS if f in flags]}
+    if info.get("cpu family") and info.get("model"):
+        out["family_model"] = f"{info['cpu family']}/{info['model']}"
     caps = {k: os.environ[k] for k in ISA_CAP_ENV if os.environ.get(k, "").strip()}
     if caps:
         out["isa_caps"] = caps
