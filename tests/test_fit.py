@@ -256,9 +256,33 @@ def test_refinement_controls_prior_smooth_and_validation():
     with pytest.raises(MganError, match="validation photos"):
         fit_pixels(views, PixelFitConfig(**base), None, off,
                      validation=views_of(load_capture(EXAMPLE, 16), [6]))
-    for bad_kw in ({"prior_weight": -1.0}, {"residual_scale": 0}, {"patience": -1}):
+    for bad_kw in ({"prior_weight": -1.0}, {"residual_scale": 0}, {"patience": -1},
+                   {"seam_weight": -1.0}, {"seam_weight": float("nan")}):
         with pytest.raises(MganError):
             PixelFitConfig(**bad_kw)
+
+
+def test_the_seam_term_of_the_refinement_closes_the_wrap():
+    """wrap_steps by hand; and from maps with a step across the wrap, the refinement with
+    seam_weight closes it far more than the same refinement without, the rest barely moved."""
+    from mgan_training.fit.pixels import wrap_steps
+    x = torch.zeros(1, 2, 4, 5)
+    x[..., :, 0] = 1.0                     # first column 1, last 0: 4 rows x 2 maps of step 1
+    x[..., 0, :] += 0.5                    # first row 0.5 more than the last
+    want = ((x[..., :, 0] - x[..., :, -1]) ** 2).sum() + ((x[..., 0, :] - x[..., -1, :]) ** 2).sum()
+    assert float(wrap_steps(x)) == pytest.approx(float(want) / x.numel())
+    assert float(wrap_steps(torch.ones(1, 9, 8, 8))) == 0.0
+    cap = load_capture(EXAMPLE, 48)
+    views = views_of(cap, range(6))
+    start = load_maps(EXAMPLE / "maps", 48)
+    start[:, :, :3] = np.clip(start[:, :, :3] + 0.3, -1, 1)    # the first columns off
+    base = dict(iterations=30, lr=0.01, feature_weight=0.0, prior_weight=1.0)
+    plain = fit_pixels(views, PixelFitConfig(**base), None, start)
+    sealed = fit_pixels(views, PixelFitConfig(**base, seam_weight=1000.0), None, start)
+    steps = [float(wrap_steps(torch.from_numpy(r.maps)[None])) for r in (plain, sealed)]
+    assert steps[1] < 0.3 * steps[0], steps
+    inside = [r.maps[:, 4:-4, 4:-4] for r in (plain, sealed)]
+    assert np.abs(inside[1] - inside[0]).mean() < 0.01     # away from the wrap: the same fit
 
 
 def test_resume_state_saved_before_a_new_config_field():

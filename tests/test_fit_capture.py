@@ -15,7 +15,7 @@ import torch
 from mgan_runtime.errors import MganError
 from mgan_runtime.latent import is_wrapped, load_latent
 from mgan_runtime.render import render_flash
-from mgan_training.fit import FitOptions, FitReport, fit_capture, mean_latent
+from mgan_training.fit import REFINE_SEAM_WEIGHT, FitOptions, FitReport, fit_capture, mean_latent
 
 from helpers import REPO
 from helpers_fit import (
@@ -116,6 +116,8 @@ def test_tileable_adds_a_tile_stage_and_tiles(files):
     rec = fit_capture(paths["capture"], G, FitOptions(**{**OPTIONS, "tileable": True}))
     assert rec.status == "done"
     assert rec.stages[-1]["stage"] == "tile" and rec.stages[-1]["change_rmse"] >= 0
+    refine = next(s for s in rec.stages if s["stage"] == "refine")
+    assert refine["seam_weight"] == REFINE_SEAM_WEIGHT > 0     # the refinement keeps the wrap
     assert "mgan_runtime.seams" in rec.stages[-1]["method"]
     assert rec.seams["max"] <= 1.2, rec.seams
     # the held-out error is measured on the tileable maps

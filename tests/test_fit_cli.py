@@ -138,13 +138,16 @@ def test_cli_refine_defaults_and_bad_values(files, tmp_path, capsys):
             sel = rep["stages"][1]["selection"]
             assert sel["holdback"] == "06" and set(sel["rmse"]) == {"regularized", "plain"}
             assert sel["chosen"] == min(sel["rmse"], key=sel["rmse"].get)
+            rep_default_seam = rep["stages"][1]["seam_weight"]
             weights = (rep["stages"][1]["prior_weight"], rep["stages"][1]["coverage_weight"])
             assert weights == ((0.0, 0.0) if sel["chosen"] == "plain" else
                                (REFINE_PRIOR_WEIGHT, REFINE_COVERAGE_WEIGHT))
     assert stages["default"] == [("latent", 4), ("refine", REFINE_ITERATIONS)]
     assert stages["off"] == [("latent", 4)] and stages["pixels"] == [("per-pixel", 4)]
     assert stages["fixed"] == stages["default"]
-    for bad in (["--refine-sigma", "0"], ["--refine-prior", "-1"], ["--refine-coverage", "nan"]):
+    assert rep_default_seam == 0.0                             # no seam term without --tileable
+    for bad in (["--refine-sigma", "0"], ["--refine-prior", "-1"], ["--refine-coverage", "nan"],
+                ["--refine-seam", "-1"]):
         code, _, err = run_fit_cli(base + ["--out", tmp_path / "bad"] + bad, capsys)
         assert code == 2 and bad[0] in err and len(err.strip().splitlines()) == 1, err
 

@@ -14,6 +14,7 @@ from .fit.config import (
     REFINE_COVERAGE_WEIGHT,
     REFINE_ITERATIONS,
     REFINE_PRIOR_WEIGHT,
+    REFINE_SEAM_WEIGHT,
 )
 from .fit.inputs import DEFAULT_MODEL
 
@@ -73,6 +74,10 @@ def build_parser() -> ArgParser:
                    help="refinement: take the coverage prior's target per group of pixels of "
                    "like albedo (K groups by k-means of the latent's albedo; default "
                    f"{REFINE_COVERAGE_GROUPS}: one target for the whole sample)")
+    g.add_argument("--refine-seam", type=float, metavar="W",
+                   help=f"refinement: weight of the steps across the wrap (last column to first, "
+                   f"last row to first), which keeps the maps tileable (default "
+                   f"{REFINE_SEAM_WEIGHT:g} with --tileable, else 0)")
     g.add_argument("--coverage", type=float, default=0.0, metavar="W",
                    help="latent fit: weight of the same highlight-coverage prior on the "
                    "generator's maps (default 0: off)")
@@ -149,6 +154,9 @@ def check_args(args) -> None:
     for name in ("refine", "out_res_iters", "embed_iters", "refine_groups"):
         if getattr(args, name) < 0:
             raise MganError(f"--{name.replace('_', '-')} must be >= 0")
+    if args.refine_seam is not None and not (math.isfinite(args.refine_seam)
+                                             and args.refine_seam >= 0):
+        raise MganError(f"--refine-seam must be a finite number >= 0, found {args.refine_seam}")
     for name in ("refine_prior", "refine_coverage", "refine_sigma", "coverage"):
         v = getattr(args, name)
         if not (math.isfinite(v) and v >= 0) or (name == "refine_sigma" and v == 0):

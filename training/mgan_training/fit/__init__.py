@@ -98,6 +98,7 @@ from .config import (  # noqa: F401
     REFINE_COVERAGE_WEIGHT,
     REFINE_ITERATIONS,
     REFINE_PRIOR_WEIGHT,
+    REFINE_SEAM_WEIGHT,
     REFINE_SELECT_DIVISOR,
     STRATEGIES,
     Callback,

@@ -192,6 +192,9 @@ class PixelFitConfig:
     coverage_sigma: float = 0.1            # half-vector angle (radians) of loss.highlight_coverage
     coverage_groups: int = 0               # >1: the coverage prior's mean per group of pixels of
                                            # like albedo (loss.albedo_groups of the start maps)
+    seam_weight: float = 0.0               # weight of the wrap-around steps (last column to
+                                           # first, last row to first), squared, summed and
+                                           # divided by the pixel count: maps that tile (0: off)
 
     def __post_init__(self):
         _positive_int("PixelFitConfig.iterations", self.iterations, 0)
@@ -200,6 +203,9 @@ class PixelFitConfig:
             raise MganError(f"PixelFitConfig.prior_weight must be a finite number >= 0, found "
                             f"{self.prior_weight!r}")
         _check_coverage("PixelFitConfig", self.coverage_weight, self.coverage_sigma)
+        if not (math.isfinite(self.seam_weight) and self.seam_weight >= 0):
+            raise MganError(f"PixelFitConfig.seam_weight must be a finite number >= 0, found "
+                            f"{self.seam_weight!r}")
         _positive_int("PixelFitConfig.residual_scale", self.residual_scale)
         _positive_int("PixelFitConfig.validation_every", self.validation_every)
         _positive_int("PixelFitConfig.patience", self.patience, 0)
@@ -222,6 +228,7 @@ REFINE_PRIOR_WEIGHT = 1.0
 REFINE_COVERAGE_WEIGHT = 3.0
 REFINE_COVERAGE_SIGMA = 0.1
 REFINE_COVERAGE_GROUPS = 0  # 0: one coverage-weighted mean for the whole sample
+REFINE_SEAM_WEIGHT = 10.0   # mgan-fit --tileable: weight of the wrap's steps in the refinement
 REFINE_LR = 0.01
 REFINE_SELECT_DIVISOR = 3   # the choice between regularized and plain runs 1/3 of the iterations
                             # (at 100 and 300 iterations it chose the same on the three captures
@@ -232,12 +239,13 @@ def refine_config(iterations: int = REFINE_ITERATIONS, clamps: Clamps = PAPER_CL
                   prior_weight: float = REFINE_PRIOR_WEIGHT,
                   coverage_weight: float = REFINE_COVERAGE_WEIGHT,
                   coverage_sigma: float = REFINE_COVERAGE_SIGMA,
-                  coverage_groups: int = REFINE_COVERAGE_GROUPS, seed: int = 0) -> PixelFitConfig:
+                  coverage_groups: int = REFINE_COVERAGE_GROUPS, seam_weight: float = 0.0,
+                  seed: int = 0) -> PixelFitConfig:
     """The :class:`PixelFitConfig` of the post-refinement (pixel loss only, see above)."""
     return PixelFitConfig(iterations=iterations, lr=REFINE_LR, feature_weight=0.0, clamps=clamps,
                           prior_weight=prior_weight, coverage_weight=coverage_weight,
                           coverage_sigma=coverage_sigma, coverage_groups=coverage_groups,
-                          seed=seed)
+                          seam_weight=seam_weight, seed=seed)
 
 
 @dataclass

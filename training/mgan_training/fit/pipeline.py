@@ -43,6 +43,7 @@ from .config import (
     REFINE_COVERAGE_WEIGHT,
     REFINE_ITERATIONS,
     REFINE_PRIOR_WEIGHT,
+    REFINE_SEAM_WEIGHT,
     EmbedConfig,
     FitConfig,
     FitState,
@@ -90,6 +91,8 @@ class FitOptions:
                                            # last fitted view held back (needs 3 fitted views)
     refine_sigma: float = REFINE_COVERAGE_SIGMA    # half-vector angle (radians) of the coverage
     refine_groups: int = REFINE_COVERAGE_GROUPS    # coverage target per K albedo groups (0: one)
+    refine_seam: float | None = None       # refinement: weight of the wrap's steps (None:
+                                           # REFINE_SEAM_WEIGHT with tileable, else 0)
     coverage: float = 0.0                  # latent fit: weight of the coverage prior (0: off)
     out_res: int | None = None             # then per pixel at twice the size, up to this
     out_res_iters: int = 20                # iterations per doubling toward out_res
@@ -128,6 +131,10 @@ class FitOptions:
             _at_least(name, getattr(self, name), low)
         if self.refine is not None:
             _at_least("refine", self.refine, 0)
+        if self.refine_seam is not None and not (math.isfinite(self.refine_seam)
+                                                 and self.refine_seam >= 0):
+            raise MganError(f"FitOptions.refine_seam must be None or a finite number >= 0, found "
+                            f"{self.refine_seam}")
         for name in ("refine_prior", "refine_coverage", "refine_sigma", "coverage"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0) or (name == "refine_sigma" and v == 0):
@@ -532,6 +539,7 @@ def _refine_stages(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
                               "coverage_weight": r_cfg.coverage_weight,
                               "coverage_sigma": r_cfg.coverage_sigma,
                               "coverage_groups": r_cfg.coverage_groups,
+                              "seam_weight": r_cfg.seam_weight,
                               **({"selection": selection} if selection else {})})
         if rr.status != "done":
             rec["status"], rec["message"] = rr.status, rr.message
@@ -577,7 +585,9 @@ def _refine_config(run: _Run, name: str, iters: int, views: Views,
                               seed=opts.seed), None
     cfg = refine_config(iters, opts.clamps, prior_weight=opts.refine_prior,
                         coverage_weight=opts.refine_coverage, coverage_sigma=opts.refine_sigma,
-                        coverage_groups=opts.refine_groups, seed=opts.seed)
+                        coverage_groups=opts.refine_groups, seed=opts.seed,
+                        seam_weight=(REFINE_SEAM_WEIGHT if opts.tileable else 0.0)
+                        if opts.refine_seam is None else opts.refine_seam)
     if not (opts.refine_select and len(views) >= 3 and (cfg.prior_weight or cfg.coverage_weight)):
         return cfg, None
     log.info("%s: choosing the refinement (regularized or plain, the last fitted view held "

@@ -210,7 +210,7 @@ class _MapVariable:
 class _Regularizer:
     """The refinement's own terms: ``prior_weight`` times the mean squared change from the
     start, plus ``coverage_weight`` times :func:`coverage_prior` (per albedo group with
-    ``coverage_groups`` > 1)."""
+    ``coverage_groups`` > 1), plus ``seam_weight`` times :func:`wrap_steps`."""
 
     def __init__(self, x0: torch.Tensor, views: Views, cfg: PixelFitConfig):
         self.x0 = x0
@@ -219,6 +219,7 @@ class _Regularizer:
         self.coverage = highlight_coverage(views, cfg.coverage_sigma) if self.cover_w > 0 else None
         self.groups = albedo_groups(x0, cfg.coverage_groups, cfg.seed) \
             if self.coverage is not None and cfg.coverage_groups > 1 else None
+        self.seam_w = float(cfg.seam_weight)
 
     def __call__(self, maps: torch.Tensor, pixel: torch.Tensor) -> torch.Tensor:
         reg = torch.zeros_like(pixel)
@@ -226,7 +227,18 @@ class _Regularizer:
             reg = reg + self.prior_w * (maps - self.x0).square().mean()
         if self.coverage is not None:
             reg = reg + self.cover_w * coverage_prior(maps, self.coverage, self.groups)
+        if self.seam_w > 0:
+            reg = reg + self.seam_w * wrap_steps(maps)
         return reg
+
+
+def wrap_steps(maps: torch.Tensor) -> torch.Tensor:
+    """``[1]``: the squared steps across the wrap of maps ``[N, C, H, W]`` (last column to
+    first, last row to first), summed and divided by the number of values, so that a weight
+    acts on a border pixel as the pixel MSE does; 0 for maps that tile smoothly."""
+    cols = (maps[..., :, 0] - maps[..., :, -1]).square().sum()
+    rows = (maps[..., 0, :] - maps[..., -1, :]).square().sum()
+    return ((cols + rows) / maps.numel()).reshape(1)
 
 
 class _Validation:
