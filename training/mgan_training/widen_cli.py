@@ -119,9 +119,10 @@ def widen(ck: Mapping, G_cfg: GeneratorConfig, D_cfg: DiscriminatorConfig | None
     plain dicts for write_checkpoint, largest output difference)``."""
     old_G = ck["G_config"]
     G_cfg = dataclasses.replace(G_cfg, padding=old_G.padding)
-    torch.manual_seed(seed)
-    G_fresh = Generator(G_cfg)
-    D_fresh = Discriminator(D_cfg) if D_cfg is not None and ck.get("D") is not None else None
+    with torch.random.fork_rng(devices=[]):          # the caller's random state untouched
+        torch.manual_seed(seed)
+        G_fresh = Generator(G_cfg)
+        D_fresh = Discriminator(D_cfg) if D_cfg is not None and ck.get("D") is not None else None
     g_fresh = G_fresh.state_dict()
     out = dict(ck)
     scale: dict[str, float] = {}
