@@ -23,13 +23,15 @@ go to ``--out``, default ``out/fit_real``) is run as a user runs it, one thread 
 Held-out RMSE is the mean over views 7-8 of the gamma-space RMSE of ``report.json`` (the
 toolkit's renderer, which equals the authors' to 4e-5); SSIM is its mean SSIM (same views,
 gamma space, no learned weights). ``cpu_s`` is the user+system CPU time of the process.
-Resumable: a finished (capture, method) keeps its figures in ``RESULTS/<capture>/<method>.json``
-(``--results``, default ``bench/results/fit_real``: numbers only, small, kept in the repository so
-that the table grows across machines) and is not run again unless ``--redo`` or its key changed:
-the command without its output folder, the capture named relative to the captures folder, and the
-SHA-256 of the model file (so a new default model is measured afresh). The fits themselves (maps,
-renders, logs) stay under ``--out``. ``quick`` is the representative subset of :data:`QUICK` for
-A/B runs.
+Resumable: a finished (capture, method) keeps its figures in
+``RESULTS/<capture>/<method>-<hash of its key>.json`` (``--results``, default
+``bench/results/fit_real``: numbers only, small, kept in the repository so that the table grows
+across machines) and is not run again unless ``--redo``. The key: :data:`RESULTS_VERSION`, the
+command without its output folder and model path, the capture named relative to the captures
+folder, and the SHA-256 of the model file (so a new default model, or a variant's flags, are
+measured afresh and never replace another key's figures). A failed fit is not kept. The fits
+themselves (maps, renders, logs) stay under ``--out``. ``quick`` is the representative subset
+of :data:`QUICK` for A/B runs.
 
 The table (``RESULTS/table.md``, for the captures of the run): per capture the held-out RMSEs,
 the ratios gan/authors and gan/none, the embedding's and the authors' RMSE at all nine views,
@@ -57,6 +59,9 @@ SHARED_CAPTURES = REPO.parent / "shared" / "data" / "captures"
 sys.path.insert(0, str(REPO))
 
 AUTHORS_MAPS = "authors_maps_1024.jpg"
+# part of every result's key: raise it when a change of mgan-fit's defaults changes what a
+# (capture, method) measures, so that the stored figures are measured again
+RESULTS_VERSION = 1
 FIT_VIEWS, HOLDOUT = "0-6", "7,8"
 METHODS = ("gan", "none", "authors", "embed")
 # the quick A/B subset: one capture per kind of material of the 29 (wood grain, shiny stone,
@@ -153,41 +158,62 @@ def model_sha256(model: str | None) -> str:
     return h.hexdigest()
 
 
+def _model_of(cmd: list[str]) -> str | None:
+    """The ``--model`` that ``cmd`` passes to mgan-fit (the last one, as argparse takes it)."""
+    at = [i for i, w in enumerate(cmd) if w == "--model"]
+    return cmd[at[-1] + 1] if at else None
+
+
 def portable_command(capture: Path, cmd: list[str]) -> list[str]:
-    """``cmd`` less its interpreter and output folder, with the capture named relative to the
-    captures folder: the same words on every machine."""
+    """``cmd`` less its interpreter, output folder and model path, with the capture named
+    relative to the captures folder: the same words on every machine."""
     rel = capture.relative_to(SHARED_CAPTURES) if capture.is_relative_to(SHARED_CAPTURES) \
         else capture
-    k = cmd.index("--out")
-    return [f"captures/{rel}" if w == str(capture) else
-            f"captures/{rel}/{AUTHORS_MAPS}" if w == str(capture / AUTHORS_MAPS) else w
-            for w in cmd[1:k] + cmd[k + 2:]]
+    words, skip = [], False
+    for w in cmd[1:]:
+        if skip:
+            skip = False
+        elif w in ("--out", "--model"):
+            skip = True
+        else:
+            words.append(f"captures/{rel}" if w == str(capture) else
+                         f"captures/{rel}/{AUTHORS_MAPS}" if w == str(capture / AUTHORS_MAPS)
+                         else w)
+    return words
 
 
-def result_key(capture: Path, cmd: list[str] | None, model_digest: str) -> str:
-    """What a stored result was measured with: the portable command and the model's SHA-256
-    (the authors' maps: the capture only)."""
+def result_key(capture: Path, cmd: list[str] | None, model_digest: str | None) -> str:
+    """What a stored result was measured with: :data:`RESULTS_VERSION`, the portable command
+    and the SHA-256 of the model file (none for ``--prior none``, which uses no model; the
+    authors' maps: the capture only)."""
     if cmd is None:
-        return "authors " + portable_command(capture, ["", str(capture), "--out", ""])[0]
-    return " ".join(portable_command(capture, cmd)) + f" model-sha256={model_digest}"
+        return "authors " + portable_command(capture, ["", str(capture)])[0]
+    model = f" model-file-sha256={model_digest}" if model_digest else ""
+    return f"v{RESULTS_VERSION} " + " ".join(portable_command(capture, cmd)) + model
 
 
-def run_one(capture: Path, method: str, args, extra, model_digest: str = "") -> dict:
+def result_path(results: Path, capture: Path, method: str, key: str) -> Path:
+    """Where the result of ``key`` is kept: one file per key, so that a variant (other flags,
+    another model) never replaces the default pipeline's figures."""
+    return Path(results) / capture.name / f"{method}-{hashlib.sha256(key.encode()).hexdigest()[:10]}.json"
+
+
+def run_one(capture: Path, method: str, args, extra) -> dict:
     """One (capture, method): its result dict, read back from RESULTS when already done."""
     folder = Path(args.out) / capture.name / method
-    done = Path(args.results) / capture.name / f"{method}.json"
     has_authors = (capture / AUTHORS_MAPS).is_file()
     if method in ("authors", "embed") and not has_authors:
         return {"skipped": f"no {AUTHORS_MAPS}"}
     cmd = None if method == "authors" else fit_cmd(capture, method, folder / "run", args, extra)
-    key = result_key(capture, cmd, model_digest)
+    digest = model_sha256(_model_of(cmd)) if cmd is not None and method != "none" else None
+    key = result_key(capture, cmd, digest)
+    done = result_path(args.results, capture, method, key)
     if done.is_file() and not args.redo:
         old = json.loads(done.read_text())
-        if old.get("key") == key and "error" not in old:
+        if old.get("key") == key:
             return old
     folder.mkdir(parents=True, exist_ok=True)
     done.parent.mkdir(parents=True, exist_ok=True)
-    folder.mkdir(parents=True, exist_ok=True)
     from mgan_runtime.latent import load_latent
     from mgan_runtime.mapio import load_maps
     if method == "authors":
@@ -198,9 +224,8 @@ def run_one(capture: Path, method: str, args, extra, model_digest: str = "") -> 
         code, wall, cpu = _run(cmd, folder / "log.txt")
         if code != 0:
             tail = (folder / "log.txt").read_text().strip().splitlines()[-1:]
-            res = {"error": tail, "command": " ".join(cmd)}
-            (done).write_text(json.dumps({"key": key, **res}, indent=1))
-            return res
+            res = {"error": tail, "command": " ".join(cmd), "log": str(folder / "log.txt")}
+            return res                      # not kept: the next run tries again
         from mgan_runtime.sysinfo import cpu_info
         c = cpu_info()
         res = {"wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "date": time.strftime("%Y-%m-%d"),
@@ -314,7 +339,7 @@ def main(argv=None) -> int:
     p.add_argument("--iters", type=int, default=2000)
     p.add_argument("--embed-iters", type=int, default=300)
     p.add_argument("--model", help="mgan-fit --model (default: the default model)")
-    p.add_argument("--redo", action="store_true", help="run again what OUT already has")
+    p.add_argument("--redo", action="store_true", help="run again what RESULTS already has")
     args = p.parse_args(argv)
     from mgan_runtime.sysinfo import cpu_info
 
@@ -334,7 +359,6 @@ def main(argv=None) -> int:
         print(f"fit_real: unknown method(s) {', '.join(bad)}", file=sys.stderr)
         return 1
     t0 = time.perf_counter()
-    digest = model_sha256(args.model) if {"gan", "none", "embed"} & set(methods) else ""
     rows = {n: {"capture": n} for n in names}
     # the slow fits first, so that the parallel processes end together
     order = sorted(((n, m) for n in names for m in methods),
@@ -342,7 +366,7 @@ def main(argv=None) -> int:
 
     def one(nm):
         n, m = nm
-        res = run_one(found[n], m, args, extra, digest)
+        res = run_one(found[n], m, args, extra)
         print(json.dumps({"capture": n, m: {k: res.get(k) for k in (
             "heldout_rmse", "all_rmse", "cpu_s", "error", "skipped") if k in res}}),
             file=sys.stderr, flush=True)
@@ -359,7 +383,7 @@ def main(argv=None) -> int:
     print(md, file=sys.stderr)
     print(json.dumps({"benchmark": "fit_real", "cpu": cpu_info(), "jobs": args.jobs,
                       "threads_per_job": 1, "iters": args.iters, "extra_flags": extra,
-                      "model": args.model or "default", "model_sha256": digest or None,
+                      "model": args.model or "default",
                       "wall_s": round(time.perf_counter() - t0),
                       "loadavg": os.getloadavg(), "summary": summary, "results": rows_list},
                      indent=2))

@@ -10,7 +10,8 @@
 #     state of that run) if there is one, else from the circular fine-tune grown into the wider
 #     network with the same outputs (python -m mgan_training.widen_cli)
 #   RUNS (the parent of the run folders), FROM (the checkpoint a new run starts from)
-# The run folder is under training-runs/default/; --resume auto continues after a kill.
+# The run folder is under $RUNS (training-runs/default/ by default); --resume auto continues
+# after a kill.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 LIB=../shared/data/materials
@@ -33,7 +34,27 @@ for src in sorted({r["source"] for r in keep}):
 print(f"training library: {len(keep)} of {len(rows)} materials ({len(rows) - len(keep)} held out)")
 PY
 export OMP_NUM_THREADS="${THREADS:-1}"
+CONFIG=${CONFIG:-small}
 PADDING_ARGS=()
+case "$CONFIG" in
+  small) ;;
+  small-hires)
+    if [ -n "${PADDING:-}" ]; then
+      echo "train_default.sh: PADDING is for CONFIG=small (small-hires grows the circular fine-tune, which keeps its padding)" >&2
+      exit 2
+    fi
+    RUNS=${RUNS:-training-runs/hires}
+    if [ -f models/default/training-state-hires.pt ]; then
+      FROM=${FROM:-models/default/training-state-hires.pt}
+    elif [ -z "${FROM:-}" ]; then
+      FROM=training-data/hires-start.pt
+      # grown again when the circular fine-tune is newer than the grown copy
+      [ "$FROM" -nt models/default/training-state-circular.pt ] || .venv/bin/python -m \
+          mgan_training.widen_cli models/default/training-state-circular.pt --config small-hires \
+          --out "$FROM" --force
+    fi ;;
+  *) echo "train_default.sh: CONFIG must be small or small-hires, found $CONFIG" >&2; exit 2 ;;
+esac
 if [ "${PADDING:-}" = circular ]; then
   RUNS=${RUNS:-training-runs/circular}
   if [ -f models/default/training-state-circular.pt ]; then
@@ -42,17 +63,6 @@ if [ "${PADDING:-}" = circular ]; then
     FROM=${FROM:-models/default/model.pt}
   fi
   PADDING_ARGS=(--padding circular)
-fi
-CONFIG=${CONFIG:-small}
-if [ "$CONFIG" = small-hires ]; then
-  RUNS=${RUNS:-training-runs/hires}
-  if [ -f models/default/training-state-hires.pt ]; then
-    FROM=${FROM:-models/default/training-state-hires.pt}
-  elif [ -z "${FROM:-}" ]; then
-    FROM=training-data/hires-start.pt
-    [ -f "$FROM" ] || .venv/bin/python -m mgan_training.widen_cli \
-        models/default/training-state-circular.pt --config small-hires --out "$FROM"
-  fi
 fi
 RUNS=${RUNS:-training-runs/default}
 # without a local run, continue from the committed state that has trained longest: the model

@@ -126,6 +126,20 @@ def test_tileable_adds_a_tile_stage_and_tiles(files):
     np.testing.assert_allclose(rec.renders, again, atol=2e-5)
 
 
+def test_every_refinement_of_a_tileable_fit_has_the_seam_term_unless_turned_off(files):
+    paths, G = files
+    opts = {**OPTIONS, "iterations": 6, "refine": 3, "out_res": 64, "out_res_iters": 2}
+    rec = fit_capture(paths["capture"], G, FitOptions(**opts, tileable=True))
+    weights = {s["stage"]: s.get("seam_weight") for s in rec.stages if "seam_weight" in s}
+    assert set(weights) == {"refine", "refine-64"} and set(weights.values()) == {REFINE_SEAM_WEIGHT}
+    off = fit_capture(paths["capture"], G, FitOptions(**opts, tileable=True, refine_seam=0.0))
+    assert {s.get("seam_weight") for s in off.stages if "seam_weight" in s} == {0.0}
+    plain = fit_capture(paths["capture"], G, FitOptions(**opts))
+    assert {s.get("seam_weight") for s in plain.stages if "seam_weight" in s} == {0.0}
+    with pytest.raises(MganError, match="refine_seam"):
+        FitOptions(refine_seam=-1.0)
+
+
 def test_callback_can_stop_the_run(files):
     paths, G = files
 
@@ -169,11 +183,12 @@ def test_mgan_fit_tileable_records_the_padding(files, tmp_path, capsys):
     out = tmp_path / "tiled"
     args = [paths["capture"], "--model", paths["ckpt"], "--out", out, "--views", "0-5",
             "--holdout", "6,7", "--iters", "6", "--select-iters", "2", "--refine", "4",
-            "--vgg", "none", "--tileable", "--quiet"]
+            "--vgg", "none", "--tileable", "--refine-seam", "2", "--quiet"]
     code, _, err = run_fit_cli(args, capsys)
     assert code == 0, err
     report = json.loads((out / "synth" / "report.json").read_text())
     assert report["stages"][-1]["stage"] == "tile" and report["seams"]["max"] <= 1.2
+    assert report["stages"][1]["seam_weight"] == 2.0             # --refine-seam reaches it
     assert is_wrapped(load_latent(out / "synth" / "latent.npz"))
     # a resume without --tileable is refused, naming it
     code, _, err = run_fit_cli([a for a in args if a != "--tileable"] + ["--resume"], capsys)

@@ -77,7 +77,8 @@ def test_a_finished_capture_is_not_run_again(bench, tmp_path):
         results = str(tmp_path / "results")
     cap = REAL38 / "cards-red"
     first = bench.run_one(cap, "authors", Args, [])
-    done = tmp_path / "results" / "cards-red" / "authors.json"
+    done = bench.result_path(tmp_path / "results", cap, "authors", first["key"])
+    assert done.parent == tmp_path / "results" / "cards-red" and done.name.startswith("authors-")
     stamp = done.stat().st_mtime_ns
     assert bench.run_one(cap, "authors", Args, []) == first and done.stat().st_mtime_ns == stamp
     Args.redo = True
@@ -94,14 +95,26 @@ def test_the_result_key_is_the_same_on_every_machine_and_changes_with_the_model(
     cap = bench.SHARED_CAPTURES / "real38" / "cards-red"
     cmd = bench.fit_cmd(cap, "gan", tmp_path / "elsewhere", Args, ["--tileable"])
     key = bench.result_key(cap, cmd, "ab12")
-    assert key == ("-m mgan_training.fit_cli captures/real38/cards-red --views 0-6 --holdout 7,8 "
-                   "--iters 2000 --threads 1 -q --force --tileable model-sha256=ab12")
+    assert key == (f"v{bench.RESULTS_VERSION} -m mgan_training.fit_cli captures/real38/cards-red "
+                   "--views 0-6 --holdout 7,8 --iters 2000 --threads 1 -q --force --tileable "
+                   "model-file-sha256=ab12")
     other = bench.fit_cmd(cap, "gan", tmp_path / "another", Args, ["--tileable"])
     assert bench.result_key(cap, other, "ab12") == key           # the output folder is not in it
     assert bench.result_key(cap, other, "cd34") != key           # the model is
+    # a model given as an extra flag is the one hashed, and its path is not in the key
+    assert bench._model_of(cmd + ["--model", "/somewhere/m.pt"]) == "/somewhere/m.pt"
+    Args.model = "/first/m.pt"
+    with_model = bench.fit_cmd(cap, "gan", tmp_path / "x", Args, ["--model", "/second/m.pt"])
+    assert bench._model_of(with_model) == "/second/m.pt"
+    assert "somewhere" not in bench.result_key(cap, cmd + ["--model", "/somewhere/m.pt"], "ab12")
     emb = bench.fit_cmd(cap, "embed", tmp_path / "e", Args, [])
     assert "--embed captures/real38/cards-red/authors_maps_1024.jpg" in bench.result_key(cap, emb, "x")
     assert bench.result_key(cap, None, "x") == "authors captures/real38/cards-red"
+    none = bench.fit_cmd(cap, "none", tmp_path / "n", Args, [])
+    assert "model-file-sha256" not in bench.result_key(cap, none, None)
+    # one file per key: a variant never replaces the default pipeline's figures
+    paths = {bench.result_path(tmp_path, cap, "gan", k) for k in (key, key + " --tileable")}
+    assert len(paths) == 2
 
 
 def test_the_model_digest_is_that_of_the_resolved_file(bench, tmp_path):

@@ -532,17 +532,23 @@ def test_a_checkpoint_grown_wider_computes_the_same_maps_and_scores_and_trains_o
     with torch.no_grad():
         torch.testing.assert_close(tw.D(a), tr.D(a), atol=1e-5, rtol=0)
     assert tw.cur_nimg == tr.cur_nimg
-    # the old part of an Adam moment is kept (rescaled with its weight), the new part is zero
-    opt = tw.G_opt.state_dict()["state"]
-    names = [n for n, _ in tw.G.named_parameters()]
-    k = names.index(grown[0])
-    old_m = tr.G_opt.state_dict()["state"][k]["exp_avg"]
-    region = tuple(slice(0, n) for n in old_m.shape)
-    assert torch.count_nonzero(opt[k]["exp_avg"][region]) == torch.count_nonzero(old_m)
-    assert torch.count_nonzero(opt[k]["exp_avg"]) == torch.count_nonzero(old_m)
-    # training goes on, and the zero weights from the new channels start to move
+    # a weight whose inputs grew: its old part rescaled by sqrt(new / old fan-in), the old
+    # outputs reading nothing of the new inputs; its Adam moments alike (the gradient of a
+    # weight stored c times larger is c times smaller), the new second moments their mean
     key = next(k for k in grown if w["G"][k].ndim == 4 and w["G"][k].shape[1] > ck["G"][k].shape[1])
     o_old, i_old = ck["G"][key].shape[:2]
+    c = math.sqrt(w["G"][key].shape[1] / i_old)
+    torch.testing.assert_close(w["G"][key][:o_old, :i_old], ck["G"][key] * c)
+    names = [n for n, _ in tw.G.named_parameters()]
+    k = names.index(key)
+    new_st, old_st = w["G_opt"]["state"][k], ck["G_opt"]["state"][k]
+    region = (slice(0, o_old), slice(0, i_old))
+    torch.testing.assert_close(new_st["exp_avg"][region], old_st["exp_avg"] / c)
+    assert torch.count_nonzero(new_st["exp_avg"]) == torch.count_nonzero(old_st["exp_avg"])
+    torch.testing.assert_close(new_st["exp_avg_sq"][region], old_st["exp_avg_sq"] / c ** 2)
+    v_new = new_st["exp_avg_sq"][o_old:]
+    torch.testing.assert_close(v_new, torch.full_like(v_new, float((old_st["exp_avg_sq"] / c ** 2).mean())))
+    # training goes on, and the zero weights from the new channels start to move
     assert torch.count_nonzero(w["G"][key][:o_old, i_old:]) == 0
     stats = tw.step(real)
     assert all(math.isfinite(v) for v in stats.values() if isinstance(v, float))
@@ -560,6 +566,16 @@ def test_growing_refuses_a_narrower_or_another_network_and_writes_nothing(tmp_pa
         widen(ck, TINY_G, TINY_D)
     with pytest.raises(Exception, match="cannot grow|differ"):
         widen(ck, dataclasses.replace(_wide(TINY_G), w_dim=16), _wide(TINY_D))
+    with pytest.raises(Exception, match="more than their widths"):
+        widen(ck, dataclasses.replace(_wide(TINY_G), z_dim=2 * TINY_G.z_dim), _wide(TINY_D))
+    # the 4x4 channels: the generator's constant grows exactly; the discriminator's
+    # minibatch-std feature cannot, so that is refused
+    g4, d4 = (dataclasses.replace(_wide(x), fmaps_max=2 * x.fmaps_max) for x in (TINY_G, TINY_D))
+    assert g4.channels(4) > _wide(TINY_G).channels(4)
+    with pytest.raises(Exception, match="4x4"):
+        widen(ck, g4, d4)
+    grown, diff = widen(ck, g4, _wide(TINY_D))
+    assert diff < 1e-5 and grown["G"]["synthesis.const"].shape[1] == g4.channels(4)
     # the CLI: a preset of another resolution; one error line, nothing written
     assert widen_main([str(src), "--config", "small-hires", "--out", str(tmp_path / "x.pt")]) == 2
     err = capsys.readouterr().err.strip()

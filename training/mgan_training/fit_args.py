@@ -76,7 +76,7 @@ def build_parser() -> ArgParser:
                    f"{REFINE_COVERAGE_GROUPS}: one target for the whole sample)")
     g.add_argument("--refine-seam", type=float, metavar="W",
                    help=f"refinement: weight of the steps across the wrap (last column to first, "
-                   f"last row to first), which keeps the maps tileable (default "
+                   f"last row to first), which keeps the maps of --tileable tiling (default "
                    f"{REFINE_SEAM_WEIGHT:g} with --tileable, else 0)")
     g.add_argument("--coverage", type=float, default=0.0, metavar="W",
                    help="latent fit: weight of the same highlight-coverage prior on the "

@@ -338,6 +338,9 @@ def train_command(args: argparse.Namespace) -> int:
         "workers": workers,
         "torch_version": _torch_version(),
     }
+    history = (setup.ckpt or {}).get("training_options") or {}
+    if "widened_from" in history:                 # a grown model keeps where it came from
+        options["widened_from"] = history["widened_from"]
     if args.dry_run:
         if info.is_main:
             print(json.dumps(options, indent=2))

@@ -10,7 +10,9 @@ the new channels start with no effect on the generator's maps or the discriminat
 training gives them one. Equalized learning rate scales a weight by ``1/sqrt(fan_in)`` at run
 time, so where a layer's inputs grow its trained weights are multiplied by
 ``sqrt(new fan_in / old fan_in)`` (a no-op for the demodulated convolutions, exact for ToRGB,
-the discriminator and dense layers). G, G_ema, D and their Adam moments are grown alike (the new
+the discriminator and dense layers). Only the channel counts may differ (``fmaps_base``,
+``fmaps_max``), and not the discriminator's at 4x4, whose minibatch-std feature averages over
+all channels. G, G_ema, D and their Adam moments are grown alike (the new
 entries' first moments zero, their second moments the mean of the tensor's old ones); counters,
 the path-length mean, the padding and the initial latents are kept. The written checkpoint is
 checked: its G_ema and D must reproduce the old ones' outputs.
@@ -43,6 +45,10 @@ PROG = "python -m mgan_training.widen_cli"
 CHECK_TOL = 1e-4           # largest |difference| of the grown networks' outputs accepted
 
 
+# tensors whose dim 1 is a channel axis of values, not the input channels of a layer
+_VALUE_TENSORS = ("synthesis.const",)
+
+
 def _grow(old: torch.Tensor, fresh: torch.Tensor, name: str) -> tuple[torch.Tensor, float]:
     """``old`` grown to the shape of ``fresh``: ``(tensor, rescale of the old weights)``."""
     if old.shape == fresh.shape:
@@ -50,8 +56,8 @@ def _grow(old: torch.Tensor, fresh: torch.Tensor, name: str) -> tuple[torch.Tens
     if old.ndim != fresh.ndim or any(a > b for a, b in zip(old.shape, fresh.shape)):
         raise MganError(f"{name}: {list(old.shape)} cannot grow into {list(fresh.shape)}")
     out = fresh.clone()
-    if old.ndim == 1:                     # a bias (or a style bias): new entries as initialized
-        out[:old.shape[0]] = old
+    if old.ndim == 1 or name in _VALUE_TENSORS:   # biases, the constant input: new entries
+        out[tuple(slice(0, n) for n in old.shape)] = old   # as initialized
         return out, 1.0
     o, i = old.shape[:2]
     c = math.sqrt(fresh.shape[1] / i)     # equalized lr: gain 1/sqrt(fan_in) at run time
@@ -117,8 +123,21 @@ def widen(ck: Mapping, G_cfg: GeneratorConfig, D_cfg: DiscriminatorConfig | None
     """A :func:`~mgan_training.checkpoint.load_checkpoint` dict grown into ``G_cfg`` / ``D_cfg``
     (the same networks but for the channel counts, each at least the old): ``(checkpoint of
     plain dicts for write_checkpoint, largest output difference)``."""
-    old_G = ck["G_config"]
+    old_G, old_D = ck["G_config"], ck["D_config"]
     G_cfg = dataclasses.replace(G_cfg, padding=old_G.padding)
+    widths = ("fmaps_base", "fmaps_max")
+    if dataclasses.replace(G_cfg, **{k: getattr(old_G, k) for k in widths}) != old_G:
+        raise MganError(f"the generators differ in more than their widths ({old_G.summary()} "
+                        f"against {G_cfg.summary()})")
+    if old_D is not None and D_cfg is not None and ck.get("D") is not None:
+        if dataclasses.replace(D_cfg, **{k: getattr(old_D, k) for k in widths}) != old_D:
+            raise MganError("the discriminators differ in more than their widths")
+        if D_cfg.channels(4) != old_D.channels(4):
+            # the minibatch-std feature follows the 4x4 channels and averages over all of
+            # them: no growing there keeps the discriminator's scores
+            raise MganError(f"the discriminator's 4x4 channels would change ({old_D.channels(4)} "
+                            f"-> {D_cfg.channels(4)}): its minibatch-std feature cannot keep "
+                            f"its value; only the channels above 4x4 can grow")
     with torch.random.fork_rng(devices=[]):          # the caller's random state untouched
         torch.manual_seed(seed)
         G_fresh = Generator(G_cfg)

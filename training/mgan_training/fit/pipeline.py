@@ -580,14 +580,14 @@ def _refine_config(run: _Run, name: str, iters: int, views: Views,
                    start: np.ndarray) -> tuple[PixelFitConfig, dict | None]:
     """The PixelFitConfig of a stage after the fit, and the refinement's choice (or None)."""
     opts = run.options
-    if name != "refine":   # the higher resolutions: the pixel loss alone
+    seam = (REFINE_SEAM_WEIGHT if opts.tileable else 0.0) if opts.refine_seam is None \
+        else opts.refine_seam
+    if name != "refine":   # the higher resolutions: the pixel loss alone (and the wrap's term)
         return PixelFitConfig(iterations=iters, lr=0.01, feature_weight=0.0, clamps=opts.clamps,
-                              seed=opts.seed), None
+                              seam_weight=seam, seed=opts.seed), None
     cfg = refine_config(iters, opts.clamps, prior_weight=opts.refine_prior,
                         coverage_weight=opts.refine_coverage, coverage_sigma=opts.refine_sigma,
-                        coverage_groups=opts.refine_groups, seed=opts.seed,
-                        seam_weight=(REFINE_SEAM_WEIGHT if opts.tileable else 0.0)
-                        if opts.refine_seam is None else opts.refine_seam)
+                        coverage_groups=opts.refine_groups, seam_weight=seam, seed=opts.seed)
     if not (opts.refine_select and len(views) >= 3 and (cfg.prior_weight or cfg.coverage_weight)):
         return cfg, None
     log.info("%s: choosing the refinement (regularized or plain, the last fitted view held "

@@ -235,7 +235,7 @@ class _Regularizer:
 def wrap_steps(maps: torch.Tensor) -> torch.Tensor:
     """``[1]``: the squared steps across the wrap of maps ``[N, C, H, W]`` (last column to
     first, last row to first), summed and divided by the number of values, so that a weight
-    acts on a border pixel as the pixel MSE does; 0 for maps that tile smoothly."""
+    acts on a border pixel as the pixel MSE does; 0 where the first and last lines are equal."""
     cols = (maps[..., :, 0] - maps[..., :, -1]).square().sum()
     rows = (maps[..., 0, :] - maps[..., -1, :]).square().sum()
     return ((cols + rows) / maps.numel()).reshape(1)
@@ -290,7 +290,8 @@ def select_refinement(views: Views, start: np.ndarray, candidates: dict[str, Pix
 
 
 def plain_refinement(regularized: PixelFitConfig) -> PixelFitConfig:
-    """The refinement ``regularized`` without its prior and coverage terms: the pixel loss."""
+    """The refinement ``regularized`` without its prior and coverage terms: the pixel loss (and
+    the wrap's term, ``seam_weight``, which is about tiling, not about generalizing)."""
     return dataclasses.replace(regularized, prior_weight=0.0, coverage_weight=0.0)
 
 
