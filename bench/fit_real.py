@@ -4,7 +4,8 @@ writes a Markdown table.
 
     python bench/fit_real.py [--captures all|quick|NAME,...] [--methods gan,none,authors,embed]
                              [--jobs 2] [--out DIR] [--results DIR] [--iters 2000]
-                             [--embed-iters 300] [--model PATH] [--redo] [-- EXTRA mgan-fit FLAGS]
+                             [--embed-iters 300] [--model PATH] [--redo] [--stored]
+                             [-- EXTRA mgan-fit FLAGS]
 
 Every real capture under ``../shared/data/captures`` (``real38/<name>``, ``yellow_box``,
 ``bath_tile``; research use only: nothing of them is written into the repository, the outputs
@@ -212,6 +213,8 @@ def run_one(capture: Path, method: str, args, extra) -> dict:
         old = json.loads(done.read_text())
         if old.get("key") == key:
             return old
+    if getattr(args, "stored", False):
+        return {"skipped": "not measured yet"}
     folder.mkdir(parents=True, exist_ok=True)
     done.parent.mkdir(parents=True, exist_ok=True)
     from mgan_runtime.latent import load_latent
@@ -340,6 +343,8 @@ def main(argv=None) -> int:
     p.add_argument("--embed-iters", type=int, default=300)
     p.add_argument("--model", help="mgan-fit --model (default: the default model)")
     p.add_argument("--redo", action="store_true", help="run again what RESULTS already has")
+    p.add_argument("--stored", action="store_true", help="run nothing: the table of what RESULTS "
+                   "has for these captures and methods")
     args = p.parse_args(argv)
     from mgan_runtime.sysinfo import cpu_info
 

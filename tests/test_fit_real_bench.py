@@ -85,6 +85,12 @@ def test_a_finished_capture_is_not_run_again(bench, tmp_path):
     again = bench.run_one(cap, "authors", Args, [])
     assert again["heldout_rmse"] == first["heldout_rmse"] and done.stat().st_mtime_ns != stamp
     assert json.loads(done.read_text())["heldout_rmse"] == first["heldout_rmse"]
+    # --stored runs nothing: what is not there is reported as not measured
+    Args.redo, Args.results = False, str(tmp_path / "empty")
+    Args.stored = True
+    assert bench.run_one(cap, "authors", Args, []) == {"skipped": "not measured yet"}
+    assert not (tmp_path / "empty").exists()
+    Args.stored, Args.results = False, str(tmp_path / "results")
     # a capture without the authors' maps has no authors' row
     assert "skipped" in bench.run_one(SHARED / "captures" / "yellow_box", "authors", Args, [])
 
