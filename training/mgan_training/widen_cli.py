@@ -100,6 +100,16 @@ def grow_adam(state: Mapping | None, names: Sequence[str], old_shapes: Mapping, 
     return out
 
 
+def _grow_network(state: Mapping[str, torch.Tensor], opt_state: Mapping | None,
+                  fresh: torch.nn.Module) -> tuple[dict[str, torch.Tensor], dict | None]:
+    """A network's state dict and its Adam state grown into the freshly built ``fresh``."""
+    fresh_state = fresh.state_dict()
+    grown, scale = grow_state(state, fresh_state)
+    names = [n for n, _ in fresh.named_parameters()]   # the optimizer's order
+    shapes = {k: v.shape for k, v in state.items()}
+    return grown, grow_adam(opt_state, names, shapes, fresh_state, scale)
+
+
 def _check(ck_old: Mapping, ck_new: Mapping, seed: int) -> float:
     """The largest |difference| between the old and grown G_ema maps and D scores."""
     gen = torch.Generator().manual_seed(seed)
@@ -142,22 +152,13 @@ def widen(ck: Mapping, G_cfg: GeneratorConfig, D_cfg: DiscriminatorConfig | None
         torch.manual_seed(seed)
         G_fresh = Generator(G_cfg)
         D_fresh = Discriminator(D_cfg) if D_cfg is not None and ck.get("D") is not None else None
-    g_fresh = G_fresh.state_dict()
     out = dict(ck)
-    scale: dict[str, float] = {}
-    for key in ("G", "G_ema"):
-        if ck.get(key) is not None:
-            out[key], scale = grow_state(ck[key], g_fresh)
     if ck.get("G") is not None:
-        names = [n for n, _ in G_fresh.named_parameters()]
-        shapes = {k: v.shape for k, v in ck["G"].items()}
-        out["G_opt"] = grow_adam(ck.get("G_opt"), names, shapes, g_fresh, scale)
+        out["G"], out["G_opt"] = _grow_network(ck["G"], ck.get("G_opt"), G_fresh)
+    if ck.get("G_ema") is not None:
+        out["G_ema"], _ = grow_state(ck["G_ema"], G_fresh.state_dict())
     if D_fresh is not None:
-        d_fresh = D_fresh.state_dict()
-        out["D"], d_scale = grow_state(ck["D"], d_fresh)
-        names = [n for n, _ in D_fresh.named_parameters()]
-        shapes = {k: v.shape for k, v in ck["D"].items()}
-        out["D_opt"] = grow_adam(ck.get("D_opt"), names, shapes, d_fresh, d_scale)
+        out["D"], out["D_opt"] = _grow_network(ck["D"], ck.get("D_opt"), D_fresh)
     else:
         out["D"], out["D_opt"] = None, None
     out["G_config"] = G_cfg
