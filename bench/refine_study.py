@@ -10,10 +10,12 @@ gan`` writes them to ``FITS/<capture>/gan/run/<capture>/maps_latent``, or ``maps
 below, and measures the held-out RMSE of views 7-8 (gamma space, the toolkit's numpy renderer,
 as ``mgan-fit``'s report). Nothing here looks at views 7-8 to choose anything: the ``val-*``
 configurations hold back one of the fitted views and keep the iterate where that view's error
-is lowest. ``--trace`` adds the held-out RMSE every 25 iterations of the same run (for the
-table, not used by any choice), so where the held-out error turns is visible. The clipped
-pixels of the photos are analysed at the latent's maps (``clipped``). The CPU model and ISA are
-printed with the results.
+is lowest, and the ``choose-*`` ones make ``mgan-fit``'s choice (that configuration or the
+plain pixel loss, whichever renders the held-back view 6 better after a third of the
+iterations; then the chosen one on all seven views). ``--trace`` adds the held-out RMSE every
+25 iterations of the same run (for the table, not used by any choice), so where the held-out
+error turns is visible. The clipped pixels of the photos are analysed at the latent's maps
+(``clipped``). The CPU model and ISA are printed with the results.
 """
 
 from __future__ import annotations
@@ -58,6 +60,18 @@ CONFIGS = {
     "prior-1-cover-3-g8": ({"prior_weight": 1.0, "coverage_weight": 3.0, "coverage_groups": 8}, None),
     "prior-1-cover-3-g16": ({"prior_weight": 1.0, "coverage_weight": 3.0, "coverage_groups": 16}, None),
     "prior-1-cover-10-g8": ({"prior_weight": 1.0, "coverage_weight": 10.0, "coverage_groups": 8}, None),
+    # the prior per map (albedo, normal, roughness, specular): the normal freer than the rest
+    "prior-1-cover-3-n0.1": ({"prior_weight": 1.0, "coverage_weight": 3.0,
+                              "prior_map_weights": (1, 0.1, 1, 1)}, None),
+    "prior-1-cover-3-n0": ({"prior_weight": 1.0, "coverage_weight": 3.0,
+                            "prior_map_weights": (1, 0, 1, 1)}, None),
+    "normal-only": ({"prior_weight": 1.0, "prior_map_weights": (100, 0, 100, 100)}, None),
+    # mgan-fit's refinement: the configuration or the plain one, chosen on view 6 held back
+    "choose-prior-1-cover-3": ({"prior_weight": 1.0, "coverage_weight": 3.0}, "choose"),
+    "choose-prior-1-cover-3-n0": ({"prior_weight": 1.0, "coverage_weight": 3.0,
+                                   "prior_map_weights": (1, 0, 1, 1)}, "choose"),
+    "choose-normal-only": ({"prior_weight": 1.0, "prior_map_weights": (100, 0, 100, 100)},
+                           "choose"),
     "val-last": ({}, "last"),
     "val-last-smooth-8": ({"residual_scale": 8}, "last"),
     "val-last-prior-1": ({"prior_weight": 1.0}, "last"),
@@ -131,10 +145,15 @@ def main(argv=None) -> int:
             over, val = CONFIGS[cname]
             cfg = fitting.PixelFitConfig(iterations=args.iters, lr=args.lr, feature_weight=0.0,
                                    clamps=clamps, **over)
-            fit = FIT if val is None else FIT[:-1]
+            fit = FIT if val in (None, "choose") else FIT[:-1]
             views = fitting.Views.from_capture(cap.select(fit))
             t0 = time.perf_counter()
-            if val is None:
+            choice = None
+            if val == "choose":
+                cfg, choice = fitting.choose_refinement(views, start, cfg)
+                r = fitting.fit_pixels(views, cfg, None, start, stage=cname)
+                kept, chosen, trace = r.maps, r.best_iteration, []
+            elif val is None:
                 # the held-out MSE through the run (a second, identical run: the first keeps the
                 # maps of the lowest fitted-view MSE, as mgan-fit does, the second only traces)
                 r = fitting.fit_pixels(views, cfg, None, start, stage=cname)
@@ -151,9 +170,11 @@ def main(argv=None) -> int:
             row[cname] = {"heldout_rmse": m["holdout"]["mean_rmse"],
                           "fitted_rmse": m["fitted"]["mean_rmse"], "kept_iteration": chosen,
                           "seconds": round(time.perf_counter() - t0, 1),
+                          **({"chosen": choice["chosen"]} if choice else {}),
                           # RMSE every few iterations: of the held-out views 7-8 (--trace), or
                           # of the held-back fitted view (val-* configurations)
-                          "trace_views": "held-back view 6" if val else "held-out views 7-8",
+                          "trace_views": "held-back view 6" if val == "last" else
+                          "held-out views 7-8",
                           "trace_rmse": [[i, round(float(np.sqrt(v)), 5)] for i, v in trace]}
             brief = {k: v for k, v in row[cname].items() if not k.startswith("trace")}
             print(json.dumps({"capture": name, cname: brief}), file=sys.stderr, flush=True)

@@ -262,6 +262,36 @@ def test_refinement_controls_prior_smooth_and_validation():
             PixelFitConfig(**bad_kw)
 
 
+def test_the_prior_per_map_frees_only_the_maps_it_is_told():
+    """prior_map_weights (albedo, normal, roughness, specular): with the normal's factor 0 a
+    strong prior holds albedo, roughness and specular at the start and lets the normal move as
+    the plain refinement moves it; the term itself by hand; bad factors are refused."""
+    from mgan_training.fit.pixels import _Regularizer
+    cap = load_capture(EXAMPLE, 32)
+    views = views_of(cap, range(6))
+    off = np.clip(load_maps(EXAMPLE / "maps", 32) + 0.15, -1, 1)
+    base = dict(iterations=40, lr=0.02, feature_weight=0.0)
+    plain = fit_pixels(views, PixelFitConfig(**base), None, off)
+    free_n = fit_pixels(views, PixelFitConfig(**base, prior_weight=100.0,
+                                              prior_map_weights=(1, 0, 1, 1)), None, off)
+    held = fit_pixels(views, PixelFitConfig(**base, prior_weight=100.0), None, off)
+    normal, rest = slice(3, 5), np.r_[0:3, 5:9]
+    moved = {name: (float(np.abs(r.maps[normal] - off[normal]).mean()),
+                    float(np.abs(r.maps[rest] - off[rest]).mean()))
+             for name, r in (("plain", plain), ("free_n", free_n), ("held", held))}
+    assert moved["free_n"][0] > 0.5 * moved["plain"][0] > 0, moved
+    assert moved["free_n"][0] > 3 * moved["held"][0], moved
+    assert moved["free_n"][1] < 0.3 * moved["plain"][1], moved
+    x0 = torch.zeros(1, 9, 4, 4)
+    x = torch.ones(1, 9, 4, 4)
+    cfg = PixelFitConfig(prior_weight=2.0, prior_map_weights=(1, 0, 3, 0.5))
+    reg = _Regularizer(x0, views, cfg)(x, torch.zeros(()))
+    assert float(reg) == pytest.approx(2.0 * (3 * 1 + 2 * 0 + 1 * 3 + 3 * 0.5) / 9)
+    for bad in ((1, 1, 1), (1, -1, 1, 1), (1, float("nan"), 1, 1), (1, 1, 1, "a")):
+        with pytest.raises(MganError, match="prior_map_weights"):
+            PixelFitConfig(prior_map_weights=bad)
+
+
 def test_the_seam_term_of_the_refinement_closes_the_wrap():
     """wrap_steps by hand; and from maps with a step across the wrap, the refinement with
     seam_weight closes it far more than the same refinement without, the rest barely moved."""

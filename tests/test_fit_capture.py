@@ -138,6 +138,10 @@ def test_every_refinement_of_a_tileable_fit_has_the_seam_term_unless_turned_off(
     assert {s.get("seam_weight") for s in plain.stages if "seam_weight" in s} == {0.0}
     with pytest.raises(MganError, match="refine_seam"):
         FitOptions(refine_seam=-1.0)
+    for bad in ((1, 1, 1), (1, float("inf"), 1, 1), (1, -2, 1, 1)):
+        with pytest.raises(MganError, match="refine_prior_maps"):
+            FitOptions(refine_prior_maps=bad)
+    assert FitOptions(refine_prior_maps=[1, 0, 1, 1]).refine_prior_maps == (1.0, 0.0, 1.0, 1.0)
 
 
 def test_callback_can_stop_the_run(files):
@@ -183,12 +187,14 @@ def test_mgan_fit_tileable_records_the_padding(files, tmp_path, capsys):
     out = tmp_path / "tiled"
     args = [paths["capture"], "--model", paths["ckpt"], "--out", out, "--views", "0-5",
             "--holdout", "6,7", "--iters", "6", "--select-iters", "2", "--refine", "4",
-            "--vgg", "none", "--tileable", "--refine-seam", "2", "--quiet"]
+            "--vgg", "none", "--tileable", "--refine-seam", "2", "--quiet",
+            "--refine-prior-maps", "100,0,100,100"]
     code, _, err = run_fit_cli(args, capsys)
     assert code == 0, err
     report = json.loads((out / "synth" / "report.json").read_text())
     assert report["stages"][-1]["stage"] == "tile" and report["seams"]["max"] <= 1.2
     assert report["stages"][1]["seam_weight"] == 2.0             # --refine-seam reaches it
+    assert report["stages"][1]["prior_map_weights"] == [100, 0, 100, 100]   # and the factors
     assert is_wrapped(load_latent(out / "synth" / "latent.npz"))
     # a resume without --tileable is refused, naming it
     code, _, err = run_fit_cli([a for a in args if a != "--tileable"] + ["--resume"], capsys)

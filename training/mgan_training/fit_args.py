@@ -13,6 +13,7 @@ from .fit.config import (
     REFINE_COVERAGE_SIGMA,
     REFINE_COVERAGE_WEIGHT,
     REFINE_ITERATIONS,
+    REFINE_PRIOR_MAPS,
     REFINE_PRIOR_WEIGHT,
     REFINE_SEAM_WEIGHT,
 )
@@ -59,6 +60,11 @@ def build_parser() -> ArgParser:
                    help=f"refinement: weight of the pull toward the latent's maps (default "
                    f"{REFINE_PRIOR_WEIGHT:g}; 0 with --refine-coverage 0: the plain refinement, "
                    f"which on real photos overfits the fitted views)")
+    g.add_argument("--refine-prior-maps", default=",".join(f"{v:g}" for v in REFINE_PRIOR_MAPS),
+                   metavar="A,N,R,S",
+                   help="refinement: that pull's factor per map, albedo, normal, roughness, "
+                   "specular (default 1,1,1,1; 100,0,100,100 with --refine-coverage 0 refines "
+                   "the normal map alone)")
     g.add_argument("--refine-coverage", type=float, default=REFINE_COVERAGE_WEIGHT, metavar="W",
                    help=f"refinement: weight of the pull of roughness and specular albedo, where "
                    f"no fitted photo had a highlight, toward those of the pixels that had one "
@@ -146,6 +152,20 @@ def clamps_of(args) -> Clamps:
     return c
 
 
+def parse_prior_maps(text) -> tuple[float, float, float, float]:
+    """``--refine-prior-maps A,N,R,S``: four finite factors >= 0."""
+    if isinstance(text, tuple):
+        return text
+    try:
+        w = tuple(float(v) for v in str(text).split(","))
+    except ValueError:
+        w = ()
+    if len(w) != 4 or not all(math.isfinite(v) and v >= 0 for v in w):
+        raise MganError(f"--refine-prior-maps: expected four numbers >= 0 (albedo, normal, "
+                        f"roughness, specular) such as 100,0,100,100, found {text!r}")
+    return w
+
+
 def check_args(args) -> None:
     if args.iters < 1:
         raise MganError(f"--iters must be >= 1, found {args.iters}")
@@ -157,6 +177,7 @@ def check_args(args) -> None:
     if args.refine_seam is not None and not (math.isfinite(args.refine_seam)
                                              and args.refine_seam >= 0):
         raise MganError(f"--refine-seam must be a finite number >= 0, found {args.refine_seam}")
+    args.refine_prior_maps = parse_prior_maps(args.refine_prior_maps)
     for name in ("refine_prior", "refine_coverage", "refine_sigma", "coverage"):
         v = getattr(args, name)
         if not (math.isfinite(v) and v >= 0) or (name == "refine_sigma" and v == 0):

@@ -150,6 +150,7 @@ def _options(ctx: _Context, job: _Job) -> FitOptions:
                       strategy=a.strategy, optimizer=a.optimizer, lr=a.lr, init=a.init,
                       select_iterations=a.select_iters, embed_iterations=a.embed_iters,
                       refine=a.refine, refine_prior=a.refine_prior,
+                      refine_prior_maps=a.refine_prior_maps,
                       refine_coverage=a.refine_coverage, refine_select=a.refine_select,
                       refine_sigma=a.refine_sigma, refine_groups=a.refine_groups,
                       refine_seam=a.refine_seam, coverage=a.coverage, out_res=a.out_res,

@@ -183,6 +183,9 @@ class PixelFitConfig:
     seed: int = 0                          # seed of the random start
     # refinement controls (all off by default: the plain per-pixel fit)
     prior_weight: float = 0.0              # weight of mean((maps - start)²): stay near the start
+    prior_map_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+                                           # that prior's factor per map (albedo, normal,
+                                           # roughness, specular): 0 frees a map
     residual_scale: int = 1                # >1: optimize start + upsampled residual this much coarser
     validation_every: int = 10             # with validation views: their pixel MSE every N iterations
     patience: int = 0                      # with validation views: stop after N iterations without
@@ -202,6 +205,12 @@ class PixelFitConfig:
         if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0):
             raise MganError(f"PixelFitConfig.prior_weight must be a finite number >= 0, found "
                             f"{self.prior_weight!r}")
+        w = tuple(self.prior_map_weights)
+        if len(w) != 4 or not all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0
+                                  for v in w):
+            raise MganError(f"PixelFitConfig.prior_map_weights must be four finite numbers >= 0 "
+                            f"(albedo, normal, roughness, specular), found {self.prior_map_weights!r}")
+        object.__setattr__(self, "prior_map_weights", tuple(float(v) for v in w))
         _check_coverage("PixelFitConfig", self.coverage_weight, self.coverage_sigma)
         if not (math.isfinite(self.seam_weight) and self.seam_weight >= 0):
             raise MganError(f"PixelFitConfig.seam_weight must be a finite number >= 0, found "
@@ -225,6 +234,8 @@ class PixelFitConfig:
 # makes the held-out views worse (models/default/README.md, "Real captures").
 REFINE_ITERATIONS = 300
 REFINE_PRIOR_WEIGHT = 1.0
+REFINE_PRIOR_MAPS = (1.0, 1.0, 1.0, 1.0)  # that weight's factor per map: albedo, normal,
+                                          # roughness, specular
 REFINE_COVERAGE_WEIGHT = 3.0
 REFINE_COVERAGE_SIGMA = 0.1
 REFINE_COVERAGE_GROUPS = 0  # 0: one coverage-weighted mean for the whole sample
@@ -240,12 +251,13 @@ def refine_config(iterations: int = REFINE_ITERATIONS, clamps: Clamps = PAPER_CL
                   coverage_weight: float = REFINE_COVERAGE_WEIGHT,
                   coverage_sigma: float = REFINE_COVERAGE_SIGMA,
                   coverage_groups: int = REFINE_COVERAGE_GROUPS, seam_weight: float = 0.0,
+                  prior_map_weights: tuple[float, float, float, float] = REFINE_PRIOR_MAPS,
                   seed: int = 0) -> PixelFitConfig:
     """The :class:`PixelFitConfig` of the post-refinement (pixel loss only, see above)."""
     return PixelFitConfig(iterations=iterations, lr=REFINE_LR, feature_weight=0.0, clamps=clamps,
                           prior_weight=prior_weight, coverage_weight=coverage_weight,
                           coverage_sigma=coverage_sigma, coverage_groups=coverage_groups,
-                          seam_weight=seam_weight, seed=seed)
+                          seam_weight=seam_weight, prior_map_weights=prior_map_weights, seed=seed)
 
 
 @dataclass

@@ -42,6 +42,7 @@ from .config import (
     REFINE_COVERAGE_SIGMA,
     REFINE_COVERAGE_WEIGHT,
     REFINE_ITERATIONS,
+    REFINE_PRIOR_MAPS,
     REFINE_PRIOR_WEIGHT,
     REFINE_SEAM_WEIGHT,
     EmbedConfig,
@@ -86,6 +87,9 @@ class FitOptions:
     refine: int | None = None              # post-refinement iterations (None: REFINE_ITERATIONS
                                            # after a latent fit, 0 after a per-pixel fit)
     refine_prior: float = REFINE_PRIOR_WEIGHT      # refinement: pull toward the latent's maps
+    refine_prior_maps: tuple[float, float, float, float] = REFINE_PRIOR_MAPS
+                                           # that pull's factor per map (albedo, normal,
+                                           # roughness, specular; 0 frees a map)
     refine_coverage: float = REFINE_COVERAGE_WEIGHT  # refinement: highlight-coverage prior
     refine_select: bool = True             # refinement: choose those weights or none by the
                                            # last fitted view held back (needs 3 fitted views)
@@ -131,6 +135,12 @@ class FitOptions:
             _at_least(name, getattr(self, name), low)
         if self.refine is not None:
             _at_least("refine", self.refine, 0)
+        w = tuple(self.refine_prior_maps)
+        if len(w) != 4 or not all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0
+                                  for v in w):
+            raise MganError(f"FitOptions.refine_prior_maps must be four finite numbers >= 0 "
+                            f"(albedo, normal, roughness, specular), found {self.refine_prior_maps!r}")
+        object.__setattr__(self, "refine_prior_maps", tuple(float(v) for v in w))
         if self.refine_seam is not None and not (math.isfinite(self.refine_seam)
                                                  and self.refine_seam >= 0):
             raise MganError(f"FitOptions.refine_seam must be None or a finite number >= 0, found "
@@ -536,6 +546,7 @@ def _refine_stages(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
                               "pixel_mse_before": image_loss(start, v_r, opts.clamps),
                               "pixel_mse_after": rr.best_loss, "status": rr.status,
                               "prior_weight": r_cfg.prior_weight,
+                              "prior_map_weights": list(r_cfg.prior_map_weights),
                               "coverage_weight": r_cfg.coverage_weight,
                               "coverage_sigma": r_cfg.coverage_sigma,
                               "coverage_groups": r_cfg.coverage_groups,
@@ -587,7 +598,8 @@ def _refine_config(run: _Run, name: str, iters: int, views: Views,
                               seam_weight=seam, seed=opts.seed), None
     cfg = refine_config(iters, opts.clamps, prior_weight=opts.refine_prior,
                         coverage_weight=opts.refine_coverage, coverage_sigma=opts.refine_sigma,
-                        coverage_groups=opts.refine_groups, seam_weight=seam, seed=opts.seed)
+                        coverage_groups=opts.refine_groups, seam_weight=seam,
+                        prior_map_weights=opts.refine_prior_maps, seed=opts.seed)
     if not (opts.refine_select and len(views) >= 3 and (cfg.prior_weight or cfg.coverage_weight)):
         return cfg, None
     log.info("%s: choosing the refinement (regularized or plain, the last fitted view held "

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from mgan_runtime.errors import MganError
-from mgan_runtime.maps import check_maps
+from mgan_runtime.maps import ALBEDO, NORMAL, ROUGHNESS, SPECULAR, check_maps
 
 from .config import REFINE_SELECT_DIVISOR, Callback, PixelFitConfig, PixelFitResult, Views
 from .engine import aborted, float_tensor
@@ -215,6 +215,11 @@ class _Regularizer:
     def __init__(self, x0: torch.Tensor, views: Views, cfg: PixelFitConfig):
         self.x0 = x0
         self.prior_w = float(cfg.prior_weight)
+        # per channel: each map's factor (mgan_runtime.maps layout), mean over the 9 channels
+        w = torch.empty(9, dtype=x0.dtype, device=x0.device)
+        for sl, factor in zip((ALBEDO, NORMAL, ROUGHNESS, SPECULAR), cfg.prior_map_weights):
+            w[sl] = factor
+        self.prior_channels = None if bool((w == 1).all()) else w.reshape(1, 9, 1, 1)
         self.cover_w = float(cfg.coverage_weight)
         self.coverage = highlight_coverage(views, cfg.coverage_sigma) if self.cover_w > 0 else None
         self.groups = albedo_groups(x0, cfg.coverage_groups, cfg.seed) \
@@ -224,7 +229,10 @@ class _Regularizer:
     def __call__(self, maps: torch.Tensor, pixel: torch.Tensor) -> torch.Tensor:
         reg = torch.zeros_like(pixel)
         if self.prior_w > 0:
-            reg = reg + self.prior_w * (maps - self.x0).square().mean()
+            d2 = (maps - self.x0).square()
+            if self.prior_channels is not None:
+                d2 = d2 * self.prior_channels
+            reg = reg + self.prior_w * d2.mean()
         if self.coverage is not None:
             reg = reg + self.cover_w * coverage_prior(maps, self.coverage, self.groups)
         if self.seam_w > 0:
