@@ -16,6 +16,7 @@ from .fit.config import (
     REFINE_PRIOR_MAPS,
     REFINE_PRIOR_WEIGHT,
     REFINE_SEAM_WEIGHT,
+    map_factors,
 )
 from .fit.inputs import DEFAULT_MODEL
 
@@ -159,11 +160,8 @@ def parse_prior_maps(text) -> tuple[float, float, float, float]:
     try:
         w = tuple(float(v) for v in str(text).split(","))
     except ValueError:
-        w = ()
-    if len(w) != 4 or not all(math.isfinite(v) and v >= 0 for v in w):
-        raise MganError(f"--refine-prior-maps: expected four numbers >= 0 (albedo, normal, "
-                        f"roughness, specular) such as 100,0,100,100, found {text!r}")
-    return w
+        w = text
+    return map_factors("--refine-prior-maps", w)
 
 
 def check_args(args) -> None:

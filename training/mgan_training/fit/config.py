@@ -63,6 +63,17 @@ def _check_loss_weights(where: str, pixel: float, feature: float | None) -> None
                         f"optimize")
 
 
+def map_factors(what: str, value) -> tuple[float, float, float, float]:
+    """``value`` as four finite factors >= 0, one per map (albedo, normal, roughness,
+    specular), or :class:`MganError` naming ``what``."""
+    w = tuple(value) if isinstance(value, (tuple, list)) else ()
+    if len(w) != 4 or not all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0
+                              for v in w):
+        raise MganError(f"{what} must be four finite numbers >= 0 (albedo, normal, roughness, "
+                        f"specular), such as 100,0,100,100; found {value!r}")
+    return tuple(float(v) for v in w)
+
+
 def _check_coverage(where: str, weight: float, sigma: float) -> None:
     if not (math.isfinite(weight) and weight >= 0):
         raise MganError(f"{where}.coverage_weight must be a finite number >= 0, found {weight!r}")
@@ -205,12 +216,8 @@ class PixelFitConfig:
         if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0):
             raise MganError(f"PixelFitConfig.prior_weight must be a finite number >= 0, found "
                             f"{self.prior_weight!r}")
-        w = tuple(self.prior_map_weights)
-        if len(w) != 4 or not all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0
-                                  for v in w):
-            raise MganError(f"PixelFitConfig.prior_map_weights must be four finite numbers >= 0 "
-                            f"(albedo, normal, roughness, specular), found {self.prior_map_weights!r}")
-        object.__setattr__(self, "prior_map_weights", tuple(float(v) for v in w))
+        object.__setattr__(self, "prior_map_weights", map_factors(
+            "PixelFitConfig.prior_map_weights", self.prior_map_weights))
         _check_coverage("PixelFitConfig", self.coverage_weight, self.coverage_sigma)
         if not (math.isfinite(self.seam_weight) and self.seam_weight >= 0):
             raise MganError(f"PixelFitConfig.seam_weight must be a finite number >= 0, found "

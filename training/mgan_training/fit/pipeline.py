@@ -50,6 +50,7 @@ from .config import (
     FitState,
     PixelFitConfig,
     Views,
+    map_factors,
     refine_config,
 )
 from .embed import embed_maps
@@ -135,12 +136,8 @@ class FitOptions:
             _at_least(name, getattr(self, name), low)
         if self.refine is not None:
             _at_least("refine", self.refine, 0)
-        w = tuple(self.refine_prior_maps)
-        if len(w) != 4 or not all(isinstance(v, (int, float)) and math.isfinite(v) and v >= 0
-                                  for v in w):
-            raise MganError(f"FitOptions.refine_prior_maps must be four finite numbers >= 0 "
-                            f"(albedo, normal, roughness, specular), found {self.refine_prior_maps!r}")
-        object.__setattr__(self, "refine_prior_maps", tuple(float(v) for v in w))
+        object.__setattr__(self, "refine_prior_maps", map_factors(
+            "FitOptions.refine_prior_maps", self.refine_prior_maps))
         if self.refine_seam is not None and not (math.isfinite(self.refine_seam)
                                                  and self.refine_seam >= 0):
             raise MganError(f"FitOptions.refine_seam must be None or a finite number >= 0, found "
