@@ -266,7 +266,7 @@ def test_the_prior_per_map_frees_only_the_maps_it_is_told():
     """prior_map_weights (albedo, normal, roughness, specular): with the normal's factor 0 a
     strong prior holds albedo, roughness and specular at the start and lets the normal move as
     the plain refinement moves it; the term itself by hand; bad factors are refused."""
-    from mgan_training.fit.pixels import _Regularizer
+    from mgan_training.fit.pixels import map_prior
     cap = load_capture(EXAMPLE, 32)
     views = views_of(cap, range(6))
     off = np.clip(load_maps(EXAMPLE / "maps", 32) + 0.15, -1, 1)
@@ -284,9 +284,8 @@ def test_the_prior_per_map_frees_only_the_maps_it_is_told():
     assert moved["free_n"][1] < 0.3 * moved["plain"][1], moved
     x0 = torch.zeros(1, 9, 4, 4)
     x = torch.ones(1, 9, 4, 4)
-    cfg = PixelFitConfig(prior_weight=2.0, prior_map_weights=(1, 0, 3, 0.5))
-    reg = _Regularizer(x0, views, cfg)(x, torch.zeros(()))
-    assert float(reg) == pytest.approx(2.0 * (3 * 1 + 2 * 0 + 1 * 3 + 3 * 0.5) / 9)
+    assert float(map_prior(x, x0, (1, 0, 3, 0.5))) == pytest.approx((3 * 1 + 2 * 0 + 1 * 3 + 3 * 0.5) / 9)
+    assert float(map_prior(2 * x, x0)) == pytest.approx(4.0)
     for bad in ((1, 1, 1), (1, -1, 1, 1), (1, float("nan"), 1, 1), (1, 1, 1, "a")):
         with pytest.raises(MganError, match="prior_map_weights"):
             PixelFitConfig(prior_map_weights=bad)

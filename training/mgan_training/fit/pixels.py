@@ -208,18 +208,14 @@ class _MapVariable:
 
 
 class _Regularizer:
-    """The refinement's own terms: ``prior_weight`` times the mean squared change from the
-    start, plus ``coverage_weight`` times :func:`coverage_prior` (per albedo group with
+    """The refinement's own terms: ``prior_weight`` times :func:`map_prior` (the mean squared
+    change from the start, per map's factor), plus ``coverage_weight`` times :func:`coverage_prior` (per albedo group with
     ``coverage_groups`` > 1), plus ``seam_weight`` times :func:`wrap_steps`."""
 
     def __init__(self, x0: torch.Tensor, views: Views, cfg: PixelFitConfig):
         self.x0 = x0
         self.prior_w = float(cfg.prior_weight)
-        # per channel: each map's factor (mgan_runtime.maps layout), mean over the 9 channels
-        w = torch.empty(9, dtype=x0.dtype, device=x0.device)
-        for sl, factor in zip((ALBEDO, NORMAL, ROUGHNESS, SPECULAR), cfg.prior_map_weights):
-            w[sl] = factor
-        self.prior_channels = None if bool((w == 1).all()) else w.reshape(1, 9, 1, 1)
+        self.prior_maps = cfg.prior_map_weights
         self.cover_w = float(cfg.coverage_weight)
         self.coverage = highlight_coverage(views, cfg.coverage_sigma) if self.cover_w > 0 else None
         self.groups = albedo_groups(x0, cfg.coverage_groups, cfg.seed) \
@@ -229,15 +225,26 @@ class _Regularizer:
     def __call__(self, maps: torch.Tensor, pixel: torch.Tensor) -> torch.Tensor:
         reg = torch.zeros_like(pixel)
         if self.prior_w > 0:
-            d2 = (maps - self.x0).square()
-            if self.prior_channels is not None:
-                d2 = d2 * self.prior_channels
-            reg = reg + self.prior_w * d2.mean()
+            reg = reg + self.prior_w * map_prior(maps, self.x0, self.prior_maps)
         if self.coverage is not None:
             reg = reg + self.cover_w * coverage_prior(maps, self.coverage, self.groups)
         if self.seam_w > 0:
             reg = reg + self.seam_w * wrap_steps(maps)
         return reg
+
+
+def map_prior(maps: torch.Tensor, start: torch.Tensor,
+              factors: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)) -> torch.Tensor:
+    """The refinement's pull toward ``start``: the mean over the 9 channels and the pixels of
+    the squared change, each channel times its map's factor (albedo, normal, roughness,
+    specular)."""
+    d2 = (maps - start).square()
+    if any(f != 1.0 for f in factors):
+        w = torch.empty(9, dtype=maps.dtype, device=maps.device)
+        for sl, factor in zip((ALBEDO, NORMAL, ROUGHNESS, SPECULAR), factors):
+            w[sl] = factor
+        d2 = d2 * w.reshape(1, 9, 1, 1)
+    return d2.mean()
 
 
 def wrap_steps(maps: torch.Tensor) -> torch.Tensor:
