@@ -209,8 +209,9 @@ class _MapVariable:
 
 class _Regularizer:
     """The refinement's own terms: ``prior_weight`` times :func:`map_prior` (the mean squared
-    change from the start, per map's factor), plus ``coverage_weight`` times :func:`coverage_prior` (per albedo group with
-    ``coverage_groups`` > 1), plus ``seam_weight`` times :func:`wrap_steps`."""
+    change from the start, per map's factor), plus ``coverage_weight`` times
+    :func:`coverage_prior` (per albedo group with ``coverage_groups`` > 1), plus
+    ``seam_weight`` times :func:`wrap_steps`."""
 
     def __init__(self, x0: torch.Tensor, views: Views, cfg: PixelFitConfig):
         self.x0 = x0
