@@ -155,8 +155,6 @@ def clamps_of(args) -> Clamps:
 
 def parse_prior_maps(text) -> tuple[float, float, float, float]:
     """``--refine-prior-maps A,N,R,S``: four finite factors >= 0."""
-    if isinstance(text, tuple):
-        return text
     try:
         w = tuple(float(v) for v in str(text).split(","))
     except ValueError:
