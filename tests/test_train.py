@@ -581,3 +581,16 @@ def test_growing_refuses_a_narrower_or_another_network_and_writes_nothing(tmp_pa
     err = capsys.readouterr().err.strip()
     assert err.startswith("python -m mgan_training.widen_cli: error:") and "\n" not in err
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_flush_denormals_makes_subnormal_floats_zero_in_the_process():
+    # a subprocess: the switch is process-wide and would stay on in this test process
+    code = ("import json, torch; from mgan_training.device import flush_denormals; "
+            "x = torch.tensor([1e-40, 1e-30]); before = (x * 1.0).tolist(); "
+            "ok = flush_denormals(); print(json.dumps([ok, before, (x * 1.0).tolist()]))")
+    ok, before, after = json.loads(subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
+    if not ok:
+        pytest.skip("this CPU cannot flush subnormal floats (torch.set_flush_denormal)")
+    assert before[0] > 0 and after[0] == 0.0       # the subnormal 1e-40 is gone
+    assert after[1] == before[1] > 0               # a normal float stays

@@ -23,6 +23,22 @@ log = logging.getLogger(__name__)
 PRECISIONS = ("fp32", "bf16")
 
 
+def flush_denormals() -> bool:
+    """Have this process's CPU kernels treat subnormal floats as zero (FTZ and DAZ).
+
+    Optimizing a trained generator's latent toward constant maps drives its noise and
+    gradients into the subnormal range, where x86 arithmetic takes a slow path: the 200
+    embedding steps of a training snapshot's initial latents took 20 minutes on one AVX2 core
+    without this and a minute with it (docs/benchmarks.md). Values below 1.2e-38 become 0,
+    far below anything these networks resolve. A process-wide switch, so the commands that
+    train or embed call it once at the start.
+
+    Returns:
+        whether the CPU supports it.
+    """
+    return bool(torch.set_flush_denormal(True))
+
+
 def resolve_device(device: str = "auto") -> torch.device:
     """``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"`` or ``"cuda:N"``."""
     if device == "auto":

@@ -22,6 +22,7 @@ from mgan_runtime.cliutil import ArgParser, parse_cli, run_cli, setup_logging
 from mgan_runtime.errors import MganError
 
 from .checkpoint import generator_from_checkpoint, load_checkpoint, write_checkpoint
+from .device import flush_denormals
 from .latents import compute_initial_latents
 
 PROG = "python -m mgan_training.finish_cli"
@@ -69,6 +70,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     def body() -> int:
         setup_logging(0, args.quiet)
+        flush_denormals()
         res = finish(Path(args.snapshot), Path(args.out), args.steps, args.force)
         if not args.quiet:
             print(f"{PROG}: {args.out}: initial latents {', '.join(res['latents'])} "

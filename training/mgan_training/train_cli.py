@@ -46,7 +46,7 @@ from mgan_runtime.outputs import begin_incomplete, check_target, files_under, fi
 from mgan_runtime.sysinfo import retain_freed_memory
 
 from .checkpoint import load_checkpoint
-from .device import PRECISIONS
+from .device import PRECISIONS, flush_denormals
 from .networks import PADDINGS, DiscriminatorConfig, GeneratorConfig
 from .train import CONFIGS, TrainConfig, Trainer, dataset_name, init_distributed, open_dataset
 
@@ -311,6 +311,7 @@ def train_command(args: argparse.Namespace) -> int:
         raise MganError(f"--workers: expected an integer >= 0, found {args.workers}")
     setup_logging(args.verbose, args.quiet)
     log.info("allocator: %s", retain_freed_memory())   # reuse freed activations, no page faults
+    log.info("subnormal floats flushed to zero: %s", flush_denormals())
     setup = resolve_setup(args)
     T = setup.T
 
