@@ -3,7 +3,7 @@ fitting and against the authors' own maps, with the prior's capacity for each; p
 writes a Markdown table.
 
     python bench/fit_real.py [--captures all|quick|NAME,...] [--methods gan,none,authors,embed]
-                             [--jobs 2] [--out DIR] [--results DIR] [--iters 2000]
+                             [--jobs 2] [--out DIR] [--results DIR] [--iters N]
                              [--embed-iters 300] [--model PATH] [--redo] [--stored]
                              [-- EXTRA mgan-fit FLAGS]
 
@@ -141,8 +141,10 @@ def fit_cmd(capture: Path, method: str, out: Path, args, extra) -> list[str]:
     if method == "embed":
         cmd += ["--embed", str(capture / AUTHORS_MAPS), "--embed-iters", str(args.embed_iters)]
     else:
+        from mgan_training.fit import LATENT_ITERATIONS, PIXEL_ITERATIONS
+        iters = args.iters or (PIXEL_ITERATIONS if method == "none" else LATENT_ITERATIONS)
         cmd += [str(capture), "--views", FIT_VIEWS, "--holdout", HOLDOUT,
-                "--iters", str(args.iters)] + (["--prior", "none"] if method == "none" else [])
+                "--iters", str(iters)] + (["--prior", "none"] if method == "none" else [])
     cmd += ["--out", str(out), "--threads", "1", "-q", "--force"]
     cmd += ["--model", args.model] if args.model else []
     return cmd + (list(extra) if method != "embed" else [])
@@ -339,7 +341,9 @@ def main(argv=None) -> int:
                    help="the fits' folders (maps, renders, logs)")
     p.add_argument("--results", default=str(REPO / "bench" / "results" / "fit_real"),
                    help="the figures of each (capture, method) and table.md")
-    p.add_argument("--iters", type=int, default=2000)
+    p.add_argument("--iters", type=int, default=None,
+                   help="mgan-fit --iters (default: mgan-fit's own, 300 for gan, 2000 for none; "
+                   "always passed, so that a stored result says what it ran)")
     p.add_argument("--embed-iters", type=int, default=300)
     p.add_argument("--model", help="mgan-fit --model (default: the default model)")
     p.add_argument("--redo", action="store_true", help="run again what RESULTS already has")

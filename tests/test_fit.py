@@ -29,6 +29,7 @@ from mgan_training.fit import (
     image_loss,
     layer_weights_of,
     mean_latent,
+    noise_regularization,
     phase_of,
     pixel_start,
     select_refinement,
@@ -356,6 +357,42 @@ def test_abort_flag_and_resume_state(gen, target):
     with pytest.raises(MganError, match="lr"):
         fit_latent(gen, views, FitConfig(iterations=14, latent_steps=3, noise_steps=3, lr=0.1),
                      None, resume=r.state)
+
+
+def test_noise_regularization_tells_structured_noise_from_white_noise():
+    """loss.noise_regularization: white noise of every shape scores near 0 (about 1/pixels per
+    term), the same amplitude drawn as smooth blobs many times more; its gradient reaches every
+    map, and it is per row."""
+    g = torch.Generator().manual_seed(0)
+    sizes = (4, 8, 16, 32, 64, 128, 256)
+    white = [torch.randn(2, 1, s, s, generator=g) for s in sizes]
+    blobs = [torch.nn.functional.interpolate(torch.randn(2, 1, max(s // 8, 1), max(s // 8, 1),
+                                                         generator=g), size=(s, s),
+                                             mode="bilinear", align_corners=False)
+             for s in sizes]
+    blobs = [b / b.std() for b in blobs]                       # the same amplitude as white
+    w, b = noise_regularization(white), noise_regularization(blobs)
+    assert w.shape == b.shape == (2,)
+    assert (w < 0.25).all() and (b > 20 * w).all(), (w, b)
+    x = [n.clone().requires_grad_(True) for n in blobs]
+    noise_regularization(x).sum().backward()
+    assert all(float(n.grad.abs().sum()) > 0 for n in x)
+    one = noise_regularization([n[1:] for n in blobs])
+    torch.testing.assert_close(one, b[1:])
+
+
+def test_latent_fit_noise_regularization(gen, target):
+    """FitConfig.noise_weight adds loss.noise_regularization of the noise inputs to the latent
+    objective: a strong one leaves the fitted noise less structured; bad weights are refused."""
+    _, cap, _ = target
+    views = views_of(cap, range(3))
+    base = dict(iterations=24, strategy=2, init="mean")
+    runs = [fit_latent(gen, views, FitConfig(**base, noise_weight=w), None) for w in (0.0, 1e3)]
+    reg = [float(noise_regularization(r.latent.noise)) for r in runs]
+    assert reg[0] > 0 and reg[1] < 0.5 * reg[0], reg
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(MganError, match="noise_weight"):
+            FitConfig(noise_weight=bad)
 
 
 def test_latent_fit_coverage_prior(gen, target):

@@ -147,7 +147,7 @@ def test_cli_refine_defaults_and_bad_values(files, tmp_path, capsys):
     assert stages["fixed"] == stages["default"]
     assert rep_default_seam == 0.0                             # no seam term without --tileable
     for bad in (["--refine-sigma", "0"], ["--refine-prior", "-1"], ["--refine-coverage", "nan"],
-                ["--refine-seam", "-1"], ["--refine-prior-maps", "1,0,1"],
+                ["--refine-seam", "-1"], ["--noise-reg", "-1"], ["--refine-prior-maps", "1,0,1"],
                 ["--refine-prior-maps", "1,-1,1,1"], ["--refine-prior-maps", "a,b,c,d"]):
         code, _, err = run_fit_cli(base + ["--out", tmp_path / "bad"] + bad, capsys)
         assert code == 2 and bad[0] in err and len(err.strip().splitlines()) == 1, err

@@ -118,6 +118,10 @@ def test_the_result_key_is_the_same_on_every_machine_and_changes_with_the_model(
     assert bench.result_key(cap, None, "x") == "authors captures/real38/cards-red"
     none = bench.fit_cmd(cap, "none", tmp_path / "n", Args, [])
     assert "model-file-sha256" not in bench.result_key(cap, none, None)
+    # without --iters, each method's mgan-fit default, named in the command all the same
+    Args.iters = None
+    assert "--iters 300 " in " ".join(bench.fit_cmd(cap, "gan", tmp_path / "g", Args, []))
+    assert "--iters 2000 --prior none" in " ".join(bench.fit_cmd(cap, "none", tmp_path / "n", Args, []))
     # one file per key: a variant never replaces the default pipeline's figures
     paths = {bench.result_path(tmp_path, cap, "gan", k) for k in (key, key + " --tileable")}
     assert len(paths) == 2
@@ -129,3 +133,26 @@ def test_the_model_digest_is_that_of_the_resolved_file(bench, tmp_path):
     f.write_bytes(b"weights")
     assert bench.model_sha256(str(f)) == hashlib.sha256(b"weights").hexdigest()
     assert bench.model_sha256(str(tmp_path)) == bench.model_sha256(str(f))   # a folder: its .pt
+
+
+def test_the_trace_renders_the_current_latent_every_few_iterations(tmp_path):
+    """bench/fit_trace.py on a synthetic capture: one row every ``--every`` iterations after the
+    two starts' warm-up, with the fitted, validation and held-out RMSE, and the lowest of each."""
+    spec = importlib.util.spec_from_file_location("fit_trace", REPO / "bench" / "fit_trace.py")
+    trace = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(trace)
+    from helpers_fit import fit_files, known_target, small_generator
+    G = small_generator()
+    _, cap, _ = known_target(G)
+    files = fit_files(G, cap, tmp_path)
+
+    class Args:
+        views, validation, holdout, iters, every, model = "0-5", "6", "7,8", 16, 4, str(files["ckpt"])
+    res = trace.trace_capture(files["capture"], G, Args, trace.parse_extra(["select_iterations=6"]))
+    its = [r["iteration"] for r in res["trace"]]
+    assert its == [8, 12, 16]                          # the warm-up (6 iterations) has two rows
+    assert res["views"] == [0, 1, 2, 3, 4, 5] and res["validation"] == [6]
+    assert all(set(r) == {"iteration", "fitted", "holdout", "validation"} for r in res["trace"])
+    assert res["trace"][-1]["fitted"] < res["trace"][0]["fitted"] * 1.5
+    assert res["lowest_holdout_at"]["holdout"] == min(r["holdout"] for r in res["trace"])
+    assert trace.parse_extra(["noise_reg=1e-4", "strategy=1"]) == {"noise_reg": 1e-4, "strategy": 1}

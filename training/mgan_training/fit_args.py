@@ -9,6 +9,8 @@ from mgan_runtime.errors import MganError
 from mgan_runtime.maps import CLAMP_PRESETS, Clamps
 
 from .fit.config import (
+    LATENT_ITERATIONS,
+    PIXEL_ITERATIONS,
     REFINE_COVERAGE_GROUPS,
     REFINE_COVERAGE_SIGMA,
     REFINE_COVERAGE_WEIGHT,
@@ -38,7 +40,9 @@ def build_parser() -> ArgParser:
     g = p.add_argument_group("optimization")
     g.add_argument("--prior", choices=("gan", "none"), default="gan",
                    help="gan: optimize the latent (default); none: the maps per pixel")
-    g.add_argument("--iters", type=int, default=2000, help="iterations (default 2000)")
+    g.add_argument("--iters", type=int, help=f"iterations (default {LATENT_ITERATIONS} of the "
+                   f"latent fit; {PIXEL_ITERATIONS} with --prior none; the paper's latent fit: "
+                   f"2000)")
     g.add_argument("--strategy", type=int, choices=(1, 2, 3), default=3,
                    help="1: W+ only; 2: W+ and noise jointly; 3: alternate 10/10 (default)")
     g.add_argument("--optimizer", choices=("adam", "sign"), default="adam",
@@ -88,6 +92,12 @@ def build_parser() -> ArgParser:
     g.add_argument("--coverage", type=float, default=0.0, metavar="W",
                    help="latent fit: weight of the same highlight-coverage prior on the "
                    "generator's maps (default 0: off)")
+    g.add_argument("--noise-reg", type=float, default=0.0, metavar="W",
+                   help="latent fit: weight of the noise inputs' regularization (StyleGAN2's "
+                   "projector: their correlation between neighbouring pixels at every scale), "
+                   "which keeps the noise from drawing shapes that only the fitted views "
+                   "explain (default 0: off; 1e-4 left the held-out error of three real "
+                   "captures unchanged at 300 iterations, docs/benchmarks.md)")
     g.add_argument("--out-res", type=int, choices=(512, 1024),
                    help="continue per-pixel refinement at 512 (and 1024) from upsampled maps")
     g.add_argument("--out-res-iters", type=int, default=20,
@@ -163,6 +173,8 @@ def parse_prior_maps(text) -> tuple[float, float, float, float]:
 
 
 def check_args(args) -> None:
+    if args.iters is None:
+        args.iters = LATENT_ITERATIONS if args.prior == "gan" else PIXEL_ITERATIONS
     if args.iters < 1:
         raise MganError(f"--iters must be >= 1, found {args.iters}")
     if args.refine is None:
@@ -174,7 +186,8 @@ def check_args(args) -> None:
                                              and args.refine_seam >= 0):
         raise MganError(f"--refine-seam must be a finite number >= 0, found {args.refine_seam}")
     args.refine_prior_maps = parse_prior_maps(args.refine_prior_maps)
-    for name in ("refine_prior", "refine_coverage", "refine_sigma", "coverage"):
+    for name in ("refine_prior", "refine_coverage", "refine_sigma", "coverage",
+                 "noise_reg"):
         v = getattr(args, name)
         if not (math.isfinite(v) and v >= 0) or (name == "refine_sigma" and v == 0):
             raise MganError(f"--{name.replace('_', '-')} must be a finite number "

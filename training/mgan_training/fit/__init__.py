@@ -91,8 +91,10 @@ from ..device import (  # noqa: F401
 from ..latents import LatentCode, low_roughness_maps, mean_latent, mean_w  # noqa: F401
 from .config import (  # noqa: F401
     INITS,
+    LATENT_ITERATIONS,
     LATENT_SPACES,
     OPTIMIZERS,
+    PIXEL_ITERATIONS,
     REFINE_COVERAGE_GROUPS,
     REFINE_COVERAGE_SIGMA,
     REFINE_COVERAGE_WEIGHT,
@@ -135,6 +137,7 @@ from .loss import (  # noqa: F401
     image_loss,
     map_images,
     map_rmse,
+    noise_regularization,
     render_views,
     squared_distance,
     upsample_maps,

@@ -105,6 +105,8 @@ class FitConfig:
     coverage_weight: float = 0.0           # weight of loss.coverage_prior on the generator's maps
                                            # (0: off, the paper's objective)
     coverage_sigma: float = 0.1            # half-vector angle (radians) of loss.highlight_coverage
+    noise_weight: float = 0.0              # weight of loss.noise_regularization of the noise
+                                           # inputs (0: off, the paper's objective)
     latent_layer_weights: tuple[float, ...] = (1 / 14, 1 / 14, 4 / 14, 8 / 14)  # W+ phase
     noise_layer_weights: tuple[float, ...] = (8 / 19, 8 / 19, 2 / 19, 1 / 19)   # noise phase
     joint_layer_weights: tuple[float, ...] = (0.125, 0.125, 0.125, 0.125)      # strategy 2
@@ -136,6 +138,9 @@ class FitConfig:
         _check_loss_weights("FitConfig", self.pixel_weight, self.feature_weight)
         _positive_int("FitConfig.feature_views", self.feature_views, 0)
         _check_coverage("FitConfig", self.coverage_weight, self.coverage_sigma)
+        if not (math.isfinite(self.noise_weight) and self.noise_weight >= 0):
+            raise MganError(f"FitConfig.noise_weight must be a finite number >= 0, found "
+                            f"{self.noise_weight!r}")
         for name in ("latent_layer_weights", "noise_layer_weights", "joint_layer_weights"):
             _check_layer_weights(f"FitConfig.{name}", getattr(self, name))
         _check_common(self, "FitConfig")
@@ -233,6 +238,14 @@ class PixelFitConfig:
         _check_layer_weights("PixelFitConfig.layer_weights", self.layer_weights)
         _check_common(self, "PixelFitConfig")
 
+
+# The iterations of mgan-fit's latent fit (the two starts' warm-up included) and of its
+# per-pixel fit (``--prior none``). The paper's latent fit runs 2000; on the real-capture
+# benchmark (bench/fit_real.py, bench/fit_trace.py) the held-out error of the views a fit does not
+# see is lowest after a few hundred and rises after, as the latent draws what only the fitted
+# views show (docs/benchmarks.md, "The latent fit's iterations").
+LATENT_ITERATIONS = 300
+PIXEL_ITERATIONS = 2000
 
 # The post-refinement of mgan-fit (``--refine``, on by default after a latent fit): pixel loss,
 # pulled toward the latent's maps and, where no fitted photo had a highlight, toward the

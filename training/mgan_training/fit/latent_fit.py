@@ -31,7 +31,7 @@ from .engine import (
     rows_from_state,
     synthesize,
 )
-from .loss import FitLoss, coverage_prior, highlight_coverage, render_views
+from .loss import FitLoss, coverage_prior, highlight_coverage, noise_regularization, render_views
 from .optim import choose_start, layer_weights_of
 
 log = logging.getLogger(__name__)
@@ -199,6 +199,8 @@ def _objective(G: nn.Module, views: Views, cfg: FitConfig, extractor: nn.Module 
         if coverage is not None:
             total = total + cfg.coverage_weight * coverage_prior(clamp_maps(maps, cfg.clamps),
                                                                  coverage)
+        if cfg.noise_weight > 0:
+            total = total + cfg.noise_weight * noise_regularization(noise)
         return total, pixel, feature
 
     return objective

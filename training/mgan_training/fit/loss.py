@@ -362,6 +362,31 @@ def coverage_prior(maps: torch.Tensor, coverage: torch.Tensor,
 GROUP_PSEUDO_PIXELS = 16.0
 
 
+def noise_regularization(noise: Sequence[torch.Tensor], smallest: int = 8) -> torch.Tensor:
+    """``[S]`` (or ``[1]``): how far the noise inputs are from spatially uncorrelated noise,
+    the term of StyleGAN2's projector. For every noise map ``n`` and each of its 2x
+    average-pooled versions down to ``smallest`` pixels, the squared mean of ``n`` times ``n``
+    shifted by one pixel (circularly), along x and along y, summed. White noise scores about
+    ``1 / pixels`` per term; noise that carries a shape (a blob of highlight, a tilt) scores
+    its amplitude squared times its correlation, squared, so the term grows as the fourth power
+    of structured noise and barely touches the grain that the generator was trained with.
+    """
+    total = None
+    for n in noise:
+        x = n.float()
+        while True:
+            dims = tuple(range(1, x.dim()))
+            term = ((x * x.roll(1, -1)).mean(dims).square()
+                    + (x * x.roll(1, -2)).mean(dims).square())
+            total = term if total is None else total + term
+            if x.shape[-1] <= smallest or x.shape[-1] % 2:
+                break
+            x = torch.nn.functional.avg_pool2d(x, 2)
+    if total is None:
+        raise ValueError("noise_regularization: no noise maps")
+    return total
+
+
 @torch.no_grad()
 def albedo_groups(maps: torch.Tensor, k: int, seed: int = 0, iterations: int = 20) -> torch.Tensor:
     """``[1, K, R, R]`` one-hot groups of the pixels of ``maps`` ``[1, 9, R, R]`` by diffuse

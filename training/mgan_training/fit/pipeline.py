@@ -38,6 +38,8 @@ from ..networks import set_wrap
 from ..vgg import DEFAULT_FEATURE_WEIGHTS, load_feature_extractor
 from .config import (
     INITS,
+    LATENT_ITERATIONS,
+    PIXEL_ITERATIONS,
     REFINE_COVERAGE_GROUPS,
     REFINE_COVERAGE_SIGMA,
     REFINE_COVERAGE_WEIGHT,
@@ -77,7 +79,9 @@ class FitOptions:
     resolution: int | None = None          # working resolution of a capture given as a path
                                            # (None: the model's; 256 with prior "none")
     prior: str = "gan"                     # "gan": fit the latent; "none": the maps per pixel
-    iterations: int = 2000                 # latent (or per-pixel) fit, the warm-up included
+    iterations: int | None = None          # latent (or per-pixel) fit, the warm-up included
+                                           # (None: LATENT_ITERATIONS, or PIXEL_ITERATIONS
+                                           # with prior "none")
     strategy: int = 3                      # 1: W+ only; 2: W+ and noise jointly; 3: alternate
     optimizer: str = "adam"                # "adam" (persistent) or "sign" (the authors' step)
     lr: float | None = None                # learning rate (None: 0.02; 0.01 per pixel)
@@ -99,6 +103,8 @@ class FitOptions:
     refine_seam: float | None = None       # refinement: weight of the wrap's steps (None:
                                            # REFINE_SEAM_WEIGHT with tileable, else 0)
     coverage: float = 0.0                  # latent fit: weight of the coverage prior (0: off)
+    noise_reg: float = 0.0                 # latent fit: weight of the noise inputs'
+                                           # regularization (0: off)
     out_res: int | None = None             # then per pixel at twice the size, up to this
     out_res_iters: int = 20                # iterations per doubling toward out_res
     pixel_weight: float = 1.0              # lambda1, weight of the pixel MSE
@@ -131,7 +137,9 @@ class FitOptions:
         if self.precision not in ("auto",) + tuple(PRECISIONS):
             raise MganError(f"FitOptions.precision must be auto, fp32 or bf16, found "
                             f"{self.precision!r}")
-        for name, low in (("iterations", 1), ("select_iterations", 1), ("embed_iterations", 0),
+        if self.iterations is not None:
+            _at_least("iterations", self.iterations, 1)
+        for name, low in (("select_iterations", 1), ("embed_iterations", 0),
                           ("out_res_iters", 0), ("refine_groups", 0), ("feature_views", 0)):
             _at_least(name, getattr(self, name), low)
         if self.refine is not None:
@@ -142,13 +150,20 @@ class FitOptions:
                                                  and self.refine_seam >= 0):
             raise MganError(f"FitOptions.refine_seam must be None or a finite number >= 0, found "
                             f"{self.refine_seam}")
-        for name in ("refine_prior", "refine_coverage", "refine_sigma", "coverage"):
+        for name in ("refine_prior", "refine_coverage", "refine_sigma", "coverage", "noise_reg"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0) or (name == "refine_sigma" and v == 0):
                 raise MganError(f"FitOptions.{name} must be a finite number "
                                 f"{'> 0' if name == 'refine_sigma' else '>= 0'}, found {v}")
         if self.lr is not None and not (math.isfinite(self.lr) and self.lr > 0):
             raise MganError(f"FitOptions.lr must be > 0, found {self.lr}")
+
+    @property
+    def fit_iterations(self) -> int:
+        """``iterations``, or its default for the prior."""
+        if self.iterations is not None:
+            return self.iterations
+        return LATENT_ITERATIONS if self.prior == "gan" else PIXEL_ITERATIONS
 
     @property
     def refine_iterations(self) -> int:
@@ -159,18 +174,18 @@ class FitOptions:
 
     def fit_config(self, precision: str) -> FitConfig:
         """The :class:`FitConfig` of the latent fit."""
-        return FitConfig(iterations=self.iterations, strategy=self.strategy,
+        return FitConfig(iterations=self.fit_iterations, strategy=self.strategy,
                          optimizer=self.optimizer, lr=self.lr if self.lr is not None else 0.02,
                          pixel_weight=self.pixel_weight, feature_weight=self.feature_weight,
                          clamps=self.clamps, init=self.init,
                          select_iterations=self.select_iterations, precision=precision,
                          channels_last=self.channels_last, seed=self.seed,
                          feature_views=self.feature_views, coverage_weight=self.coverage,
-                         coverage_sigma=self.refine_sigma)
+                         coverage_sigma=self.refine_sigma, noise_weight=self.noise_reg)
 
     def pixel_config(self, precision: str) -> PixelFitConfig:
         """The :class:`PixelFitConfig` of the per-pixel fit (``prior="none"``)."""
-        return PixelFitConfig(iterations=self.iterations,
+        return PixelFitConfig(iterations=self.fit_iterations,
                               lr=self.lr if self.lr is not None else 0.01,
                               pixel_weight=self.pixel_weight, feature_weight=self.feature_weight,
                               clamps=self.clamps, precision=precision,
