@@ -15,7 +15,15 @@ import torch
 from mgan_runtime.errors import MganError
 from mgan_runtime.latent import is_wrapped, load_latent
 from mgan_runtime.render import render_flash
-from mgan_training.fit import REFINE_SEAM_WEIGHT, FitOptions, FitReport, fit_capture, mean_latent
+from mgan_training.fit import (
+    LATENT_ITERATIONS,
+    PIXEL_ITERATIONS,
+    REFINE_SEAM_WEIGHT,
+    FitOptions,
+    FitReport,
+    fit_capture,
+    mean_latent,
+)
 
 from helpers import REPO
 from helpers_fit import (
@@ -142,6 +150,17 @@ def test_every_refinement_of_a_tileable_fit_has_the_seam_term_unless_turned_off(
         with pytest.raises(MganError, match="refine_prior_maps"):
             FitOptions(refine_prior_maps=bad)
     assert FitOptions(refine_prior_maps=[1, 0, 1, 1]).refine_prior_maps == (1.0, 0.0, 1.0, 1.0)
+
+
+def test_the_default_iterations_depend_on_the_prior():
+    """300 latent iterations (real photos' held-out views are rendered best after a few
+    hundred; the paper's 2000 on request), 2000 per pixel; an explicit count wins."""
+    assert LATENT_ITERATIONS == 300 and PIXEL_ITERATIONS == 2000
+    assert FitOptions().fit_iterations == FitOptions().fit_config("fp32").iterations == 300
+    assert FitOptions(prior="none").pixel_config("fp32").iterations == 2000
+    assert FitOptions(iterations=2000).fit_config("fp32").iterations == 2000
+    with pytest.raises(MganError, match="iterations"):
+        FitOptions(iterations=0)
 
 
 def test_callback_can_stop_the_run(files):
