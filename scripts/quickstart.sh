@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Quickstart: install, then run the main job on the bundled example: mgan-fit with the default
 # model (models/default/), fitting views 0-6 of examples/metalplates006 and evaluating 7-8.
-#   ITERS (default 500; the paper's 2000 is mgan-fit's default), REFINE (refinement iterations,
+#   ITERS (default 500; mgan-fit's default is 300, the paper's 2000), REFINE (refinement iterations,
 #   default mgan-fit's: 300), THREADS (default: the free cores),
 #   BUDGET (default 300: seconds the whole script may take once installed),
 #   FEATURE_VIEWS (mgan-fit --feature-views K; 0: VGG-19 features of every view, the paper's

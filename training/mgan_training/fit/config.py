@@ -240,10 +240,11 @@ class PixelFitConfig:
 
 
 # The iterations of mgan-fit's latent fit (the two starts' warm-up included) and of its
-# per-pixel fit (``--prior none``). The paper's latent fit runs 2000; on the real-capture
-# benchmark (bench/fit_real.py, bench/fit_trace.py) the held-out error of the views a fit does not
-# see is lowest after a few hundred and rises after, as the latent draws what only the fitted
-# views show (docs/benchmarks.md, "The latent fit's iterations").
+# per-pixel fit (``--prior none``). The paper's latent fit runs 2000; on the 31 real captures of
+# bench/fit_real.py the pipeline at 300 renders the views the fit did not see better (0.95x
+# their error as a geometric mean) in a fifth of the time: after a few hundred iterations the
+# latent starts drawing highlights where only the fitted views have them
+# (docs/benchmarks.md, "The latent fit's iterations").
 LATENT_ITERATIONS = 300
 PIXEL_ITERATIONS = 2000
 
