@@ -58,37 +58,7 @@ def build_parser() -> ArgParser:
                    "report the map RMSE of each")
     g.add_argument("--embed-iters", type=int, default=300,
                    help="iterations per latent space of the embedding (default 300)")
-    g.add_argument("--refine", type=int, metavar="N",
-                   help=f"per-pixel post-refinement iterations after the fit (default "
-                   f"{REFINE_ITERATIONS} after a latent fit; 0: none; with --prior none, default 0)")
-    g.add_argument("--refine-prior", type=float, default=REFINE_PRIOR_WEIGHT, metavar="W",
-                   help=f"refinement: weight of the pull toward the latent's maps (default "
-                   f"{REFINE_PRIOR_WEIGHT:g}; 0 with --refine-coverage 0: the plain refinement, "
-                   f"which on real photos overfits the fitted views)")
-    g.add_argument("--refine-prior-maps", default=",".join(f"{v:g}" for v in REFINE_PRIOR_MAPS),
-                   metavar="A,N,R,S",
-                   help="refinement: that pull's factor per map, albedo, normal, roughness, "
-                   "specular (default 1,1,1,1; 100,0,100,100 with --refine-coverage 0 refines "
-                   "the normal map alone)")
-    g.add_argument("--refine-coverage", type=float, default=REFINE_COVERAGE_WEIGHT, metavar="W",
-                   help=f"refinement: weight of the pull of roughness and specular albedo, where "
-                   f"no fitted photo had a highlight, toward those of the pixels that had one "
-                   f"(default {REFINE_COVERAGE_WEIGHT:g})")
-    g.add_argument("--no-refine-select", dest="refine_select", action="store_false",
-                   help="refinement: always use the weights above (default: hold back the last "
-                   "fitted view, refine on the others with these weights and with none, and keep "
-                   "the weights that render the held-back view better; needs 3 fitted views)")
-    g.add_argument("--refine-sigma", type=float, default=REFINE_COVERAGE_SIGMA, metavar="RAD",
-                   help=f"refinement and --coverage: half-vector angle in radians within which a "
-                   f"view sees a pixel's highlight (default {REFINE_COVERAGE_SIGMA:g})")
-    g.add_argument("--refine-groups", type=int, default=REFINE_COVERAGE_GROUPS, metavar="K",
-                   help="refinement: take the coverage prior's target per group of pixels of "
-                   "like albedo (K groups by k-means of the latent's albedo; default "
-                   f"{REFINE_COVERAGE_GROUPS}: one target for the whole sample)")
-    g.add_argument("--refine-seam", type=float, metavar="W",
-                   help=f"refinement: weight of the steps across the wrap (last column to first, "
-                   f"last row to first), which keeps the maps of --tileable tiling (default "
-                   f"{REFINE_SEAM_WEIGHT:g} with --tileable, else 0)")
+    _add_refinement_args(g)
     g.add_argument("--coverage", type=float, default=0.0, metavar="W",
                    help="latent fit: weight of the same highlight-coverage prior on the "
                    "generator's maps (default 0: off)")
@@ -147,6 +117,41 @@ def build_parser() -> ArgParser:
     g.add_argument("-q", "--quiet", action="store_true", help="only errors")
     g.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     return p
+
+
+def _add_refinement_args(g) -> None:
+    """The per-pixel refinement after a latent fit: its length, its priors and their weights."""
+    g.add_argument("--refine", type=int, metavar="N",
+                   help=f"per-pixel post-refinement iterations after the fit (default "
+                   f"{REFINE_ITERATIONS} after a latent fit; 0: none; with --prior none, default 0)")
+    g.add_argument("--refine-prior", type=float, default=REFINE_PRIOR_WEIGHT, metavar="W",
+                   help=f"refinement: weight of the pull toward the latent's maps (default "
+                   f"{REFINE_PRIOR_WEIGHT:g}; 0 with --refine-coverage 0: the plain refinement, "
+                   f"which on real photos overfits the fitted views)")
+    g.add_argument("--refine-prior-maps", default=",".join(f"{v:g}" for v in REFINE_PRIOR_MAPS),
+                   metavar="A,N,R,S",
+                   help="refinement: that pull's factor per map, albedo, normal, roughness, "
+                   "specular (default 1,1,1,1; 100,0,100,100 with --refine-coverage 0 refines "
+                   "the normal map alone)")
+    g.add_argument("--refine-coverage", type=float, default=REFINE_COVERAGE_WEIGHT, metavar="W",
+                   help=f"refinement: weight of the pull of roughness and specular albedo, where "
+                   f"no fitted photo had a highlight, toward those of the pixels that had one "
+                   f"(default {REFINE_COVERAGE_WEIGHT:g})")
+    g.add_argument("--no-refine-select", dest="refine_select", action="store_false",
+                   help="refinement: always use the weights above (default: hold back the last "
+                   "fitted view, refine on the others with these weights and with none, and keep "
+                   "the weights that render the held-back view better; needs 3 fitted views)")
+    g.add_argument("--refine-sigma", type=float, default=REFINE_COVERAGE_SIGMA, metavar="RAD",
+                   help=f"refinement and --coverage: half-vector angle in radians within which a "
+                   f"view sees a pixel's highlight (default {REFINE_COVERAGE_SIGMA:g})")
+    g.add_argument("--refine-groups", type=int, default=REFINE_COVERAGE_GROUPS, metavar="K",
+                   help="refinement: take the coverage prior's target per group of pixels of "
+                   "like albedo (K groups by k-means of the latent's albedo; default "
+                   f"{REFINE_COVERAGE_GROUPS}: one target for the whole sample)")
+    g.add_argument("--refine-seam", type=float, metavar="W",
+                   help=f"refinement: weight of the steps across the wrap (last column to first, "
+                   f"last row to first), which keeps the maps of --tileable tiling (default "
+                   f"{REFINE_SEAM_WEIGHT:g} with --tileable, else 0)")
 
 
 def clamps_of(args) -> Clamps:
