@@ -383,6 +383,13 @@ def test_a_snapshot_without_initial_latents_is_finished_into_a_model(tmp_path, c
     assert finish_main([str(tmp_path / "missing.pt"), "--out", str(tmp_path / "x.pt")]) == 2
     assert capsys.readouterr().err.strip().startswith("python -m mgan_training.finish_cli: error:")
     assert not (tmp_path / "x.pt").exists()
+    # --samples: the run's sample sheet of the model, the sheet that training writes
+    sheet = tmp_path / "samples.png"
+    assert finish_main([str(snap), "--out", str(out), "--steps", "5", "--force", "--samples",
+                        str(sheet), "-q"]) == 0
+    from mgan_runtime.fileio import read_image
+    from mgan_training.train.outputs import map_sheet
+    np.testing.assert_allclose(read_image(sheet), map_sheet(tr.samples()), atol=0.6 / 255)
 
 
 def _listing(root: Path) -> dict:

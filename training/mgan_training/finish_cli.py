@@ -6,6 +6,8 @@ mean, and a fit through one would embed the low-roughness start itself each time
 steps). This computes them from the snapshot's G_ema exactly as a finished run does
 (:func:`mgan_training.latents.compute_initial_latents`, the run's ``latent_steps``) and writes
 the checkpoint again with them, everything else unchanged (it still resumes training).
+``--samples FILE`` also writes the run's sample sheet of it (the fixed latents of the run's
+seed, as training draws them; PNG or JPEG), the picture of a model card.
 
 Bad input prints one line ``PROG: error: ...`` and exits 2; nothing is written then.
 """
@@ -24,6 +26,8 @@ from mgan_runtime.errors import MganError
 from .checkpoint import generator_from_checkpoint, load_checkpoint, write_checkpoint
 from .device import flush_denormals
 from .latents import compute_initial_latents
+from .train.loop import sample_latents, sample_maps
+from .train.outputs import write_sheet
 
 PROG = "python -m mgan_training.finish_cli"
 DEFAULT_STEPS = 200        # TrainConfig.latent_steps of the presets
@@ -51,6 +55,18 @@ def finish(snapshot: Path, out: Path, steps: int | None = None, force: bool = Fa
     return {"steps": steps, "latents": sorted(latents)}
 
 
+def write_samples(checkpoint: Path, path: Path) -> Path:
+    """Write the sample sheet of ``checkpoint``'s G_ema at its run's fixed sample latents (seed
+    and number of rows from its training options) to ``path``."""
+    ck = load_checkpoint(checkpoint)
+    G = generator_from_checkpoint(ck, "G_ema", str(checkpoint)).eval()
+    train_config = (ck.get("training_options") or {}).get("train_config") or {}
+    latents = sample_latents(G.config, int(train_config.get("seed", 0)),
+                             int(train_config.get("num_samples", 8)))
+    write_sheet(path, sample_maps(G, latents))
+    return path
+
+
 def build_parser() -> ArgParser:
     p = ArgParser(prog=PROG, description="Store the paper's two initial latents in a training "
                   "snapshot, as a finished run does, so that it serves as a model.")
@@ -58,6 +74,8 @@ def build_parser() -> ArgParser:
     p.add_argument("--out", required=True, help="the checkpoint to write (may be SNAPSHOT)")
     p.add_argument("--steps", type=int, help="embedding steps of the low-roughness latent "
                    "(default: the run's latent_steps)")
+    p.add_argument("--samples", metavar="FILE", help="also write the sample sheet of --out "
+                   "(the run's fixed sample latents; .png or .jpg)")
     p.add_argument("--force", action="store_true", help="replace --out if it exists")
     p.add_argument("-q", "--quiet", action="store_true")
     return p
@@ -75,6 +93,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not args.quiet:
             print(f"{PROG}: {args.out}: initial latents {', '.join(res['latents'])} "
                   f"({res['steps']} steps)")
+        if args.samples:
+            write_samples(Path(args.out), Path(args.samples))
+            if not args.quiet:
+                print(f"{PROG}: wrote {args.samples}")
         return 0
     return run_cli(PROG, body)
 

@@ -50,6 +50,26 @@ log = logging.getLogger(__name__)
 _PHASE_G_MAIN, _PHASE_G_REG, _PHASE_D_MAIN, _STREAM_SAMPLES = 0, 1, 2, 3
 
 
+def sample_latents(config: GeneratorConfig, seed: int, num_samples: int) -> dict:
+    """The fixed latents of a run's sample grids, from its seed: z ``[S, z_dim]`` and noise
+    (the same for every sheet of the run, and for its checkpoints' sheets afterwards)."""
+    g = losses.torch_rng("cpu", seed, _STREAM_SAMPLES)
+    z = torch.randn(num_samples, config.z_dim, generator=g)
+    return {"z": z, "noise": make_noise_cpu(config, num_samples, g)}
+
+
+@torch.no_grad()
+def sample_maps(G: nn.Module, latents: dict, device: torch.device | str = "cpu") -> torch.Tensor:
+    """The maps of ``G`` (mapping and synthesis) at :func:`sample_latents`, ``[S, 9, R, R]``
+    on the CPU, one sample at a time."""
+    out = []
+    for i in range(latents["z"].shape[0]):
+        z = latents["z"][i:i + 1].to(device)
+        noise = [n[i:i + 1].to(device) for n in latents["noise"]]
+        out.append(G(z, noise).float().cpu())
+    return torch.cat(out)
+
+
 @dataclass(frozen=True)
 class TrainResult:
     """What :meth:`Trainer.train` did."""
@@ -379,23 +399,13 @@ class Trainer:
     # -- samples and files ----------------------------------------------------------------
 
     def sample_latents(self) -> dict:
-        """Fixed latents of the sample grids: z ``[S, z_dim]`` and noise, from the seed."""
-        g = losses.torch_rng("cpu", self.config.seed, _STREAM_SAMPLES)
-        cfg = self.G.config
-        z = torch.randn(self.config.num_samples, cfg.z_dim, generator=g)
-        noise = make_noise_cpu(cfg, self.config.num_samples, g)
-        return {"z": z, "noise": noise}
+        """Fixed latents of the sample grids (:func:`sample_latents`)."""
+        return sample_latents(self.G.config, self.config.seed, self.config.num_samples)
 
-    @torch.no_grad()
     def samples(self, latents: dict | None = None) -> torch.Tensor:
         """G_ema maps of the fixed sample latents, ``[S, 9, R, R]`` on the CPU."""
         lat = self.sample_latents() if latents is None else latents
-        out = []
-        for i in range(lat["z"].shape[0]):
-            z = lat["z"][i:i + 1].to(self.device)
-            noise = [n[i:i + 1].to(self.device) for n in lat["noise"]]
-            out.append(self.G_ema(z, noise).float().cpu())
-        return torch.cat(out)
+        return sample_maps(self.G_ema, lat, self.device)
 
     def train(
         self,
