@@ -136,15 +136,22 @@ def swap_diagnostic(capture: Path, folder: Path, cap=None) -> dict:
     return out
 
 
+def iterations_of(method: str, iters: int | None) -> int:
+    """``--iters`` of a fit method: the given count, else mgan-fit's default for it."""
+    from mgan_training.fit import LATENT_ITERATIONS, PIXEL_ITERATIONS
+    if iters is not None:
+        return iters
+    return PIXEL_ITERATIONS if method == "none" else LATENT_ITERATIONS
+
+
 def fit_cmd(capture: Path, method: str, out: Path, args, extra) -> list[str]:
     cmd = [sys.executable, "-m", "mgan_training.fit_cli"]
     if method == "embed":
         cmd += ["--embed", str(capture / AUTHORS_MAPS), "--embed-iters", str(args.embed_iters)]
     else:
-        from mgan_training.fit import LATENT_ITERATIONS, PIXEL_ITERATIONS
-        iters = args.iters or (PIXEL_ITERATIONS if method == "none" else LATENT_ITERATIONS)
         cmd += [str(capture), "--views", FIT_VIEWS, "--holdout", HOLDOUT,
-                "--iters", str(iters)] + (["--prior", "none"] if method == "none" else [])
+                "--iters", str(iterations_of(method, args.iters))]
+        cmd += ["--prior", "none"] if method == "none" else []
     cmd += ["--out", str(out), "--threads", "1", "-q", "--force"]
     cmd += ["--model", args.model] if args.model else []
     return cmd + (list(extra) if method != "embed" else [])
@@ -391,7 +398,10 @@ def main(argv=None) -> int:
     (Path(args.results) / "table.md").write_text(md)
     print(md, file=sys.stderr)
     print(json.dumps({"benchmark": "fit_real", "cpu": cpu_info(), "jobs": args.jobs,
-                      "threads_per_job": 1, "iters": args.iters, "extra_flags": extra,
+                      "threads_per_job": 1,
+                      "iters": {m: iterations_of(m, args.iters) for m in methods
+                                if m in ("gan", "none")},
+                      "extra_flags": extra,
                       "model": args.model or "default",
                       "wall_s": round(time.perf_counter() - t0),
                       "loadavg": os.getloadavg(), "summary": summary, "results": rows_list},

@@ -6,7 +6,8 @@ iterations of a latent fit of real captures; prints JSON.
                               [--out FILE] [-- EXTRA FitOptions as NAME=VALUE]
 
 Fits the latent of each shared real capture (``bench/fit_real.py``'s captures) on ``--views``
-with the default options (weight-free loss, one thread, no refinement), and every ``--every``
+with fixed options (the weight-free loss, fp32 on the CPU, one thread, no refinement: the
+latent fit alone, not comparable with ``bench/fit_real.py``'s pipeline rows), and every ``--every``
 iterations decodes the current latent (not the best so far) and renders it at every view:
 the RMSE of the fitted views, of the ``--validation`` view (a view the fit does not see but a
 user has: the photo an early stop could watch) and of the ``--holdout`` views (gamma space, the
@@ -28,15 +29,25 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
 
+FIXED = ("views", "holdout", "iterations", "refine", "vgg", "precision", "device")
+
+
 def parse_extra(words: list[str]) -> dict:
-    """``NAME=VALUE`` pairs of FitOptions fields (numbers as floats or ints)."""
+    """``NAME=VALUE`` pairs of FitOptions fields: ints, floats, else the text; the fields that
+    this script sets itself (:data:`FIXED`) are refused."""
     out = {}
     for w in words:
-        name, _, value = w.partition("=")
-        try:
-            out[name] = int(value)
-        except ValueError:
-            out[name] = float(value)
+        name, eq, value = w.partition("=")
+        if not eq or not name:
+            raise SystemExit(f"fit_trace.py: expected NAME=VALUE after --, found {w!r}")
+        if name in FIXED:
+            raise SystemExit(f"fit_trace.py: {name} is set by the script's own options")
+        for kind in (int, float, str):
+            try:
+                out[name] = kind(value)
+                break
+            except ValueError:
+                continue
     return out
 
 
@@ -52,10 +63,10 @@ def trace_capture(path: Path, G, args, extra: dict) -> dict:
     from mgan_training.fit.outputs import evaluate
     cap = load_capture(path, G.config.resolution)
     n = len(cap.names)
-    fit, _ = select_views(n, args.views, args.holdout, "capture")
-    val = [int(v) for v in args.validation.split(",")] if args.validation else []
+    fit, hold = select_views(n, args.views, args.holdout, path.name)
+    val, _ = select_views(n, args.validation, None, path.name, ("--validation", "--holdout")) \
+        if args.validation else ([], [])
     fit = [i for i in fit if i not in val]
-    hold = [int(v) for v in args.holdout.split(",")]
     opts = FitOptions(views=tuple(fit), holdout=tuple(hold), iterations=args.iters, refine=0,
                       vgg="none", precision="fp32", device="cpu", **extra)
     rows = []
@@ -82,7 +93,7 @@ def trace_capture(path: Path, G, args, extra: dict) -> dict:
 
     rep = fit_capture(cap, args.model, opts, callback=callback)   # its stored starts, as mgan-fit
     best_hold = min(rows, key=lambda r: r["holdout"]) if rows else None
-    best_val = min(rows, key=lambda r: r.get("validation", r["holdout"])) if rows else None
+    best_val = min(rows, key=lambda r: r["validation"]) if rows and val else None
     return {"capture": path.name, "views": fit, "validation": val, "holdout": hold,
             "options": extra, "trace": rows, "best_latent_holdout": rep.metrics["holdout"]["mean_rmse"],
             "lowest_holdout_at": best_hold, "lowest_validation_at": best_val,

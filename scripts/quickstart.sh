@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Quickstart: install, then run the main job on the bundled example: mgan-fit with the default
 # model (models/default/), fitting views 0-6 of examples/metalplates006 and evaluating 7-8.
-#   ITERS (default 500; mgan-fit's default is 300, the paper's 2000), REFINE (refinement iterations,
+#   ITERS (default mgan-fit's: 300 latent iterations; the paper's 2000), REFINE (refinement iterations,
 #   default mgan-fit's: 300), THREADS (default: the free cores),
 #   BUDGET (default 300: seconds the whole script may take once installed),
 #   FEATURE_VIEWS (mgan-fit --feature-views K; 0: VGG-19 features of every view, the paper's
@@ -14,7 +14,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 started=$(date +%s)
 scripts/setup.sh
-ITERS="${ITERS:-500}"
 if [ -z "${FEATURE_VIEWS+set}" ]; then
   VGG=$(.venv/bin/python -c "
 import sys
@@ -29,7 +28,7 @@ print(found or '')")
     echo "quickstart: VGG-19 weights found ($VGG); measuring what its loss costs here"
     budget=$(( ${BUDGET:-300} - ($(date +%s) - started) - 10 ))   # 10 s for the outputs' margin
     choice=$(.venv/bin/python -m mgan_training.loss_budget examples/metalplates006 --views 0-6 \
-        --iters "$ITERS" ${REFINE:+--refine "$REFINE"} ${THREADS:+--threads "$THREADS"} \
+        ${ITERS:+--iters "$ITERS"} ${REFINE:+--refine "$REFINE"} ${THREADS:+--threads "$THREADS"} \
         --budget "$budget")
     case "$choice" in
       "vgg "*) FEATURE_VIEWS="${choice#vgg }" ;;
@@ -38,6 +37,6 @@ print(found or '')")
   fi
 fi
 .venv/bin/mgan-fit examples/metalplates006 --views 0-6 --holdout 7,8 \
-    --iters "$ITERS" ${REFINE:+--refine "$REFINE"} ${THREADS:+--threads "$THREADS"} ${FEATURE_VIEWS:+--feature-views "$FEATURE_VIEWS"} \
+    ${ITERS:+--iters "$ITERS"} ${REFINE:+--refine "$REFINE"} ${THREADS:+--threads "$THREADS"} ${FEATURE_VIEWS:+--feature-views "$FEATURE_VIEWS"} \
     --out out/quickstart --force
 echo "results: out/quickstart/metalplates006 (index.html, summary.png, report.json, maps/, renders/, latent.npz) in $(( $(date +%s) - started )) s"

@@ -1,5 +1,6 @@
 """Pytest configuration: the gpu marker skips without CUDA, the needs_shared marker without
-../shared; a seeded rng fixture; the root logger as it was after every test."""
+../shared; a seeded rng fixture; the root logger and torch's subnormal floats as they were,
+after every test."""
 
 import logging
 
@@ -40,3 +41,15 @@ def root_logger_restored():
     yield
     root.handlers[:] = handlers
     root.setLevel(level)
+
+
+@pytest.fixture(autouse=True)
+def denormals_kept():
+    """``mgan-train`` and ``finish_cli`` flush subnormal floats for their whole process
+    (``flush_denormals``); called in-process by a test, switch it off again afterwards, so
+    that no later test's figures depend on the order the tests ran in."""
+    yield
+    import sys
+    torch = sys.modules.get("torch")        # only where a test imported it
+    if torch is not None:
+        torch.set_flush_denormal(False)

@@ -155,4 +155,9 @@ def test_the_trace_renders_the_current_latent_every_few_iterations(tmp_path):
     assert all(set(r) == {"iteration", "fitted", "holdout", "validation"} for r in res["trace"])
     assert res["trace"][-1]["fitted"] < res["trace"][0]["fitted"] * 1.5
     assert res["lowest_holdout_at"]["holdout"] == min(r["holdout"] for r in res["trace"])
-    assert trace.parse_extra(["noise_reg=1e-4", "strategy=1"]) == {"noise_reg": 1e-4, "strategy": 1}
+    assert res["lowest_validation_at"]["validation"] == min(r["validation"] for r in res["trace"])
+    assert trace.parse_extra(["noise_reg=1e-4", "strategy=1", "init=mean"]) == \
+        {"noise_reg": 1e-4, "strategy": 1, "init": "mean"}
+    for bad in (["iterations=5"], ["noise_reg"]):                  # set by the script; no value
+        with pytest.raises(SystemExit):
+            trace.parse_extra(bad)

@@ -390,6 +390,10 @@ def test_a_snapshot_without_initial_latents_is_finished_into_a_model(tmp_path, c
     from mgan_runtime.fileio import read_image
     from mgan_training.train.outputs import map_sheet
     np.testing.assert_allclose(read_image(sheet), map_sheet(tr.samples()), atol=0.6 / 255)
+    for bad in (tmp_path / "s.txt", tmp_path / "missing" / "s.png", sheet):   # before writing
+        other = tmp_path / "other.pt"
+        assert finish_main([str(snap), "--out", str(other), "--samples", str(bad), "-q"]) == 2
+        assert "--samples" in capsys.readouterr().err and not other.exists()
 
 
 def _listing(root: Path) -> dict:

@@ -31,7 +31,8 @@ def flush_denormals() -> bool:
     embedding steps of a training snapshot's initial latents took 20 minutes on one AVX2 core
     without this and a minute with it (docs/benchmarks.md). Values below 1.2e-38 become 0,
     far below anything these networks resolve. A process-wide switch, so the commands that
-    train or embed call it once at the start.
+    train or compute initial latents (``mgan-train``, ``finish_cli``) call it once at the
+    start.
 
     Returns:
         whether the CPU supports it.

@@ -26,6 +26,7 @@ from mgan_runtime.errors import MganError
 from .checkpoint import generator_from_checkpoint, load_checkpoint, write_checkpoint
 from .device import flush_denormals
 from .latents import compute_initial_latents
+from .train.config import TrainConfig
 from .train.loop import sample_latents, sample_maps
 from .train.outputs import write_sheet
 
@@ -55,14 +56,26 @@ def finish(snapshot: Path, out: Path, steps: int | None = None, force: bool = Fa
     return {"steps": steps, "latents": sorted(latents)}
 
 
+def check_samples_target(path: Path, force: bool) -> None:
+    """Refuse a sample sheet that could not be written, before anything is: an image type
+    other than PNG or JPEG, a missing folder, an existing file without ``force``."""
+    if path.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise MganError(f"--samples {path}: expected a .png or .jpg file")
+    if not path.parent.is_dir():
+        raise MganError(f"--samples {path}: folder {path.parent} does not exist")
+    if path.exists() and not force:
+        raise MganError(f"--samples {path} exists (--force to replace it)")
+
+
 def write_samples(checkpoint: Path, path: Path) -> Path:
     """Write the sample sheet of ``checkpoint``'s G_ema at its run's fixed sample latents (seed
     and number of rows from its training options) to ``path``."""
     ck = load_checkpoint(checkpoint)
     G = generator_from_checkpoint(ck, "G_ema", str(checkpoint)).eval()
     train_config = (ck.get("training_options") or {}).get("train_config") or {}
-    latents = sample_latents(G.config, int(train_config.get("seed", 0)),
-                             int(train_config.get("num_samples", 8)))
+    defaults = TrainConfig()                   # a checkpoint without its options: mgan-train's
+    latents = sample_latents(G.config, int(train_config.get("seed", defaults.seed)),
+                             int(train_config.get("num_samples", defaults.num_samples)))
     write_sheet(path, sample_maps(G, latents))
     return path
 
@@ -76,7 +89,8 @@ def build_parser() -> ArgParser:
                    "(default: the run's latent_steps)")
     p.add_argument("--samples", metavar="FILE", help="also write the sample sheet of --out "
                    "(the run's fixed sample latents; .png or .jpg)")
-    p.add_argument("--force", action="store_true", help="replace --out if it exists")
+    p.add_argument("--force", action="store_true", help="replace --out (and --samples) if it "
+                   "exists")
     p.add_argument("-q", "--quiet", action="store_true")
     return p
 
@@ -89,6 +103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     def body() -> int:
         setup_logging(0, args.quiet)
         flush_denormals()
+        if args.samples:
+            check_samples_target(Path(args.samples), args.force)
         res = finish(Path(args.snapshot), Path(args.out), args.steps, args.force)
         if not args.quiet:
             print(f"{PROG}: {args.out}: initial latents {', '.join(res['latents'])} "

@@ -19,7 +19,7 @@ choice whose prediction fits the budget wins, in this order: the exact loss, 2 v
 iteration, 1 view, then the weight-free loss (which always runs). The exact loss of a full
 ``mgan-fit`` run stays the default; this is for runs that must fit a time budget.
 
-    python -m mgan_training.loss_budget CAPTURE --views 0-6 --iters 500 --budget 240
+    python -m mgan_training.loss_budget CAPTURE --views 0-6 --budget 240
 
 prints the reason on stderr and the choice on stdout: ``vgg 0`` (exact), ``vgg K`` or ``none``.
 """
@@ -43,6 +43,7 @@ from mgan_runtime.sysinfo import cpu_info, free_cores
 
 from .checkpoint import load_generator
 from .fit import (
+    LATENT_ITERATIONS,
     REFINE_ITERATIONS,
     FitConfig,
     Views,
@@ -146,7 +147,8 @@ def decide(predicted: dict, budget: float, has_vgg: bool) -> tuple[int | None, s
                   f"{predicted['exact']:.0f} s with every view, over the {budget:.0f} s budget")
 
 
-def choose_feature_loss(capture, model, views: Sequence[int], *, iterations: int = 500,
+def choose_feature_loss(capture, model, views: Sequence[int], *,
+                        iterations: int = LATENT_ITERATIONS,
                         select_iterations: int = 80, refine: int = REFINE_ITERATIONS,
                         budget: float = 240.0, vgg=None, seed: int = 0) -> LossChoice:
     """Choose the feature loss of a fit of ``capture`` through ``model`` within ``budget``.
@@ -196,7 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("capture", help="capture folder")
     p.add_argument("--model", default=None, help="checkpoint (default: the default model)")
     p.add_argument("--views", required=True, help="fitted views, e.g. 0-6")
-    p.add_argument("--iters", type=int, default=500, help="the fit's --iters")
+    p.add_argument("--iters", type=int, default=LATENT_ITERATIONS,
+                   help=f"the fit's --iters (default {LATENT_ITERATIONS}, mgan-fit's)")
     p.add_argument("--select-iters", type=int, default=80, help="the fit's --select-iters")
     p.add_argument("--refine", type=int, default=REFINE_ITERATIONS, help="the fit's --refine")
     p.add_argument("--budget", type=float, default=240.0, help="seconds the fit may take")

@@ -91,6 +91,8 @@ class FitConfig:
     """Settings of :func:`fit_latent`. The defaults are the paper's, with the fixes above."""
 
     iterations: int = 2000                 # total iterations, the two-start warm-up included
+                                           # (the paper's count; mgan-fit and FitOptions
+                                           # pass LATENT_ITERATIONS)
     strategy: int = 3                      # 1: W+ only; 2: W+ and noise together; 3: alternate
     latent_steps: int = 10                 # strategy 3: W+ iterations per cycle
     noise_steps: int = 10                  # strategy 3: noise iterations per cycle
@@ -242,7 +244,7 @@ class PixelFitConfig:
 # The iterations of mgan-fit's latent fit (the two starts' warm-up included) and of its
 # per-pixel fit (``--prior none``). The paper's latent fit runs 2000; on the 31 real captures of
 # bench/fit_real.py the pipeline at 300 renders the views the fit did not see better (0.95x
-# their error as a geometric mean) in a fifth of the time: after a few hundred iterations the
+# their error as a geometric mean) in about a quarter of the time: after a few hundred iterations the
 # latent starts drawing highlights where only the fitted views have them
 # (docs/benchmarks.md, "The latent fit's iterations").
 LATENT_ITERATIONS = 300

@@ -370,6 +370,8 @@ def noise_regularization(noise: Sequence[torch.Tensor], smallest: int = 8) -> to
     ``1 / pixels`` per term; noise that carries a shape (a blob of highlight, a tilt) scores
     its amplitude squared times its correlation, squared, so the term grows as the fourth power
     of structured noise and barely touches the grain that the generator was trained with.
+    Unlike the projector, the fit does not renormalize the noise after each step, so the term
+    can also be lowered by shrinking the noise's amplitude (which the photos' loss resists).
     """
     total = None
     for n in noise:
