@@ -2,12 +2,12 @@
 # Trains (or resumes) the default model: the "small" config on procedural materials plus the
 # shared CC0 library minus the held-out materials of models/default/HELDOUT.csv.
 #   KIMG (default 1000: train until stopped), THREADS (torch threads, default 1)
-#   PADDING=circular: fine-tune with circular padding (maps that tile, no rim at the edges),
-#     in training-runs/circular/, starting from models/default/training-state-circular.pt (the
-#     committed state of that fine-tune) if there is one, else from models/default/model.pt
+#   PADDING=circular: fine-tune FROM (default models/default/model.pt) with circular padding
+#     (maps that tile, no rim at the edges), in training-runs/circular/; the default model
+#     already has it (it is such a fine-tune), and a run goes on with its checkpoint's padding
 #   CONFIG=small-hires: the next candidate, twice the channels from 64 px up, in
 #     training-runs/hires/, starting from models/default/training-state-hires.pt (the committed
-#     state of that run) if there is one, else from the circular fine-tune grown into the wider
+#     state of that run) if there is one, else from the default model grown into the wider
 #     network with the same outputs (python -m mgan_training.widen_cli)
 #   RUNS (the parent of the run folders), FROM (the checkpoint a new run starts from)
 # The run folder is under $RUNS (training-runs/default/ by default); --resume auto continues
@@ -40,7 +40,7 @@ case "$CONFIG" in
   small) ;;
   small-hires)
     if [ -n "${PADDING:-}" ]; then
-      echo "train_default.sh: PADDING is for CONFIG=small (small-hires grows the circular fine-tune, which keeps its padding)" >&2
+      echo "train_default.sh: PADDING is for CONFIG=small (small-hires grows the default model, which keeps its circular padding)" >&2
       exit 2
     fi
     RUNS=${RUNS:-training-runs/hires}
@@ -48,26 +48,23 @@ case "$CONFIG" in
       FROM=${FROM:-models/default/training-state-hires.pt}
     elif [ -z "${FROM:-}" ]; then
       FROM=training-data/hires-start.pt
-      # grown again when the circular fine-tune is newer than the grown copy
-      [ "$FROM" -nt models/default/training-state-circular.pt ] || .venv/bin/python -m \
-          mgan_training.widen_cli models/default/training-state-circular.pt --config small-hires \
+      # grown again when the default model is newer than the grown copy
+      [ "$FROM" -nt models/default/model.pt ] || .venv/bin/python -m \
+          mgan_training.widen_cli models/default/model.pt --config small-hires \
           --out "$FROM" --force
     fi ;;
   *) echo "train_default.sh: CONFIG must be small or small-hires, found $CONFIG" >&2; exit 2 ;;
 esac
 if [ "${PADDING:-}" = circular ]; then
   RUNS=${RUNS:-training-runs/circular}
-  if [ -f models/default/training-state-circular.pt ]; then
-    FROM=${FROM:-models/default/training-state-circular.pt}
-  else
-    FROM=${FROM:-models/default/model.pt}
-  fi
+  FROM=${FROM:-models/default/model.pt}
   PADDING_ARGS=(--padding circular)
 fi
 RUNS=${RUNS:-training-runs/default}
 # without a local run, continue from the committed state that has trained longest: the model
 # (a full checkpoint: G, G_ema, D and the optimizer states) or models/default/training-state.pt,
-# the state of a run that went on past the model (committed when a session stops)
+# the state of a run that went on past the model (committed when a session stops), if it has
+# the model's padding
 if ls "$RUNS"/*/latest.pt >/dev/null 2>&1; then
   RESUME=auto
   PADDING_ARGS=()                  # a run goes on with its own padding
@@ -76,11 +73,13 @@ elif [ -n "${FROM:-}" ]; then
 else
   RESUME=$(.venv/bin/python - <<'PY'
 import os, torch
-best, kimg = "auto", -1.0
+best, kimg, padding = "auto", -1.0, None
 for p in ("models/default/model.pt", "models/default/training-state.pt"):
     if os.path.exists(p):
-        k = float(torch.load(p, map_location="cpu", weights_only=False).get("kimg", 0.0))
-        if k > kimg:
+        ck = torch.load(p, map_location="cpu", weights_only=False)
+        k, pad = float(ck.get("kimg", 0.0)), ck["G_config"].get("padding", "zeros")
+        padding = pad if padding is None else padding
+        if k > kimg and pad == padding:
             best, kimg = p, k
 print(best)
 PY

@@ -73,3 +73,23 @@ def toy_fit_inputs(root: Path) -> dict:
         imgs = render_flash(maps, pos, pos, [1500.0] * 3, 6.848).numpy()
     cap = save_capture(root / "cap", Capture(imgs, pos, pos, [1500.0] * 3, 6.848), bits=16)
     return {"ckpt": ckpt, "capture": cap, "root": root}
+
+
+def frame_ratios(maps) -> np.ndarray:
+    """Per channel of ``maps [C, R, R]`` (or ``[1, C, R, R]``): how far the border lines' means
+    (first and last row and column) lie from the median of the inside lines' means (at least
+    1/8 of the side from the edges), over the 99th percentile of the inside lines' own distances
+    from it (at least 0.01). About 1 or less for a crop of a material; a zero-padded
+    generator's rim, a lighter or darker frame, scores about 5-17."""
+    m = np.asarray(maps, np.float64)
+    m = m.reshape(-1, *m.shape[-2:])
+    k = m.shape[-1] // 8
+    out = []
+    for c in m:
+        rows, cols = c.mean(axis=1), c.mean(axis=0)
+        inside = np.concatenate([rows[k:-k], cols[k:-k]])
+        med = np.median(inside)
+        spread = max(float(np.percentile(np.abs(inside - med), 99)), 0.01)
+        edge = max(abs(rows[0] - med), abs(rows[-1] - med), abs(cols[0] - med), abs(cols[-1] - med))
+        out.append(edge / spread)
+    return np.asarray(out)

@@ -15,6 +15,7 @@ import torch
 from mgan_runtime.errors import MganError
 from mgan_runtime.latent import is_wrapped, load_latent
 from mgan_runtime.render import render_flash
+from mgan_runtime.seams import max_zone_score
 from mgan_training.fit import (
     LATENT_ITERATIONS,
     PIXEL_ITERATIONS,
@@ -125,23 +126,24 @@ def test_tileable_adds_a_tile_stage_and_tiles(files):
     assert rec.status == "done"
     assert rec.stages[-1]["stage"] == "tile" and rec.stages[-1]["change_rmse"] >= 0
     refine = next(s for s in rec.stages if s["stage"] == "refine")
-    assert refine["seam_weight"] == REFINE_SEAM_WEIGHT > 0     # the refinement keeps the wrap
+    assert refine["seam_weight"] == REFINE_SEAM_WEIGHT == 0.0  # the tile stage closes the wrap
     assert "mgan_runtime.seams" in rec.stages[-1]["method"]
     assert rec.seams["max"] <= 1.2, rec.seams
+    assert rec.stages[-1]["zone_max_after"] == max_zone_score(rec.maps)
     # the held-out error is measured on the tileable maps
     again = render_flash(rec.maps, rec.capture.camera_pos, rec.capture.light_pos,
                          rec.capture.light_power, rec.capture.image_size)
     np.testing.assert_allclose(rec.renders, again, atol=2e-5)
 
 
-def test_every_refinement_of_a_tileable_fit_has_the_seam_term_unless_turned_off(files):
+def test_every_refinement_has_the_seam_term_when_asked(files):
     paths, G = files
     opts = {**OPTIONS, "iterations": 6, "refine": 3, "out_res": 64, "out_res_iters": 2}
-    rec = fit_capture(paths["capture"], G, FitOptions(**opts, tileable=True))
+    rec = fit_capture(paths["capture"], G, FitOptions(**opts, tileable=True, refine_seam=2.0))
     weights = {s["stage"]: s.get("seam_weight") for s in rec.stages if "seam_weight" in s}
-    assert set(weights) == {"refine", "refine-64"} and set(weights.values()) == {REFINE_SEAM_WEIGHT}
-    off = fit_capture(paths["capture"], G, FitOptions(**opts, tileable=True, refine_seam=0.0))
-    assert {s.get("seam_weight") for s in off.stages if "seam_weight" in s} == {0.0}
+    assert set(weights) == {"refine", "refine-64"} and set(weights.values()) == {2.0}
+    off = fit_capture(paths["capture"], G, FitOptions(**opts, tileable=True))
+    assert {s.get("seam_weight") for s in off.stages if "seam_weight" in s} == {REFINE_SEAM_WEIGHT}
     plain = fit_capture(paths["capture"], G, FitOptions(**opts))
     assert {s.get("seam_weight") for s in plain.stages if "seam_weight" in s} == {0.0}
     with pytest.raises(MganError, match="refine_seam"):

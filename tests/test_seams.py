@@ -155,18 +155,39 @@ def test_make_tileable_fixes_crops_and_keeps_the_inside(source, name, kind):
 
 def test_close_seams_takes_the_least_change():
     maps = load_maps(MATERIALS / "ambientcg" / "Metal055A")
-    same, band, _, _ = seams.close_seams(maps)
+    same, band = seams.close_seams(maps)[:2]
     assert band == 0 and same is not None
     np.testing.assert_array_equal(same, maps)                 # tiles already: untouched
     broken = maps.copy()
     broken[:, :, -3:] += 0.15 * np.linspace(0, 1, 3)           # the last columns drift away
     broken = np.clip(broken, -1, 1)
     assert max(_scores(broken).values()) > 1.2
-    fixed, band, before, after = seams.close_seams(broken)
+    fixed, band, before, after = seams.close_seams(broken)[:4]
     assert before == max(_scores(broken).values()) and after == max(_scores(fixed).values())
     assert 2 <= band <= 8 and max(_scores(fixed).values()) <= 1.2
     inside = np.abs(fixed - broken)[:, band:-band, band:-band]
     assert inside.max() == 0                                   # only the band moved
+
+
+def test_a_step_moved_beside_the_wrap_is_still_a_seam():
+    """Border rows and columns pulled toward each other (what a penalty on the wrap's steps
+    alone does to a crop) make the wrap smooth and put its step one line in: the seam score
+    passes it, the zone score does not, and close_seams does not return it as tiling. The
+    crop itself, closed by a ramp, passes both (Metal012, a crop off its period: seam 3.3,
+    zone 3.3; pulled 0.0 and 1.9; the crop ramped over 2 lines 0.82 and 1.09)."""
+    crop = _crop(load_maps(MATERIALS / "ambientcg" / "Metal012")).astype(np.float64)
+    assert max(_scores(crop).values()) > 2.5 and seams.max_zone_score(crop) > 2.5
+    pulled = crop.copy()
+    for axis in (-1, -2):
+        x = np.moveaxis(pulled, axis, -1)
+        mean = 0.5 * (x[..., 0] + x[..., -1])
+        x[..., 0], x[..., -1] = mean, mean
+    assert max(_scores(pulled).values()) <= 1.2                # the wrap alone looks closed
+    assert seams.max_zone_score(pulled) > 1.5                  # the lines beside it do not
+    assert seams.close_seams(pulled).band >= 2
+    closed = seams.close_seams(crop)
+    assert closed.band >= 2 and closed.score_after <= 1.2 and closed.zone_after <= 1.2
+    assert closed.zone_after == seams.max_zone_score(closed.maps)
 
 
 def test_make_tileable_barely_moves_tileable_maps():

@@ -63,6 +63,7 @@ SEAM_QUANTILE = 0.99    # the interior steps' quantile that the wrap step is com
 SEAM_SCALES = (1, 4, 16)  # px: box averages along the lines before the steps are taken
 CONSTANT_STEP = 1 / 255  # encoded units: half an 8-bit level; steps below it do not show
 TILEABLE_SCORE = 1.2    # at most this on every map: the set tiles without a visible seam
+WRAP_ZONE = 2           # lines on each side of the wrap that a closed seam must leave smooth too
 MAP_SLICES = {"albedo": ALBEDO, "normal": NORMAL, "roughness": ROUGHNESS, "specular": SPECULAR}
 HEAD_ON_DISTANCE = 1000.0  # cm: a distant flash, so that every pixel is lit and seen alike
 HEAD_ON_SIZE = 6.848       # cm: material width of the head-on render (the default capture's)
@@ -82,6 +83,26 @@ def line_steps(image: np.ndarray, axis: int, along: int = 1) -> tuple[np.ndarray
     first = np.take(x, 0, axis=axis)
     last = np.take(x, -1, axis=axis)
     return interior, float(np.abs(first - last).mean())
+
+
+def zone_score(image: np.ndarray, lines: int = WRAP_ZONE) -> float | None:
+    """The largest step of ``image`` ``[C, H, W]`` among the wrap and the ``lines`` lines on
+    each side of it, over the :data:`SEAM_QUANTILE` quantile of the other lines' steps, at
+    the scales and in both directions of :func:`seam_score`; None where all are below
+    :data:`CONSTANT_STEP`. A wrap made smooth by moving its step a line or two inward (pixels
+    at the border pulled toward each other, away from their neighbours) scores as the seam it
+    still is; the seam score, which looks at the wrap alone, does not see it."""
+    image = np.asarray(image)
+    image = image[None] if image.ndim == 2 else image
+    ratios = []
+    for axis in (-1, -2):
+        for along in SEAM_SCALES:
+            interior, wrap = line_steps(image, axis, along)
+            near = np.concatenate([interior[:lines], interior[len(interior) - lines:], [wrap]])
+            q = float(np.quantile(interior[lines:len(interior) - lines], SEAM_QUANTILE))
+            if q >= CONSTANT_STEP or near.max() >= CONSTANT_STEP:
+                ratios.append(float(near.max()) / max(q, CONSTANT_STEP))
+    return max(ratios) if ratios else None
 
 
 def seam_score(image: np.ndarray) -> dict:
@@ -216,34 +237,48 @@ class ClosedSeams(NamedTuple):
     band: int                    # lines ramped on each side of each wrap (0: none)
     score_before: float | None   # seam_scores(...)["max"] of the input (None: constant)
     score_after: float | None    # the same of ``maps``
+    zone_after: float | None = None  # the largest zone_score of ``maps``' four maps
 
 
 def _max_score(maps: np.ndarray) -> float | None:
     return seam_scores(maps, render=False)["max"]
 
 
+def max_zone_score(maps: np.ndarray) -> float | None:
+    """The largest :func:`zone_score` of the four maps of ``maps`` ``[9, H, W]``."""
+    scores = [zone_score(maps[sl]) for sl in MAP_SLICES.values()]
+    scores = [v for v in scores if v is not None]
+    return max(scores) if scores else None
+
+
 def close_seams(maps: np.ndarray) -> ClosedSeams:
     """The least change that makes nearly tileable maps tile. Maps that tile already (every
-    score at most :data:`TILEABLE_SCORE`) come back as they are (band 0); else
+    seam and zone score at most :data:`TILEABLE_SCORE`) come back as they are (band 0); else
     :func:`close_wrap` on both axes with the smallest band, 2 lines and doubling up to
-    ``side / 16``, that brings every map to the limit (the largest if none does). For maps
-    made through a generator with circular padding and then refined per pixel, whose wrap
-    the refinement moved a little: a wide blend would move the edges' pixels away from what
-    the photos showed there."""
+    ``side / 16``, that brings every map to the limit both at the wrap and in the lines
+    beside it (:func:`zone_score`: a narrow ramp over a large step leaves steps in the band
+    that show); where no band does, the one with the lowest of the larger of the two. For
+    maps made through a generator with circular padding and then refined per pixel, whose
+    wrap the refinement moved: a wide blend would move the edges' pixels away from what the
+    photos showed there."""
     maps = _one_material(maps, "close_seams")
-    before = _max_score(maps)
-    if (before or 0.0) <= TILEABLE_SCORE:
-        return ClosedSeams(maps, 0, before, before)
-    band, top = 2, max(2, min(maps.shape[1:]) // 16)
-    while True:
+    before, zone = _max_score(maps), max_zone_score(maps)
+    if max(before or 0.0, zone or 0.0) <= TILEABLE_SCORE:
+        return ClosedSeams(maps, 0, before, before, zone)
+    band, top, best = 2, max(2, min(maps.shape[1:]) // 16), None
+    while band <= top:
         out = maps.astype(np.float64)
         for axis in (-1, -2):
             close_wrap(out, axis, band)
         out = _unit_disc_and_range(out)
-        after = _max_score(out)
-        if band >= top or (after or 0.0) <= TILEABLE_SCORE:
-            return ClosedSeams(out, band, before, after)
+        cand = ClosedSeams(out, band, before, _max_score(out), max_zone_score(out))
+        worst = max(cand.score_after or 0.0, cand.zone_after or 0.0)
+        if worst <= TILEABLE_SCORE:
+            return cand
+        if best is None or worst < best[0]:
+            best = (worst, cand)
         band *= 2
+    return best[1]
 
 
 def make_tileable(maps: np.ndarray) -> np.ndarray:

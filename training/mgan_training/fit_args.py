@@ -77,7 +77,8 @@ def build_parser() -> ArgParser:
                    "padding (its latent.npz decodes through a bundle's tileable synthesis "
                    "graph), and the wrap the refinement moved closed with the least change; "
                    "report.json's seams says how well they tile (held-out error against the "
-                   "plain fit: 0.59x-1.28x measured, docs/benchmarks.md)")
+                   "plain fit with the default model: 1.00x-1.02x on 9 real captures, 1.55x on "
+                   "the bundled example, docs/benchmarks.md)")
     g = p.add_argument_group("loss")
     g.add_argument("--vgg", help="VGG-19 weights (vgg19-dcbb9e9d.pth or vgg_conv.pt; default "
                    "$MGAN_VGG, then torch hub's cache; without: a weight-free fallback). 'none' "
@@ -150,8 +151,9 @@ def _add_refinement_args(g) -> None:
                    f"{REFINE_COVERAGE_GROUPS}: one target for the whole sample)")
     g.add_argument("--refine-seam", type=float, metavar="W",
                    help=f"refinement: weight of the steps across the wrap (last column to first, "
-                   f"last row to first), which keeps the maps of --tileable tiling (default "
-                   f"{REFINE_SEAM_WEIGHT:g} with --tileable, else 0)")
+                   f"last row to first), which keeps the refined maps tiling (default "
+                   f"{REFINE_SEAM_WEIGHT:g}: --tileable closes the wrap after the refinement; "
+                   f"on real photos the term moves the step a line inside, docs/benchmarks.md)")
 
 
 def clamps_of(args) -> Clamps:

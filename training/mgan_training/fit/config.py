@@ -262,7 +262,10 @@ REFINE_PRIOR_MAPS = (1.0, 1.0, 1.0, 1.0)  # that weight's factor per map: albedo
 REFINE_COVERAGE_WEIGHT = 3.0
 REFINE_COVERAGE_SIGMA = 0.1
 REFINE_COVERAGE_GROUPS = 0  # 0: one coverage-weighted mean for the whole sample
-REFINE_SEAM_WEIGHT = 10.0   # mgan-fit --tileable: weight of the wrap's steps in the refinement
+REFINE_SEAM_WEIGHT = 0.0    # mgan-fit --tileable: weight of the wrap's steps in the refinement
+                            # (opt-in: on real photos it pulls the border pixels toward each
+                            # other and puts the step a line inside, where the tile stage's
+                            # ramp cannot close it; docs/benchmarks.md, "Seams")
 REFINE_LR = 0.01
 REFINE_SELECT_DIVISOR = 3   # the choice between regularized and plain runs 1/3 of the iterations
                             # (at 100 and 300 iterations it chose the same on the three captures

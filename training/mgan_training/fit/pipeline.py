@@ -29,7 +29,13 @@ from mgan_runtime.capture import Capture, load_capture
 from mgan_runtime.errors import MganError
 from mgan_runtime.mapio import load_maps
 from mgan_runtime.maps import PAPER_CLAMPS, Clamps, clamp
-from mgan_runtime.seams import TILEABLE_SCORE, close_seams, make_tileable, seam_scores
+from mgan_runtime.seams import (
+    TILEABLE_SCORE,
+    close_seams,
+    make_tileable,
+    max_zone_score,
+    seam_scores,
+)
 
 from ..checkpoint import generator_from_checkpoint, load_checkpoint
 from ..device import PRECISIONS, choose_precision, log_precision, resolve_device
@@ -570,24 +576,32 @@ def _refine_stages(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
     return maps, final
 
 
+def _max_map_score(maps: np.ndarray) -> float:
+    return seam_scores(maps, render=False)["max"] or 0.0
+
+
 def _tile_stage(rec: dict, clamps: Clamps) -> np.ndarray:
     """The final maps (from the generator with circular padding, refined) made to tile with
     the least change (:func:`mgan_runtime.seams.close_seams`; the full blend,
-    ``make_tileable``, only where that does not reach the limit), within the fit's
-    ``clamps``; the stage added to ``rec``."""
+    ``make_tileable``, only where that does not reach the limit and the blend comes closer),
+    within the fit's ``clamps``; the stage added to ``rec``."""
     t0 = time.perf_counter()
     before = rec["maps"]
     closed = close_seams(before)
     maps = closed.maps
     method = f"ramp of the wrap's step over {closed.band} lines" if closed.band else \
         "none (the maps tile)"
-    if (closed.score_after or 0.0) > TILEABLE_SCORE:
-        maps, method = make_tileable(before), "gradient-domain periodic blend"
+    worst = max(closed.score_after or 0.0, closed.zone_after or 0.0)
+    if closed.band and worst > TILEABLE_SCORE:       # the ramp is not enough: the blend, if
+        blended = make_tileable(before)              # it does better
+        if max(_max_map_score(blended), max_zone_score(blended) or 0.0) < worst:
+            maps, method = blended, "gradient-domain periodic blend"
     maps = clamp(maps, clamps)
     rec["stages"].append({"stage": "tile", "resolution": int(maps.shape[-1]), "iterations": 0,
                           "seconds": time.perf_counter() - t0, "status": "done",
                           "method": method + " (mgan_runtime.seams)",
                           "seam_max_before": closed.score_before,
+                          "zone_max_after": max_zone_score(maps),
                           "change_rmse": float(np.sqrt(np.mean((maps - before) ** 2)))})
     return maps
 
