@@ -19,7 +19,7 @@ from mgan_runtime.seams import max_zone_score
 from mgan_training.fit import (
     LATENT_ITERATIONS,
     PIXEL_ITERATIONS,
-    REFINE_SEAM_WEIGHT,
+    REFINE_SEAM_CANDIDATES,
     FitOptions,
     FitReport,
     fit_capture,
@@ -126,8 +126,16 @@ def test_tileable_adds_a_tile_stage_and_tiles(files):
     assert rec.status == "done"
     assert rec.stages[-1]["stage"] == "tile" and rec.stages[-1]["change_rmse"] >= 0
     refine = next(s for s in rec.stages if s["stage"] == "refine")
-    assert refine["seam_weight"] == REFINE_SEAM_WEIGHT == 0.0  # the tile stage closes the wrap
-    assert "mgan_runtime.seams" in rec.stages[-1]["method"]
+    tile = rec.stages[-1]
+    assert [s["stage"] for s in rec.stages].count("refine") == 1   # the chosen one's stages
+    tried = tile["seam_weights"]                      # each candidate refined and closed
+    assert set(tried) == {f"{w:g}" for w in REFINE_SEAM_CANDIDATES}
+    assert refine["seam_weight"] == tile["seam_weight_chosen"]
+    tiling = {w: t for w, t in tried.items() if t["seam_and_zone_max"] <= 1.2}
+    best = min(tiling, key=lambda w: tiling[w]["fitted_mse"]) if tiling else \
+        min(tried, key=lambda w: tried[w]["seam_and_zone_max"])  # none tiles: the closest
+    assert f"{tile['seam_weight_chosen']:g}" == best, tried
+    assert "mgan_runtime.seams" in tile["method"]
     assert rec.seams["max"] <= 1.2, rec.seams
     assert rec.stages[-1]["zone_max_after"] == max_zone_score(rec.maps)
     # the held-out error is measured on the tileable maps
@@ -142,8 +150,10 @@ def test_every_refinement_has_the_seam_term_when_asked(files):
     rec = fit_capture(paths["capture"], G, FitOptions(**opts, tileable=True, refine_seam=2.0))
     weights = {s["stage"]: s.get("seam_weight") for s in rec.stages if "seam_weight" in s}
     assert set(weights) == {"refine", "refine-64"} and set(weights.values()) == {2.0}
-    off = fit_capture(paths["capture"], G, FitOptions(**opts, tileable=True))
-    assert {s.get("seam_weight") for s in off.stages if "seam_weight" in s} == {REFINE_SEAM_WEIGHT}
+    auto = fit_capture(paths["capture"], G, FitOptions(**opts, tileable=True))
+    chosen = {s.get("seam_weight") for s in auto.stages if "seam_weight" in s}
+    assert len(chosen) == 1 and chosen <= set(REFINE_SEAM_CANDIDATES)   # one weight throughout
+    assert chosen == {auto.stages[-1]["seam_weight_chosen"]}
     plain = fit_capture(paths["capture"], G, FitOptions(**opts))
     assert {s.get("seam_weight") for s in plain.stages if "seam_weight" in s} == {0.0}
     with pytest.raises(MganError, match="refine_seam"):

@@ -101,14 +101,19 @@ def test_the_wrapped_generator_is_shift_equivariant_on_every_path():
 
 
 def test_the_default_models_wrapped_samples_tile():
-    """Measured: 0.95, 0.90, 1.07 for seeds 0-2, against 2.10, 1.33, 3.41 zero-padded."""
+    """The default model was trained with circular padding: its samples tile, and the same
+    weights with zero padding do not. Measured: 1.03, 1.01, 1.18 for seeds 0-2, against
+    1.97, 2.04, 3.28 zero-padded."""
     G, _, _ = load_fit_model(None)
+    assert G.config.padding == "circular"
     W = set_wrap(copy.deepcopy(G))
+    Z = set_wrap(copy.deepcopy(G), False)
     for seed in range(3):
         w, noise = _latent(G, seed)
         with torch.no_grad():
             maps = W.synthesis(w, noise)[0].clamp(-1, 1).numpy()
-            plain = G.synthesis(w, noise)[0].clamp(-1, 1).numpy()
+            torch.testing.assert_close(G.synthesis(w, noise), W.synthesis(w, noise))
+            plain = Z.synthesis(w, noise)[0].clamp(-1, 1).numpy()
         assert seam_scores(maps, render=False)["max"] <= 1.2, seed
         assert seam_scores(plain, render=False)["max"] > 1.2, seed
 

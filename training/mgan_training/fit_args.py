@@ -17,6 +17,7 @@ from .fit.config import (
     REFINE_ITERATIONS,
     REFINE_PRIOR_MAPS,
     REFINE_PRIOR_WEIGHT,
+    REFINE_SEAM_CANDIDATES,
     REFINE_SEAM_WEIGHT,
     map_factors,
 )
@@ -77,7 +78,7 @@ def build_parser() -> ArgParser:
                    "padding (its latent.npz decodes through a bundle's tileable synthesis "
                    "graph), and the wrap the refinement moved closed with the least change; "
                    "report.json's seams says how well they tile (held-out error against the "
-                   "plain fit with the default model: 1.00x-1.02x on 9 real captures, 1.55x on "
+                   "plain fit with the default model: 1.00x-1.02x on 9 real captures and on "
                    "the bundled example, docs/benchmarks.md)")
     g = p.add_argument_group("loss")
     g.add_argument("--vgg", help="VGG-19 weights (vgg19-dcbb9e9d.pth or vgg_conv.pt; default "
@@ -152,8 +153,9 @@ def _add_refinement_args(g) -> None:
     g.add_argument("--refine-seam", type=float, metavar="W",
                    help=f"refinement: weight of the steps across the wrap (last column to first, "
                    f"last row to first), which keeps the refined maps tiling (default "
-                   f"{REFINE_SEAM_WEIGHT:g}: --tileable closes the wrap after the refinement; "
-                   f"on real photos the term moves the step a line inside, docs/benchmarks.md)")
+                   f"{REFINE_SEAM_WEIGHT:g}; --tileable without it refines with each of "
+                   f"{', '.join(f'{w:g}' for w in REFINE_SEAM_CANDIDATES)}, closes the wrap and "
+                   f"keeps the result that tiles and renders the fitted views best)")
 
 
 def clamps_of(args) -> Clamps:

@@ -262,10 +262,14 @@ REFINE_PRIOR_MAPS = (1.0, 1.0, 1.0, 1.0)  # that weight's factor per map: albedo
 REFINE_COVERAGE_WEIGHT = 3.0
 REFINE_COVERAGE_SIGMA = 0.1
 REFINE_COVERAGE_GROUPS = 0  # 0: one coverage-weighted mean for the whole sample
-REFINE_SEAM_WEIGHT = 0.0    # mgan-fit --tileable: weight of the wrap's steps in the refinement
-                            # (opt-in: on real photos it pulls the border pixels toward each
-                            # other and puts the step a line inside, where the tile stage's
-                            # ramp cannot close it; docs/benchmarks.md, "Seams")
+REFINE_SEAM_WEIGHT = 0.0    # the refinement's weight of the wrap's steps (--refine-seam)
+# mgan-fit --tileable without --refine-seam refines with each of these weights, closes the wrap
+# after each (the tile stage) and keeps the result that tiles and renders the fitted views best:
+# a small weight keeps structure that runs across the wrap (a bevel the ramp alone flattens),
+# and where it pulls the border pixels toward each other instead, putting the step a line
+# inside where the ramp cannot close it, the result does not tile and 0 wins
+# (docs/benchmarks.md, "Seams").
+REFINE_SEAM_CANDIDATES = (0.0, 0.01)
 REFINE_LR = 0.01
 REFINE_SELECT_DIVISOR = 3   # the choice between regularized and plain runs 1/3 of the iterations
                             # (at 100 and 300 iterations it chose the same on the three captures

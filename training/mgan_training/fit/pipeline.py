@@ -52,6 +52,7 @@ from .config import (
     REFINE_ITERATIONS,
     REFINE_PRIOR_MAPS,
     REFINE_PRIOR_WEIGHT,
+    REFINE_SEAM_CANDIDATES,
     REFINE_SEAM_WEIGHT,
     EmbedConfig,
     FitConfig,
@@ -107,7 +108,8 @@ class FitOptions:
     refine_sigma: float = REFINE_COVERAGE_SIGMA    # half-vector angle (radians) of the coverage
     refine_groups: int = REFINE_COVERAGE_GROUPS    # coverage target per K albedo groups (0: one)
     refine_seam: float | None = None       # refinement: weight of the wrap's steps (None:
-                                           # REFINE_SEAM_WEIGHT with tileable, else 0)
+                                           # 0, and with tileable the best of
+                                           # REFINE_SEAM_CANDIDATES)
     coverage: float = 0.0                  # latent fit: weight of the coverage prior (0: off)
     noise_reg: float = 0.0                 # latent fit: weight of the noise inputs'
                                            # regularization (0: off)
@@ -394,10 +396,13 @@ def fit_capture(
     else:
         rec = _pixel_stage(run, init)
     final = run.capture
-    if rec["status"] == "done":
+    refines = any(it > 0 for _, it, _ in refine_plan(opts, run.views.resolution))
+    if rec["status"] == "done" and opts.tileable and opts.refine_seam is None and refines:
+        rec["maps"], final = _tileable_refinement(run, rec)
+    elif rec["status"] == "done":
         rec["maps"], final = _refine_stages(run, rec)
-    if opts.tileable and rec["status"] == "done":
-        rec["maps"] = _tile_stage(rec, opts.clamps)
+        if opts.tileable and rec["status"] == "done":
+            rec["maps"] = _tile_stage(rec, opts.clamps)
     renders, metrics = evaluate(rec["maps"], final, run.fitted, run.holdout, opts.clamps)
     if rec.get("latent_maps") is not None and len(rec["stages"]) > 1:
         _, rec["metrics_latent"] = evaluate(rec["latent_maps"], run.capture, run.fitted,
@@ -544,9 +549,10 @@ def refine_plan(options: FitOptions, resolution: int) -> list[tuple[int, int, st
     return plan
 
 
-def _refine_stages(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
+def _refine_stages(run: _Run, rec: dict, seam: float | None = None) -> tuple[np.ndarray, Capture]:
     """Post-refinement and higher resolutions (pixel loss only, as the newer official code),
-    their stages added to ``rec``: ``(final maps, the capture at their resolution)``."""
+    their stages added to ``rec``: ``(final maps, the capture at their resolution)``; ``seam``
+    overrides the options' weight of the wrap's steps."""
     opts = run.options
     maps, final = rec["maps"], run.capture
     for res, iters, name in refine_plan(opts, run.views.resolution):
@@ -555,7 +561,7 @@ def _refine_stages(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
         cap_r = run.capture if res == run.capture.resolution else _capture_at(run, res)
         v_r = Views.from_capture(cap_r.select(run.fitted), run.device)
         start = upsample_maps(maps, res)
-        r_cfg, selection = _refine_config(run, name, iters, v_r, start)
+        r_cfg, selection = _refine_config(run, name, iters, v_r, start, seam)
         rr = fit_pixels(v_r, r_cfg, None, start, abort=run.aborted, stage=name,
                         callback=run.stage_callback(name, iters))
         maps, final = rr.maps, cap_r
@@ -574,6 +580,34 @@ def _refine_stages(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
             rec["status"], rec["message"] = rr.status, rr.message
             break
     return maps, final
+
+
+def _tileable_refinement(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
+    """``--tileable`` without ``--refine-seam``: the refinement and the tile stage once per
+    weight of :data:`REFINE_SEAM_CANDIDATES`; the result whose maps tile (seam and zone scores
+    at most the limit) and render the fitted views best, else the one that comes closest to
+    tiling. Its stages go into ``rec``, the tile stage saying what each weight gave."""
+    opts, tried = run.options, []
+    for weight in REFINE_SEAM_CANDIDATES:
+        cand = {**rec, "stages": list(rec["stages"])}
+        maps, final = _refine_stages(run, cand, seam=weight)
+        if cand["status"] != "done":             # stopped or NaN: as a plain fit would end
+            rec.update(stages=cand["stages"], status=cand["status"],
+                       message=cand.get("message"))
+            return maps, final
+        cand["maps"] = maps
+        tiled = _tile_stage(cand, opts.clamps)
+        views = Views.from_capture(final.select(run.fitted), run.device)
+        worst = max(_max_map_score(tiled), max_zone_score(tiled) or 0.0)
+        tried.append((weight, cand, tiled, final, image_loss(tiled, views, opts.clamps), worst))
+    tiling = [t for t in tried if t[5] <= TILEABLE_SCORE]
+    weight, cand, tiled, final, _, _ = min(tiling, key=lambda t: t[4]) if tiling else \
+        min(tried, key=lambda t: t[5])
+    cand["stages"][-1]["seam_weights"] = {
+        f"{t[0]:g}": {"fitted_mse": t[4], "seam_and_zone_max": t[5]} for t in tried}
+    cand["stages"][-1]["seam_weight_chosen"] = weight
+    rec["stages"] = cand["stages"]
+    return tiled, final
 
 
 def _max_map_score(maps: np.ndarray) -> float:
@@ -613,12 +647,13 @@ def _capture_at(run: _Run, resolution: int) -> Capture:
     return load_capture(run.source, resolution)
 
 
-def _refine_config(run: _Run, name: str, iters: int, views: Views,
-                   start: np.ndarray) -> tuple[PixelFitConfig, dict | None]:
+def _refine_config(run: _Run, name: str, iters: int, views: Views, start: np.ndarray,
+                   seam: float | None = None) -> tuple[PixelFitConfig, dict | None]:
     """The PixelFitConfig of a stage after the fit, and the refinement's choice (or None)."""
     opts = run.options
-    seam = (REFINE_SEAM_WEIGHT if opts.tileable else 0.0) if opts.refine_seam is None \
-        else opts.refine_seam
+    if seam is None:
+        seam = (REFINE_SEAM_WEIGHT if opts.tileable else 0.0) if opts.refine_seam is None \
+            else opts.refine_seam
     if name != "refine":   # the higher resolutions: the pixel loss alone (and the wrap's term)
         return PixelFitConfig(iterations=iters, lr=0.01, feature_weight=0.0, clamps=opts.clamps,
                               seam_weight=seam, seed=opts.seed), None
