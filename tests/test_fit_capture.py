@@ -137,11 +137,31 @@ def test_tileable_adds_a_tile_stage_and_tiles(files):
     assert f"{tile['seam_weight_chosen']:g}" == best, tried
     assert "mgan_runtime.seams" in tile["method"]
     assert rec.seams["max"] <= 1.2, rec.seams
-    assert rec.stages[-1]["zone_max_after"] == max_zone_score(rec.maps)
+    assert rec.stages[-1]["zone_max_after"] == max_zone_score(rec.maps)   # as reported
     # the held-out error is measured on the tileable maps
     again = render_flash(rec.maps, rec.capture.camera_pos, rec.capture.light_pos,
                          rec.capture.light_power, rec.capture.image_size)
     np.testing.assert_allclose(rec.renders, again, atol=2e-5)
+
+
+def test_a_stop_in_the_second_refinement_keeps_the_first_tileable_result(files):
+    """--tileable refines once per seam weight, each reported with info["seam_weight"]; a
+    stop during the second keeps the first, tiled, with status "stopped"."""
+    paths, G = files
+    seen = []
+
+    def callback(stage, it, info):
+        seen.append((stage, info.get("seam_weight")))
+        return info.get("seam_weight") == REFINE_SEAM_CANDIDATES[1] and it == 2
+
+    rec = fit_capture(paths["capture"], G, FitOptions(**{**OPTIONS, "tileable": True}),
+                      callback=callback)
+    assert rec.status == "stopped"
+    weights = [w for s, w in dict.fromkeys(seen) if s == "refine"]
+    assert weights == list(REFINE_SEAM_CANDIDATES)
+    tile = rec.stages[-1]
+    assert tile["stage"] == "tile" and set(tile["seam_weights"]) == {"0"}
+    assert tile["seam_weight_chosen"] == 0.0 and tile["seam_weights"]["0"]["seconds"] > 0
 
 
 def test_every_refinement_has_the_seam_term_when_asked(files):

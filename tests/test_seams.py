@@ -187,7 +187,13 @@ def test_a_step_moved_beside_the_wrap_is_still_a_seam():
     assert seams.close_seams(pulled).band >= 2
     closed = seams.close_seams(crop)
     assert closed.band >= 2 and closed.score_after <= 1.2 and closed.zone_after <= 1.2
-    assert closed.zone_after == seams.max_zone_score(closed.maps)
+    for band in range(2, closed.band):                       # the smallest band that does
+        x = crop.copy()
+        for axis in (-1, -2):
+            seams.close_wrap(x, axis, band)
+        assert max(_scores(x).values()) > 1.2 or seams.max_zone_score(x) > 1.2
+    with pytest.raises(ValueError, match="zone_score"):
+        seams.zone_score(np.zeros((3, 6, 6)))
 
 
 def test_make_tileable_barely_moves_tileable_maps():

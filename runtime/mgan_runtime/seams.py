@@ -94,6 +94,9 @@ def zone_score(image: np.ndarray, lines: int = WRAP_ZONE) -> float | None:
     still is; the seam score, which looks at the wrap alone, does not see it."""
     image = np.asarray(image)
     image = image[None] if image.ndim == 2 else image
+    if image.ndim != 3 or min(image.shape[1:]) < 2 * lines + 3:
+        raise ValueError(f"zone_score needs an image [C, H, W] of at least "
+                         f"{2 * lines + 3}x{2 * lines + 3}, found {image.shape}")
     ratios = []
     for axis in (-1, -2):
         for along in SEAM_SCALES:
@@ -245,7 +248,10 @@ def _max_score(maps: np.ndarray) -> float | None:
 
 
 def max_zone_score(maps: np.ndarray) -> float | None:
-    """The largest :func:`zone_score` of the four maps of ``maps`` ``[9, H, W]``."""
+    """The largest :func:`zone_score` of the four maps of ``maps`` ``[9, H, W]`` (None for
+    maps too small to have lines beside the wrap and others)."""
+    if min(np.shape(maps)[-2:]) < 2 * WRAP_ZONE + 3:
+        return None
     scores = [zone_score(maps[sl]) for sl in MAP_SLICES.values()]
     scores = [v for v in scores if v is not None]
     return max(scores) if scores else None

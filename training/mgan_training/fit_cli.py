@@ -175,11 +175,14 @@ class _Progress:
         self.stage, self.bar = None, None
 
     def __call__(self, stage: str, it: int, info: dict) -> bool:
-        if stage != self.stage:
+        key = (stage, info.get("seam_weight"))           # --tileable refines once per weight
+        if key != self.stage:
             self.close()
             desc = self.job.name if stage == "latent" else f"{self.job.name} {stage}"
+            if key[1] is not None:
+                desc += f" (seam weight {key[1]:g})"
             self.bar = progress_bar(info["total"], desc, quiet=self.ctx.quiet, initial=it)
-            self.stage = stage
+            self.stage = key
         self.bar.update(1)
         if stage == "latent":
             every = self.ctx.args.save_every

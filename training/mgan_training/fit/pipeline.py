@@ -317,10 +317,11 @@ class _Run:
         """Should the stages stop: the abort flag is set, or the callback asked to stop."""
         return bool(self.stopped) or aborted(self.abort)
 
-    def stage_callback(self, stage: str, total: int, counted: bool = False):
+    def stage_callback(self, stage: str, total: int, counted: bool = False,
+                       extra: dict | None = None):
         """The inner callback of a stage: ``callback(stage, iteration, info)`` with
-        ``info["total"]``; ``counted``: iterations counted here (each latent space of the
-        embedding counts from 0)."""
+        ``info["total"]`` (and ``extra``); ``counted``: iterations counted here (each latent
+        space of the embedding counts from 0)."""
         count = [0]
 
         def inner(it, info):
@@ -328,7 +329,7 @@ class _Run:
                 return False
             if counted:
                 it, count[0] = count[0], count[0] + 1
-            if self.callback(stage, it, dict(info, total=total)):
+            if self.callback(stage, it, dict(info, total=total, **(extra or {}))):
                 self.stopped.append(True)
                 return True
             return False
@@ -364,8 +365,10 @@ def fit_capture(
             :attr:`FitReport.stages`), ``iteration`` counts from 0 within the stage (a resumed
             latent fit from its saved iteration), ``info`` is the stage's own (see
             :func:`fit_latent`: "loss", "pixel", "best_loss", "snapshot", ...; :func:`fit_pixels`)
-            with ``info["total"]``, the iterations of the stage. A true return value stops the
-            run: status "stopped", with the best result so far.
+            with ``info["total"]``, the iterations of the stage. With ``tileable`` and no
+            ``refine_seam`` the refinement stages run once per candidate weight, each call
+            with ``info["seam_weight"]``. A true return value stops the run: status
+            "stopped", with the best result so far.
         abort: a ``threading.Event`` (or a callable) checked before every iteration; set, it
             stops the run as the callback does.
         resume: the :class:`FitState` of an earlier latent fit of this capture, to continue
@@ -562,8 +565,9 @@ def _refine_stages(run: _Run, rec: dict, seam: float | None = None) -> tuple[np.
         v_r = Views.from_capture(cap_r.select(run.fitted), run.device)
         start = upsample_maps(maps, res)
         r_cfg, selection = _refine_config(run, name, iters, v_r, start, seam)
+        extra = None if seam is None else {"seam_weight": seam}
         rr = fit_pixels(v_r, r_cfg, None, start, abort=run.aborted, stage=name,
-                        callback=run.stage_callback(name, iters))
+                        callback=run.stage_callback(name, iters, extra=extra))
         maps, final = rr.maps, cap_r
         rec["stages"].append({"stage": name, "resolution": res, "iterations": rr.iterations,
                               "seconds": rr.seconds,
@@ -586,25 +590,37 @@ def _tileable_refinement(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
     """``--tileable`` without ``--refine-seam``: the refinement and the tile stage once per
     weight of :data:`REFINE_SEAM_CANDIDATES`; the result whose maps tile (seam and zone scores
     at most the limit) and render the fitted views best, else the one that comes closest to
-    tiling. Its stages go into ``rec``, the tile stage saying what each weight gave."""
-    opts, tried = run.options, []
+    tiling. Its stages go into ``rec``, the tile stage saying what each weight gave (and the
+    callback's ``info["seam_weight"]`` which refinement it reports). A weight whose refinement
+    became NaN is left out; a stop keeps the best finished candidate (status "stopped"), or
+    ends as a plain fit would where none finished."""
+    opts, tried, notes = run.options, [], {}
     for weight in REFINE_SEAM_CANDIDATES:
         cand = {**rec, "stages": list(rec["stages"])}
+        t0 = time.perf_counter()
         maps, final = _refine_stages(run, cand, seam=weight)
-        if cand["status"] != "done":             # stopped or NaN: as a plain fit would end
-            rec.update(stages=cand["stages"], status=cand["status"],
-                       message=cand.get("message"))
-            return maps, final
+        if cand["status"] == "nan" and (tried or weight != REFINE_SEAM_CANDIDATES[-1]):
+            notes[f"{weight:g}"] = {"status": "nan", "message": cand.get("message")}
+            continue
+        if cand["status"] != "done":
+            if not tried:                        # nothing finished: as a plain fit ends
+                rec.update(stages=cand["stages"], status=cand["status"],
+                           message=cand.get("message"))
+                return maps, final
+            rec.update(status=cand["status"], message=cand.get("message"))
+            break
         cand["maps"] = maps
         tiled = _tile_stage(cand, opts.clamps)
         views = Views.from_capture(final.select(run.fitted), run.device)
         worst = max(_max_map_score(tiled), max_zone_score(tiled) or 0.0)
-        tried.append((weight, cand, tiled, final, image_loss(tiled, views, opts.clamps), worst))
+        tried.append((weight, cand, tiled, final, image_loss(tiled, views, opts.clamps), worst,
+                      time.perf_counter() - t0))
     tiling = [t for t in tried if t[5] <= TILEABLE_SCORE]
-    weight, cand, tiled, final, _, _ = min(tiling, key=lambda t: t[4]) if tiling else \
-        min(tried, key=lambda t: t[5])
+    weight, cand, tiled, final = (min(tiling, key=lambda t: t[4]) if tiling else
+                                  min(tried, key=lambda t: t[5]))[:4]
     cand["stages"][-1]["seam_weights"] = {
-        f"{t[0]:g}": {"fitted_mse": t[4], "seam_and_zone_max": t[5]} for t in tried}
+        **{f"{t[0]:g}": {"fitted_mse": t[4], "seam_and_zone_max": t[5], "seconds": t[6]}
+           for t in tried}, **notes}
     cand["stages"][-1]["seam_weight_chosen"] = weight
     rec["stages"] = cand["stages"]
     return tiled, final
