@@ -243,7 +243,8 @@ class ClosedSeams(NamedTuple):
     zone_after: float | None = None  # the largest zone_score of ``maps``' four maps
 
 
-def _max_score(maps: np.ndarray) -> float | None:
+def max_seam_score(maps: np.ndarray) -> float | None:
+    """The largest seam score of the four maps of ``maps`` ``[9, H, W]`` (no render)."""
     return seam_scores(maps, render=False)["max"]
 
 
@@ -257,6 +258,12 @@ def max_zone_score(maps: np.ndarray) -> float | None:
     return max(scores) if scores else None
 
 
+def tile_score(maps: np.ndarray) -> float:
+    """The larger of :func:`max_seam_score` and :func:`max_zone_score` of ``maps`` (0 where
+    neither has one): at most :data:`TILEABLE_SCORE`, the set tiles."""
+    return max(max_seam_score(maps) or 0.0, max_zone_score(maps) or 0.0)
+
+
 def close_seams(maps: np.ndarray) -> ClosedSeams:
     """The least change that makes nearly tileable maps tile. Maps that tile already (every
     seam and zone score at most :data:`TILEABLE_SCORE`) come back as they are (band 0); else
@@ -268,7 +275,7 @@ def close_seams(maps: np.ndarray) -> ClosedSeams:
     wrap the refinement moved: a wide blend would move the edges' pixels away from what the
     photos showed there."""
     maps = _one_material(maps, "close_seams")
-    before, zone = _max_score(maps), max_zone_score(maps)
+    before, zone = max_seam_score(maps), max_zone_score(maps)
     if max(before or 0.0, zone or 0.0) <= TILEABLE_SCORE:
         return ClosedSeams(maps, 0, before, before, zone)
     band, top, best = 2, max(2, min(maps.shape[1:]) // 16), None
@@ -277,7 +284,7 @@ def close_seams(maps: np.ndarray) -> ClosedSeams:
         for axis in (-1, -2):
             close_wrap(out, axis, band)
         out = _unit_disc_and_range(out)
-        cand = ClosedSeams(out, band, before, _max_score(out), max_zone_score(out))
+        cand = ClosedSeams(out, band, before, max_seam_score(out), max_zone_score(out))
         worst = max(cand.score_after or 0.0, cand.zone_after or 0.0)
         if worst <= TILEABLE_SCORE:
             return cand

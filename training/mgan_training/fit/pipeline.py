@@ -33,8 +33,10 @@ from mgan_runtime.seams import (
     TILEABLE_SCORE,
     close_seams,
     make_tileable,
+    max_seam_score,
     max_zone_score,
     seam_scores,
+    tile_score,
 )
 
 from ..checkpoint import generator_from_checkpoint, load_checkpoint
@@ -612,7 +614,8 @@ def _tileable_refinement(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
         cand["maps"] = maps
         tiled = _tile_stage(cand, opts.clamps)
         views = Views.from_capture(final.select(run.fitted), run.device)
-        worst = max(_max_map_score(tiled), max_zone_score(tiled) or 0.0)
+        tile = cand["stages"][-1]                # the scores of ``tiled``, as recorded
+        worst = max(tile["seam_max_after"] or 0.0, tile["zone_max_after"] or 0.0)
         tried.append((weight, cand, tiled, final, image_loss(tiled, views, opts.clamps), worst,
                       time.perf_counter() - t0))
     tiling = [t for t in tried if t[5] <= TILEABLE_SCORE]
@@ -624,10 +627,6 @@ def _tileable_refinement(run: _Run, rec: dict) -> tuple[np.ndarray, Capture]:
     cand["stages"][-1]["seam_weight_chosen"] = weight
     rec["stages"] = cand["stages"]
     return tiled, final
-
-
-def _max_map_score(maps: np.ndarray) -> float:
-    return seam_scores(maps, render=False)["max"] or 0.0
 
 
 def _tile_stage(rec: dict, clamps: Clamps) -> np.ndarray:
@@ -644,13 +643,14 @@ def _tile_stage(rec: dict, clamps: Clamps) -> np.ndarray:
     worst = max(closed.score_after or 0.0, closed.zone_after or 0.0)
     if closed.band and worst > TILEABLE_SCORE:       # the ramp is not enough: the blend, if
         blended = make_tileable(before)              # it does better
-        if max(_max_map_score(blended), max_zone_score(blended) or 0.0) < worst:
+        if tile_score(blended) < worst:
             maps, method = blended, "gradient-domain periodic blend"
     maps = clamp(maps, clamps)
     rec["stages"].append({"stage": "tile", "resolution": int(maps.shape[-1]), "iterations": 0,
                           "seconds": time.perf_counter() - t0, "status": "done",
                           "method": method + " (mgan_runtime.seams)",
                           "seam_max_before": closed.score_before,
+                          "seam_max_after": max_seam_score(maps),
                           "zone_max_after": max_zone_score(maps),
                           "change_rmse": float(np.sqrt(np.mean((maps - before) ** 2)))})
     return maps
