@@ -207,7 +207,15 @@ def test_sample_tileable_marks_its_latents_and_needs_the_graph(bundle, tmp_path,
     assert json.loads((out / "sample.json").read_text())["tileable"] is True
     lat = load_latent(out / "seed0001" / "latent.npz")
     assert is_wrapped(lat)
-    np.testing.assert_allclose(model.decode_latent(lat), lat.maps, atol=1e-6)
+    # the maps are the circular synthesis', but for a wrap closed by mgan_runtime.seams.
+    # close_seams where it stepped more than the inside: then only its band of lines on each
+    # side changed, and the latent and metrics.json say so
+    closed = json.loads((out / "metrics.json").read_text()).get("seam_closed", {})
+    band = int(lat.extra.get("seam_band", 0))
+    assert band == closed.get("seed0001", {}).get("band", 0)
+    assert bool(lat.extra.get("refined", False)) == (band > 0)
+    inside = (slice(None), slice(None), slice(band, -band or None), slice(band, -band or None))
+    np.testing.assert_allclose(model.decode_latent(lat)[inside], lat.maps[inside], atol=1e-6)
     plain = model.decode_latent(Latent(lat.w_plus, lat.noise, model=lat.model,
                                        model_sha256=lat.model_sha256))
     assert np.abs(plain - lat.maps).max() > 1e-3          # the zero-padded graph differs

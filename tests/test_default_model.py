@@ -74,18 +74,29 @@ def test_heldout_list_names_shared_materials(model):
 
 def test_tileable_samples_of_the_default_bundle_tile(tmp_path):
     """mgan-render sample --tileable through the bundle's synthesis_tileable.onnx: every map
-    of every sample at most 1.2 but for one in 16 at most 1.3, and the graph is the wrapped
-    torch generator's. Measured for seeds 0-63: 0.86-1.18 and seed 4 at 1.27 on its normal map
+    of every sample at most 1.2, and the graph is the wrapped torch generator's. The
+    synthesis alone gave 0.86-1.18 on seeds 0-63 but seed 4 at 1.27 on its normal map
     (zero-padded 1.39-3.13): the wrap line lies on the grid of every up-sampling layer, as the
     middle line (127 to 128) does, and there the generator steps a little more than between
-    other lines (the middle line of seed 4 is among its three largest steps inside)."""
+    other lines. Where a wrap steps more than the limit (seed 4), or its two lines on each
+    side do (seeds 33 and 40: zone 1.22 and 1.20), sample closes it over the 2 lines on each
+    side and changes nothing else; metrics.json says so."""
     out = tmp_path / "tiled"
-    assert main(["sample", "--model", str(DEFAULT / "bundle"), "--seeds", "0-15", "--tileable",
+    assert main(["sample", "--model", str(DEFAULT / "bundle"), "--seeds", "0-63", "--tileable",
                  "--out", str(out), "-q"]) == 0
-    seams = json.loads((out / "metrics.json").read_text())["seams"]
-    worst = {k: round(s["max"], 3) for k, s in seams.items()}
-    assert len(seams) == 16 and max(worst.values()) <= 1.3, worst
-    assert sum(v > 1.2 for v in worst.values()) <= 1, worst
+    metrics = json.loads((out / "metrics.json").read_text())
+    worst = {k: round(s["max"], 3) for k, s in metrics["seams"].items()}
+    assert len(worst) == 64 and max(worst.values()) <= 1.2, worst
+    closed = metrics["seam_closed"]
+    assert "seed0004" in closed and len(closed) <= 4, closed
+    bundle = Model.load(DEFAULT / "bundle")
+    for name, c in closed.items():
+        lat = load_latent(out / name / "latent.npz")
+        b = int(lat.extra["seam_band"])
+        assert b == c["band"] == 2 and c["score_before"] > 1.2 >= c["score_after"], c
+        raw = bundle.decode_latent(lat)
+        np.testing.assert_array_equal(raw[..., b:-b, b:-b], lat.maps[..., b:-b, b:-b])
+        assert 0 < c["rmse_change"] < 0.01, c
     bundle = Model.load(DEFAULT / "bundle")
     G = set_wrap(generator_from_checkpoint(load_checkpoint(DEFAULT / "model.pt")).eval())
     lat = load_latent(out / "seed0003" / "latent.npz")

@@ -41,7 +41,7 @@ from .maps import MAP_NAMES, clamp
 from .outputs import check_target, staged_output
 from .preview import image_grid, material_row, view_metrics
 from .render import render_flash
-from .seams import seam_scores
+from .seams import close_seams, seam_scores, tile_score
 
 log = logging.getLogger(__name__)
 
@@ -78,7 +78,8 @@ def add_parsers(commands) -> None:
                    help="noise maps: random from the seed (default) or zero")
     p.add_argument("--tileable", action="store_true",
                    help="seamless materials: the synthesis with circular padding (the bundle's "
-                   "synthesis_tileable.onnx); metrics.json gives each one's seam measure")
+                   "synthesis_tileable.onnx), a wrap that still steps closed over its 2 lines "
+                   "on each side; metrics.json gives each one's seam measure")
     _common(p)
 
     p = commands.add_parser("morph", help="interpolate two latents",
@@ -130,19 +131,50 @@ def _seeds(text: str) -> list[int]:
     return seeds
 
 
-def _latent_for(model, w_plus, noise, extra=None, wrapped=False, **kw) -> Latent:
+def _synthesis(model, w_plus, noise, tileable: bool) -> tuple[np.ndarray, dict | None]:
+    """The clamped maps ``[1, 9, R, R]`` of W+ and noise, and, for ``tileable``, what closing
+    the wrap did (None where nothing was closed). The circular synthesis tiles by itself on
+    nearly every sample, but its wrap lies on the grid of every up-sampling layer and now and
+    then steps a little more than the inside (about 1 sample in 20 over TILEABLE_SCORE by up
+    to 1.3); :func:`mgan_runtime.seams.close_seams` then ramps the step over the 2 lines on
+    each side of the wrap (more only if needed), which changes nothing else."""
+    maps = clamp(model.synthesis(w_plus, noise, tileable=tileable), model.clamps)
+    if not tileable:
+        return maps, None
+    closed = close_seams(maps[0])
+    if not closed.band:
+        return maps, None
+    out, b = maps.copy(), closed.band            # the band's lines only
+    for edge in (slice(0, b), slice(-b, None)):
+        out[0, :, edge, :] = closed.maps[:, edge, :]
+        out[0, :, :, edge] = closed.maps[:, :, edge]
+    out = clamp(out, model.clamps)
+    before, after = tile_score(maps[0]), tile_score(out[0])
+    if after >= before:                          # kept only where it does better
+        return maps, None
+    return out, {"band": b, "score_before": before, "score_after": after,
+                 "rmse_change": float(np.sqrt(np.mean((out - maps) ** 2, dtype=np.float64)))}
+
+
+def _latent_for(model, w_plus, noise, extra=None, wrapped=False, closed=None, **kw) -> Latent:
+    """The latent of a made material; ``closed`` (from :func:`_synthesis`): its stored maps
+    are the closed ones, so they, not W+, are authoritative ("refined")."""
     return Latent(w_plus, noise, model=model.name, model_sha256=model.model_sha256,
                   extra={**clamps_extra(model.clamps), **(extra or {}),
-                         **({WRAP_KEY: np.asarray(True)} if wrapped else {})}, **kw)
+                         **({WRAP_KEY: np.asarray(True)} if wrapped else {}),
+                         **({"refined": np.asarray(True), "seam_band": np.asarray(closed["band"])}
+                            if closed else {})}, **kw)
 
 
-def _save_material(folder: Path, lat: Latent, maps: np.ndarray, clamps) -> dict:
-    """latent.npz, maps/ and metrics.json (the seam measure of the maps) of one material;
-    returns the seam measure."""
+def _save_material(folder: Path, lat: Latent, maps: np.ndarray, clamps,
+                   closed: dict | None = None) -> dict:
+    """latent.npz, maps/ and metrics.json (the seam measure of the maps, and what closing the
+    wrap did, if it was closed) of one material; returns the seam measure."""
     save_latent(folder / "latent.npz", lat)
     save_maps(folder / "maps", maps, clamps=clamps)
     measure = seam_scores(clamp(maps, clamps))
-    write_json(folder / "metrics.json", {"seams": measure})
+    write_json(folder / "metrics.json", {"seams": measure,
+                                         **({"seam_closed": closed} if closed else {})})
     return measure
 
 
@@ -167,19 +199,21 @@ def sample_command(args) -> int:
         raise MganError(f"--tileable: model {model.name} has no tileable synthesis graph "
                         f"(synthesis_tileable.onnx); export the bundle again with mgan-export")
     mode = _target(args, "sample")
-    rows, measures = [], {}
+    rows, measures, closed_seams = [], {}, {}
     with staged_output(out, "mgan-render sample", mode) as tmp:
         for seed in seeds:          # one material in memory at a time, written as it comes
             z = _sample_z(model, seed)
             w_plus = model.w_plus_from_z(z, args.truncation)
             rng = np.random.default_rng([seed, 1])
             noise = model.random_noise(rng) if args.noise == "random" else model.zero_noise()
-            maps = clamp(model.synthesis(w_plus, noise, tileable=args.tileable), model.clamps)
+            maps, closed = _synthesis(model, w_plus, noise, args.tileable)
             lat = _latent_for(model, w_plus, noise, maps=maps, seed=seed,
-                              wrapped=args.tileable,
+                              wrapped=args.tileable, closed=closed,
                               extra={"z": z, "truncation": np.array(args.truncation)})
-            measures[f"seed{seed:04d}"] = _save_material(tmp / f"seed{seed:04d}", lat, maps,
-                                                         model.clamps)
+            name = f"seed{seed:04d}"
+            measures[name] = _save_material(tmp / name, lat, maps, model.clamps, closed)
+            if closed:
+                closed_seams[name] = closed
             if len(rows) < SHEET_MAX_ROWS:
                 rows.append(material_row(maps, args.image_size, model.clamps))
         write_image(tmp / "sheet.png", image_grid(rows))
@@ -188,8 +222,13 @@ def sample_command(args) -> int:
                                          "tileable": args.tileable,
                                          "sheet_seeds": seeds[:SHEET_MAX_ROWS],
                                          "sheet_columns": [*MAP_NAMES, "flash render"]})
-        write_json(tmp / "metrics.json", {"seams": measures})
+        write_json(tmp / "metrics.json", {"seams": measures,
+                                          **({"seam_closed": closed_seams} if closed_seams
+                                             else {})})
     if not args.quiet:
+        if closed_seams:
+            print(f"mgan-render sample: wrap closed over 2+ lines on {len(closed_seams)} of "
+                  f"{len(seeds)} (metrics.json seam_closed)")
         print(f"mgan-render sample: {len(seeds)} materials -> {out} (sheet.png) "
               f"({time.perf_counter() - t0:.2f} s)")
     return 0
@@ -233,7 +272,7 @@ def morph_command(args) -> int:
         else:
             w_plus = (1 - t) * a.w_plus + t * b.w_plus
         noise = [(1 - t) * x + t * y for x, y in zip(a.noise, b.noise)]
-        maps = clamp(model.synthesis(w_plus, noise, tileable=is_wrapped(a)), model.clamps)
+        maps = _synthesis(model, w_plus, noise, is_wrapped(a))[0]
         naive = (1 - t) * ma + t * mb
         row = material_row(maps, args.image_size, model.clamps)
         rows_latent.append(row)
@@ -288,10 +327,11 @@ def vary_command(args) -> int:
                 other = model.w_plus_from_z(_sample_z(model, seed))
                 rows_new = slice(split, None) if args.keep == "coarse" else slice(0, split)
                 w_plus[:, rows_new] = other[:, rows_new]
-            maps = clamp(model.synthesis(w_plus, noise, tileable=is_wrapped(lat)), model.clamps)
+            maps, closed = _synthesis(model, w_plus, noise, is_wrapped(lat))
             _save_material(tmp / f"seed{seed:04d}",
                            _latent_for(model, w_plus, noise, maps=maps, seed=seed,
-                                       wrapped=is_wrapped(lat)), maps, model.clamps)
+                                       wrapped=is_wrapped(lat), closed=closed),
+                           maps, model.clamps, closed)
             if len(rows) <= SHEET_MAX_ROWS:
                 rows.append(material_row(maps, args.image_size, model.clamps))
         write_image(tmp / "sheet.png", image_grid(rows))
