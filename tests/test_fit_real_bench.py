@@ -161,3 +161,43 @@ def test_the_trace_renders_the_current_latent_every_few_iterations(tmp_path):
     for bad in (["iterations=5"], ["noise_reg"]):                  # set by the script; no value
         with pytest.raises(SystemExit):
             trace.parse_extra(bad)
+
+
+def test_model_selection_reads_the_fitted_views_only(tmp_path):
+    """bench/select_models.py keeps per capture the model whose fit renders its fitted views
+    best, whatever the held-out views say, and reads the results fit_real stored."""
+    import sys
+    sys.path.insert(0, str(REPO / "bench"))
+    try:
+        spec = importlib.util.spec_from_file_location("select_models",
+                                                      REPO / "bench" / "select_models.py")
+        sel = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(sel)
+    finally:
+        sys.path.remove(str(REPO / "bench"))
+    res = {"a": {"fitted_rmse": 0.05, "heldout_rmse": 0.09},
+           "b": {"fitted_rmse": 0.04, "heldout_rmse": 0.12}}      # b fits better, holds out worse
+    assert sel.choose(res) == "b"
+    rows = [{"capture": "x", "chosen": "b", "heldout": {"a": 0.09, "b": 0.12},
+             "fitted": {"a": 0.05, "b": 0.04}, "cpu_s": {"a": 100.0, "b": 130.0}, "authors": 0.06},
+            {"capture": "y", "chosen": "a", "heldout": {"a": 0.08, "b": 0.10},
+             "fitted": {"a": 0.03, "b": 0.04}, "cpu_s": {"a": 90.0, "b": 120.0}, "authors": None}]
+    s = sel.summarize(rows, ["a", "b"])
+    assert math.isclose(s["geomean_over_first"]["chosen"], math.sqrt(0.12 / 0.09))
+    assert math.isclose(s["geomean_over_authors"]["chosen"], 0.12 / 0.06)
+    assert s["chosen_worse_than_first_by_5pct"] == ["x"] and s["max_cpu_s_all_models"] == 230.0
+    assert "**1.155**" in sel.table(rows, ["a", "b"], s)
+    # a stored fit_real result is found under the key of its model
+    cap = tmp_path / "captures" / "c1"
+    cap.mkdir(parents=True)
+    args = type("A", (), {"out": tmp_path / "out", "results": tmp_path / "res", "iters": None})()
+    assert sel.stored(cap, "default", args, []) is None
+    fr = sel.fit_real
+    ns = type("N", (), {"iters": None, "model": None})()
+    cmd = fr.fit_cmd(cap, "gan", tmp_path / "out" / "c1" / "gan" / "run", ns, [])
+    key = fr.result_key(cap, cmd, fr.model_sha256(fr._model_of(cmd)))
+    path = fr.result_path(args.results, cap, "gan", key)
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps({"key": key, "heldout_rmse": 0.07, "fitted_rmse": 0.04}))
+    assert sel.stored(cap, "default", args, [])["heldout_rmse"] == 0.07
+    assert sel.stored(cap, "default", args, ["--tileable"]) is None     # another key
