@@ -4,8 +4,10 @@
 #   KIMG (default 1000: train until stopped), THREADS (torch threads, default 1)
 #   PADDING=circular: fine-tune FROM (default models/default/model.pt) with circular padding
 #     (maps that tile, no rim at the edges), in training-runs/circular/; the default model
-#     already has it (it is such a fine-tune), and a run goes on with its checkpoint's padding
-#   CONFIG=small-hires: the next candidate, twice the channels from 64 px up, in
+#     already has it (it is such a fine-tune), and a run goes on with its checkpoint's padding;
+#     FROM=models/default/training-state-circular.pt goes on with the next candidate, the
+#     longer zero-padded run (training-state.pt) fine-tuned that way
+#   CONFIG=small-hires: a candidate, twice the channels from 64 px up, in
 #     training-runs/hires/, starting from models/default/training-state-hires.pt (the committed
 #     state of that run) if there is one, else from the default model grown into the wider
 #     network with the same outputs (python -m mgan_training.widen_cli)
