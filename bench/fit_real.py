@@ -334,12 +334,24 @@ def table(rows: list[dict], summary: dict) -> str:
     return head + "\n".join(lines) + "\n"
 
 
-def main(argv=None) -> int:
+def split_extra(argv) -> tuple[list[str], list[str]]:
+    """The script's own arguments and the mgan-fit flags after ``--``."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    extra: list[str] = []
-    if "--" in argv:
-        k = argv.index("--")
-        argv, extra = argv[:k], argv[k + 1:]
+    if "--" not in argv:
+        return argv, []
+    k = argv.index("--")
+    return argv[:k], argv[k + 1:]
+
+
+def capture_names(spec: str, found: dict) -> tuple[list[str], list[str]]:
+    """The captures of ``--captures`` (all, quick or names) and those of them not found."""
+    names = (list(found) if spec == "all" else list(QUICK) if spec == "quick"
+             else spec.split(","))
+    return names, [n for n in names if n not in found]
+
+
+def main(argv=None) -> int:
+    argv, extra = split_extra(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--captures", default="all", help="all, quick, or names (comma-separated)")
     p.add_argument("--methods", default=",".join(METHODS))
@@ -363,9 +375,7 @@ def main(argv=None) -> int:
     if not found:
         print(f"fit_real: no captures under {SHARED_CAPTURES}", file=sys.stderr)
         return 1
-    names = (list(found) if args.captures == "all" else list(QUICK) if args.captures == "quick"
-             else args.captures.split(","))
-    missing = [n for n in names if n not in found]
+    names, missing = capture_names(args.captures, found)
     if missing:
         print(f"fit_real: not found under {SHARED_CAPTURES}: {', '.join(missing)}", file=sys.stderr)
         return 1

@@ -78,11 +78,7 @@ def table(rows: list[dict], models: list[str], summary: dict) -> str:
 
 
 def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    extra: list[str] = []
-    if "--" in argv:
-        k = argv.index("--")
-        argv, extra = argv[:k], argv[k + 1:]
+    argv, extra = fit_real.split_extra(argv)
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--models", required=True,
                    help="comma-separated: 'default' or model files; the first is the baseline")
@@ -99,9 +95,7 @@ def main(argv=None) -> int:
     if not found:
         print(f"select_models: no captures under {fit_real.SHARED_CAPTURES}", file=sys.stderr)
         return 1
-    names = (list(found) if args.captures == "all" else list(fit_real.QUICK)
-             if args.captures == "quick" else args.captures.split(","))
-    missing = [n for n in names if n not in found]
+    names, missing = fit_real.capture_names(args.captures, found)
     if missing:
         print(f"select_models: not found: {', '.join(missing)}", file=sys.stderr)
         return 1
