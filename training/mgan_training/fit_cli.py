@@ -172,17 +172,17 @@ class _Progress:
 
     def __init__(self, ctx: _Context, job: _Job):
         self.ctx, self.job = ctx, job
-        self.stage, self.bar = None, None
+        self.bar_key, self.bar = None, None  # (stage, seam weight) of the open bar
 
     def __call__(self, stage: str, it: int, info: dict) -> bool:
         key = (stage, info.get("seam_weight"))           # --tileable refines once per weight
-        if key != self.stage:
+        if key != self.bar_key:
             self.close()
             desc = self.job.name if stage == "latent" else f"{self.job.name} {stage}"
             if key[1] is not None:
                 desc += f" (seam weight {key[1]:g})"
             self.bar = progress_bar(info["total"], desc, quiet=self.ctx.quiet, initial=it)
-            self.stage = key
+            self.bar_key = key
         self.bar.update(1)
         if stage == "latent":
             every = self.ctx.args.save_every
