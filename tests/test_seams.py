@@ -167,6 +167,15 @@ def test_close_seams_takes_the_least_change():
     assert 2 <= band <= 8 and max(_scores(fixed).values()) <= 1.2
     inside = np.abs(fixed - broken)[:, band:-band, band:-band]
     assert inside.max() == 0                                   # only the band moved
+    raw = broken.copy()                    # a generator's raw output: out of range inside
+    raw[3:5, 100:110, 100:110] = 0.9       # normal x, y outside the unit disc
+    raw[0, 50, 50] = 1.3
+    closed = seams.close_seams(raw)
+    assert closed.band == band
+    np.testing.assert_array_equal(closed.maps[:, band:-band, band:-band],
+                                  raw[:, band:-band, band:-band].astype(np.float32))
+    edges = np.concatenate([closed.maps[:, :band].ravel(), closed.maps[:, -band:].ravel()])
+    assert np.abs(edges).max() <= 1                            # the band is brought in range
 
 
 def test_a_step_moved_beside_the_wrap_is_still_a_seam():

@@ -144,11 +144,7 @@ def _synthesis(model, w_plus, noise, tileable: bool) -> tuple[np.ndarray, dict |
     closed = close_seams(maps[0])
     if not closed.band:
         return maps, None
-    out, b = maps.copy(), closed.band            # the band's lines only
-    for edge in (slice(0, b), slice(-b, None)):
-        out[0, :, edge, :] = closed.maps[:, edge, :]
-        out[0, :, :, edge] = closed.maps[:, :, edge]
-    out = clamp(out, model.clamps)
+    out, b = clamp(closed.maps[None], model.clamps), closed.band
     before, after = tile_score(maps[0]), tile_score(out[0])
     if after >= before:                          # kept only where it does better
         return maps, None

@@ -264,13 +264,26 @@ def tile_score(maps: np.ndarray) -> float:
     return max(max_seam_score(maps) or 0.0, max_zone_score(maps) or 0.0)
 
 
+def _only_the_band(maps: np.ndarray, closed: np.ndarray, band: int) -> np.ndarray:
+    """float32 ``maps`` with the ``band`` lines along each edge taken from ``closed``: the
+    lines inside are the input's as they are, even where they lie outside the unit disc or
+    [-1, 1] (a generator's raw output), which only the band is brought into."""
+    out = np.array(maps, np.float32)
+    for edge in (slice(0, band), slice(-band, None)):
+        out[:, edge, :] = closed[:, edge, :]
+        out[:, :, edge] = closed[:, :, edge]
+    return out
+
+
 def close_seams(maps: np.ndarray) -> ClosedSeams:
     """The least change that makes nearly tileable maps tile. Maps that tile already (every
     seam and zone score at most :data:`TILEABLE_SCORE`) come back as they are (band 0); else
     :func:`close_wrap` on both axes with the smallest band, 2 lines and doubling up to
     ``side / 16``, that brings every map to the limit both at the wrap and in the lines
     beside it (:func:`zone_score`: a narrow ramp over a large step leaves steps in the band
-    that show); where no band does, the one with the lowest of the larger of the two. For
+    that show); where no band does, the one with the lowest of the larger of the two. Only
+    the band's lines change (the normal's x and y brought inside the unit disc and every
+    channel into [-1, 1] there); the lines inside are returned as they came. For
     maps made through a generator with circular padding and then refined per pixel, whose
     wrap the refinement moved: a wide blend would move the edges' pixels away from what the
     photos showed there."""
@@ -283,7 +296,7 @@ def close_seams(maps: np.ndarray) -> ClosedSeams:
         out = maps.astype(np.float64)
         for axis in (-1, -2):
             close_wrap(out, axis, band)
-        out = _unit_disc_and_range(out)
+        out = _only_the_band(maps, _unit_disc_and_range(out), band)
         cand = ClosedSeams(out, band, before, max_seam_score(out), max_zone_score(out))
         worst = max(cand.score_after or 0.0, cand.zone_after or 0.0)
         if worst <= TILEABLE_SCORE:
