@@ -594,6 +594,52 @@ def test_growing_refuses_a_narrower_or_another_network_and_writes_nothing(tmp_pa
     assert not (tmp_path / "x.pt").exists()
 
 
+# ---------------------------------------------------------------------------------------------
+# The mean of several snapshots' G_ema (average_cli)
+
+
+def test_the_mean_of_snapshots_averages_g_ema_and_resumes_as_the_newest(tmp_path, capsys):
+    from mgan_training.average_cli import main as average_main
+    tr = train.Trainer(TINY_G, TINY_D, QUICK)
+    real = _real_batch()
+    paths = []
+    for k in range(3):
+        tr.step(real)
+        paths.append(tmp_path / f"snap{k}.pt")
+        ckpt_io.write_checkpoint(paths[-1], tr.checkpoint({"config": "tiny",
+                                                           "train_config": QUICK.to_dict()}))
+    cks = [ckpt_io.load_checkpoint(p) for p in paths]
+    out = tmp_path / "mean.pt"
+    # given newest first: the order does not matter
+    assert average_main([str(paths[2]), str(paths[0]), str(paths[1]), "--out", str(out), "-q"]) == 0
+    m = ckpt_io.load_checkpoint(out)
+    key = next(k for k, v in cks[0]["G_ema"].items() if v.ndim == 4)
+    expect = sum(ck["G_ema"][key].double() for ck in cks) / 3
+    torch.testing.assert_close(m["G_ema"][key].double(), expect, atol=1e-7, rtol=0)
+    assert not torch.equal(m["G_ema"][key], cks[2]["G_ema"][key])
+    for name in ("G", "D"):                               # the newest snapshot's, exactly
+        for k, v in cks[2][name].items():
+            assert torch.equal(m[name][k], v), (name, k)
+    assert m["kimg"] == cks[2]["kimg"] and m["latents"] == {}
+    assert [a["file"] for a in m["training_options"]["averaged_G_ema"]] == \
+        ["snap0.pt", "snap1.pt", "snap2.pt"]
+    tw = train.Trainer(m["G_config"], m["D_config"], QUICK)
+    tw.load_checkpoint(m)                                 # resumes from the newest snapshot
+    assert tw.cur_nimg == tr.cur_nimg
+    stats = tw.step(real)
+    assert all(math.isfinite(v) for v in stats.values() if isinstance(v, float))
+    # one snapshot, the same one twice, another architecture: one error line, nothing written
+    wide = tmp_path / "wide.pt"
+    ckpt_io.write_checkpoint(wide, train.Trainer(_wide(TINY_G), _wide(TINY_D), QUICK).checkpoint({}))
+    for bad in ([paths[0]], [paths[0], paths[0]], [paths[0], wide]):
+        bad_out = tmp_path / "bad.pt"
+        assert average_main([*map(str, bad), "--out", str(bad_out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("python -m mgan_training.average_cli: error:") and "\n" not in err
+        assert not bad_out.exists()
+    assert average_main([str(paths[0]), str(paths[1]), "--out", str(out)]) == 2   # no --force
+
+
 def test_flush_denormals_makes_subnormal_floats_zero_in_the_process():
     # a subprocess: the switch is process-wide and would stay on in this test process
     code = ("import json, torch; from mgan_training.device import flush_denormals; "
