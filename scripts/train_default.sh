@@ -4,9 +4,9 @@
 #   KIMG (default 1000: train until stopped), THREADS (torch threads, default 1)
 #   PADDING=circular: fine-tune FROM (default models/default/model.pt) with circular padding
 #     (maps that tile, no rim at the edges), in training-runs/circular/; the default model
-#     already has it (it is such a fine-tune), and a run goes on with its checkpoint's padding;
-#     FROM=models/default/training-state-circular.pt goes on with the next candidate, the
-#     longer zero-padded run (training-state.pt) fine-tuned that way
+#     already has it (it is such a fine-tune, of models/default/training-state.pt), and a run
+#     goes on with its checkpoint's padding; FROM=models/default/training-state-circular.pt
+#     goes on where that fine-tune stopped, past the default model's snapshot
 #   CONFIG=small-hires: a candidate, twice the channels from 64 px up, in
 #     training-runs/hires/, starting from models/default/training-state-hires.pt (the committed
 #     state of that run) if there is one, else from the default model grown into the wider
@@ -64,9 +64,8 @@ if [ "${PADDING:-}" = circular ]; then
 fi
 RUNS=${RUNS:-training-runs/default}
 # without a local run, continue from the committed state that has trained longest: the model
-# (a full checkpoint: G, G_ema, D and the optimizer states) or models/default/training-state.pt,
-# the state of a run that went on past the model (committed when a session stops), if it has
-# the model's padding
+# (a full checkpoint: G, G_ema, D and the optimizer states) or a state of a run that went on
+# past it (committed when a session stops), if it has the model's padding
 if ls "$RUNS"/*/latest.pt >/dev/null 2>&1; then
   RESUME=auto
   PADDING_ARGS=()                  # a run goes on with its own padding
@@ -76,7 +75,8 @@ else
   RESUME=$(.venv/bin/python - <<'PY'
 import os, torch
 best, kimg, padding = "auto", -1.0, None
-for p in ("models/default/model.pt", "models/default/training-state.pt"):
+for p in ("models/default/model.pt", "models/default/training-state.pt",
+          "models/default/training-state-circular.pt"):
     if os.path.exists(p):
         ck = torch.load(p, map_location="cpu", weights_only=False)
         k, pad = float(ck.get("kimg", 0.0)), ck["G_config"].get("padding", "zeros")
