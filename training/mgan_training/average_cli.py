@@ -5,7 +5,8 @@ A run's G_ema already averages its generator over the last few kimg (EMA half-li
 yet the fits through snapshots a few kimg apart still differ by 10-40 % on single real captures,
 in both directions. The mean of the snapshots' weights over a longer stretch (stochastic weight
 averaging, Izmailov et al. 2018, here of snapshots of one run, which lie in one basin) keeps
-what they share. The written checkpoint is the newest snapshot (by its ``kimg``) with its G_ema
+what they share, or may: for the default model's run it did not help on the real captures
+(docs/benchmarks.md). The written checkpoint is the newest snapshot (by its ``kimg``) with its G_ema
 replaced by the mean of all the given snapshots' G_ema (float tensors; the others, if any, from
 the newest); G, D, their optimizer states and counters are the newest snapshot's, so training
 resumes from it as from that snapshot, with the EMA starting from the mean. The training options
