@@ -36,17 +36,18 @@ PROG = "python -m mgan_training.average_cli"
 
 def average_checkpoints(checkpoints: Sequence[Mapping], names: Sequence[str]) -> dict:
     """The newest of ``checkpoints`` (:func:`~mgan_training.checkpoint.load_checkpoint` dicts,
-    ``names`` their file names for the record) with the mean of all their G_ema, as plain
-    dicts for :func:`~mgan_training.checkpoint.write_checkpoint`."""
+    ``names`` their file names for the record) with the mean of all their G_ema, for
+    :func:`~mgan_training.checkpoint.write_checkpoint`."""
     if len(checkpoints) < 2:
         raise MganError(f"averaging needs at least 2 snapshots, found {len(checkpoints)}")
-    configs = {ck["G_config"].summary() for ck in checkpoints}
     if len({ck["G_config"] for ck in checkpoints}) != 1:
-        raise MganError(f"the snapshots are of different generators ({'; '.join(sorted(configs))})")
+        configs = sorted({ck["G_config"].summary() for ck in checkpoints})
+        raise MganError(f"the snapshots are of different generators ({'; '.join(configs)})")
     for ck, name in zip(checkpoints, names):
         if ck.get("G_ema") is None:
             raise MganError(f"{name}: holds no G_ema")
-    order = sorted(range(len(checkpoints)), key=lambda i: float(checkpoints[i].get("kimg", 0.0)))
+    kimg = [float(ck.get("kimg", 0.0)) for ck in checkpoints]
+    order = sorted(range(len(checkpoints)), key=kimg.__getitem__)
     newest = checkpoints[order[-1]]
     mean = {}
     for key, value in newest["G_ema"].items():
@@ -56,12 +57,8 @@ def average_checkpoints(checkpoints: Sequence[Mapping], names: Sequence[str]) ->
         else:
             mean[key] = value.clone()
     opts = dict(newest.get("training_options") or {})
-    opts["averaged_G_ema"] = [{"kimg": float(checkpoints[i].get("kimg", 0.0)), "file": names[i]}
-                              for i in order]
-    d_config = newest["D_config"]
-    return {**newest, "G_ema": mean, "training_options": opts, "latents": {},
-            "G_config": newest["G_config"].to_dict(),
-            "D_config": None if d_config is None else d_config.to_dict()}
+    opts["averaged_G_ema"] = [{"kimg": kimg[i], "file": names[i]} for i in order]
+    return {**newest, "G_ema": mean, "training_options": opts, "latents": {}}
 
 
 def build_parser() -> ArgParser:

@@ -116,7 +116,9 @@ def write_checkpoint(path: str | os.PathLike, checkpoint: Mapping) -> Path:
 
     Args:
         path: destination; its folder must exist.
-        checkpoint: a dict from :func:`build_checkpoint` (or of that form).
+        checkpoint: a dict from :func:`build_checkpoint` (or of that form), or one from
+            :func:`load_checkpoint`: its GeneratorConfig / DiscriminatorConfig are written
+            as plain dicts again.
 
     Returns:
         The destination path.
@@ -127,6 +129,8 @@ def write_checkpoint(path: str | os.PathLike, checkpoint: Mapping) -> Path:
     """
     if not isinstance(checkpoint, Mapping) or checkpoint.get("format") != FORMAT:
         raise CheckpointError(f"not a {FORMAT} dict")
+    checkpoint = {**checkpoint, **{k: checkpoint[k].to_dict() for k in ("G_config", "D_config")
+                                   if isinstance(checkpoint.get(k), (GeneratorConfig, DiscriminatorConfig))}}
     check_plain(checkpoint, "checkpoint")
     dest = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)

@@ -48,11 +48,8 @@ def finish(snapshot: Path, out: Path, steps: int | None = None, force: bool = Fa
         raise MganError(f"--steps must be >= 0, found {steps}")
     torch.manual_seed(0)                       # the same latents every time
     latents = compute_initial_latents(G, steps=steps)
-    d_config = ck["D_config"]
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_checkpoint(out, {**ck, "G_config": ck["G_config"].to_dict(),   # plain dicts again
-                           "D_config": None if d_config is None else d_config.to_dict(),
-                           "latents": latents})
+    write_checkpoint(out, {**ck, "latents": latents})
     return {"steps": steps, "latents": sorted(latents)}
 
 

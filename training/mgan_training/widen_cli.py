@@ -131,8 +131,8 @@ def _check(ck_old: Mapping, ck_new: Mapping, seed: int) -> float:
 def widen(ck: Mapping, G_cfg: GeneratorConfig, D_cfg: DiscriminatorConfig | None,
           seed: int = 0, config_name: str | None = None) -> tuple[dict, float]:
     """A :func:`~mgan_training.checkpoint.load_checkpoint` dict grown into ``G_cfg`` / ``D_cfg``
-    (the same networks but for the channel counts, each at least the old): ``(checkpoint of
-    plain dicts for write_checkpoint, largest output difference)``."""
+    (the same networks but for the channel counts, each at least the old): ``(checkpoint for
+    write_checkpoint, largest output difference)``."""
     old_G, old_D = ck["G_config"], ck["D_config"]
     G_cfg = dataclasses.replace(G_cfg, padding=old_G.padding)
     widths = ("fmaps_base", "fmaps_max")
@@ -173,8 +173,6 @@ def widen(ck: Mapping, G_cfg: GeneratorConfig, D_cfg: DiscriminatorConfig | None
     if config_name is not None:
         opts["config"] = config_name
     out["training_options"] = opts
-    out["G_config"] = G_cfg.to_dict()
-    out["D_config"] = None if out["D_config"] is None else D_cfg.to_dict()
     return out, diff
 
 
@@ -208,7 +206,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         write_checkpoint(out, wide)
         if not args.quiet:
             print(f"{PROG}: {out}: {ck['G_config'].summary()} -> "
-                  f"{GeneratorConfig.from_dict(wide['G_config']).summary()}, same outputs "
+                  f"{wide['G_config'].summary()}, same outputs "
                   f"(max |difference| {diff:.2g})")
         return 0
     return run_cli(PROG, body)
